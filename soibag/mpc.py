@@ -316,6 +316,14 @@ def box_qp(
     )
 
 
+def _eigh(G: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyevd``)."""
+    lg, Qg, info = lapack.dsyevd(G)
+    if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
+        raise ValueError("eigendecomposition of JᵀJ failed")
+    return lg, Qg
+
+
 def _cholesky_solve(A: FloatArray, b: FloatArray) -> FloatArray:
     _c, x, info = lapack.dposv(A, b)
     if info != 0:
@@ -362,6 +370,8 @@ class _StepBasis:
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
         self.QaT_of = np.ascontiguousarray(self.QaT[:, self.k_of])  # column n: Qa[k_of[n]]
+        self.Qa_of = np.ascontiguousarray(Qa[self.k_of])  # row n: Qa[k_of[n]], (h·m, h)
+        self.neg_QaT = -self.QaT
 
 
 class _KroneckerQuadratic:
@@ -377,10 +387,16 @@ class _KroneckerQuadratic:
     flops, are what a solve costs.
     """
 
-    def __init__(self, basis: _StepBasis, G: FloatArray) -> None:
-        lg, Qg, info = lapack.dsyev(G)
-        if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
-            raise ValueError("eigendecomposition of JᵀJ failed")
+    def __init__(
+        self,
+        basis: _StepBasis,
+        G: FloatArray,
+        eig: tuple[FloatArray, FloatArray] | None = None,
+    ) -> None:
+        if eig is None:
+            lg, Qg = _eigh(G)
+        else:  # the caller's eigendecomposition of G, (ascending values, vectors)
+            lg, Qg = eig
         self.basis = basis
         self.Qa, self.QaT, self.At = basis.Qa, basis.QaT, basis.At
         self.Qg, self.QgT, self.G = Qg, Qg.T, G
@@ -497,56 +513,6 @@ class _KroneckerQuadratic:
 
 
 _Quadratic = _DenseQuadratic | _KroneckerQuadratic
-
-
-def _pdas(
-    ops: _KroneckerQuadratic,
-    q: FloatArray,
-    hi: FloatArray,
-    idx: NDArray[np.intp],
-    b: FloatArray,
-    max_iterations: int,
-    t_end: float,
-) -> tuple[FloatArray, int, bool]:
-    """Primal–dual active-set iterations on ``min ½ yᵀHy + qᵀy, |y| ≤ hi``.
-
-    Each iteration minimises on the face of the current guess of the held bounds
-    (:meth:`_KroneckerQuadratic.face_minimizer`), then releases the held bounds whose
-    multiplier has the wrong sign and holds the free entries that left the box
-    (Hintermüller, Ito & Kunisch 2002, without their jump of a held entry to the
-    opposite bound, which cycles here).  No violation left means the KKT conditions
-    hold exactly.  The first guess holds entries ``idx`` at ``b`` (``±hi``).  Returns ``(z,
-    iterations, converged)``; when the number of violations stops decreasing (the method
-    can oscillate when ``H`` is far from an M-matrix) the caller finishes with the
-    projected Newton method.
-    """
-    zs = ops.minimizer(q)
-    z = zs
-    last = zs.size + 1  # KKT violations of the previous iterate
-    for it in range(1, max_iterations + 1):
-        try:
-            z, lam = ops.face_minimizer(zs, q, idx, b)
-        except ValueError:  # (H⁻¹)_AA or H_FF not numerically positive definite
-            return z, it, False
-        # KKT: the free entries inside the box (the held ones are on it exactly) and the
-        # held bounds' multipliers −λ of the right sign (∇f pushing out of the box)
-        out = (np.abs(z) > hi).nonzero()[0]
-        keep = lam * b < 0.0
-        n_keep = int(np.count_nonzero(keep))
-        violations = out.size + idx.size - n_keep
-        if violations == 0:
-            return z, it, True
-        if violations >= last or time.perf_counter() > t_end:
-            return z, it, False  # not getting closer (PDAS can oscillate): stop here
-        last = violations
-        # release the held bounds of the wrong sign (never flip them to the opposite
-        # bound: that cycles), hold the free entries that left the box
-        if n_keep < idx.size:
-            idx, b = idx[keep], b[keep]
-        if out.size:
-            idx = np.concatenate((idx, out))
-            b = np.concatenate((b, np.copysign(hi[out], z[out])))
-    return z, max_iterations, False
 
 
 def _box_qp(
@@ -798,8 +764,17 @@ class ShapeMPC:
         self._sr2 = self._sr.reshape(h, 12)
         self._n_box = 12 * h * self._box[0]  # the n·max|bound| of box_qp's stopping scale
         self._neg_umax = -self._umax
-        self._umax_flat = np.tile(self._umax, h)
+        self._hi_y2 = self._hi_y.reshape(h, 12)
+        self._lo_y2 = self._lo_y.reshape(h, 12)
+        # the uniform Λ1 weight, when there is one (one dot product for the cost)
+        self._w_uniform = float(self._w[0]) if np.all(self._w == self._w[0]) else None
+        self._shift = np.minimum(np.arange(1, h + 1), h - 1)  # rows of ū shifted by a step
+        self._no_idx = np.zeros(0, dtype=np.intp)
+        self._no_b = np.zeros(0)
+        # the warm start: the previous solution in y (h, 12) and the sign of its held
+        # bounds (h, 12), −1 / 0 / +1
         self._prev: FloatArray | None = None
+        self._prev_held: FloatArray | None = None
         self._problem: CvxpyMPCProblem | None = None
 
     def __repr__(self) -> str:
@@ -814,6 +789,7 @@ class ShapeMPC:
     def reset(self) -> None:
         """Forget the warm start (the next solve starts from zero commands)."""
         self._prev = None
+        self._prev_held = None
 
     @property
     def problem(self) -> CvxpyMPCProblem:
@@ -910,9 +886,7 @@ class ShapeMPC:
                 self._w @ np.einsum("ij,ij->i", err, err) + self._rho @ np.einsum("ij,ij->i", U, U)
             )
         else:
-            U, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
-            pred = (self._L @ U) @ Jm.T
-            pred += xr.reshape(1, -1)
+            U, pred, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
         return MPCSolution(
             u=U[0].copy(),
             u_seq=U,
@@ -926,85 +900,197 @@ class ShapeMPC:
 
     def _solve_fast(
         self, x: FloatArray, J: FloatArray, T: FloatArray, unchecked: bool
-    ) -> tuple[FloatArray, float, str, int]:
+    ) -> tuple[FloatArray, FloatArray, float, str, int]:
+        """``(U (h, 12), predicted (h, 3 n_x), cost, status, iterations)`` of the fast backend.
+
+        Written with few numpy calls (about 60 when the warm guess is right): at 120
+        variables each call's overhead, not its arithmetic, is what a solve costs.
+        """
         cfg = self.config
         h = cfg.horizon
+        n = 12 * h
+        basis = self._basis
         # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN); the
         # test comes after the products, which must not warn about it on the way
         with np.errstate(over="ignore", invalid="ignore"):
             E = x.reshape(1, -1) - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
             G = J.T @ J  # ĴᵀĴ, (12, 12), once per solve
-            q = (self._C @ (E @ J)).ravel()  # rows b_i = Ĵᵀ e_i of E J, once per solve
-            qq = float(np.dot(q, q))
+            Q = self._C @ (E @ J)  # q as (h, 12): rows b_i = Ĵᵀ e_i of E J, once per solve
+            qq = float(np.vdot(Q, Q))
             finite = math.isfinite(qq + float(G.trace()))
         if not finite:
             if unchecked:
                 self._validate(x, J, T, quick=False)  # names the argument holding NaN
             raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
-        ops = _KroneckerQuadratic(self._basis, G)
-        prev = self._prev
-        t_end = time.perf_counter() + cfg.time_limit
-        if cfg.warm_start and prev is not None:
-            # the first guess of the held bounds: the previous solution's, shifted by one
-            # step and (where the shifted one is free) unshifted; decided on u, whose
-            # bounds do not change with the step as y's do when ρ_i does
-            shifted = np.concatenate((prev[1:], prev[-1:]))
-            guess = np.where(np.abs(shifted) >= self._umax, shifted, prev).reshape(-1)
-            idx = (np.abs(guess) >= self._umax_flat).nonzero()[0]
-            b = np.copysign(self._hi_y[idx], guess[idx])
+        # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]): Ã's
+        # eigendecomposition is the config's, Ĝ's (12 × 12) the only one per solve
+        lg, Qg = _eigh(G)
+        QgT = Qg.T
+        inv = basis.la * lg
+        inv += 1.0
+        np.reciprocal(inv, out=inv)
+        inv_flat = inv.reshape(-1)
+        # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
+        wq = basis.neg_QaT @ Q @ Qg
+        wq *= inv
+        wq_flat = wq.reshape(-1)
+        hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
+        scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
+        tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
+        held = self._prev_held if cfg.warm_start else None
+        if held is not None:
+            # the first guess of the held bounds: the previous solution's, shifted by
+            # one step and (where the shifted one is free) unshifted
+            shifted = held[self._shift]
+            guess = np.where(shifted, shifted, held).reshape(-1)
+            idx = guess.nonzero()[0]
+            b = guess[idx] * hi[idx]
         else:
-            shifted = None
-            idx = np.zeros(0, dtype=np.intp)
-            b = np.zeros(0)
+            idx, b = self._no_idx, self._no_b
         # primal–dual active set: exact, and one or two face solves when it converges;
         # projected Newton (always converges) finishes otherwise
-        y, iterations, converged = _pdas(
-            ops, q, self._hi_y, idx, b, min(cfg.max_iterations, _PDAS_ITERATIONS), t_end
-        )
-        status = "optimal"
-        grad = ops.matvec(y)
-        grad += q
-        if converged:
-            # the KKT test of the projected Newton method, on the true gradient
-            pg = y - grad
-            np.maximum(pg, self._lo_y, out=pg)
-            np.minimum(pg, self._hi_y, out=pg)
-            pg -= y
-            scale = math.sqrt(qq) + ops.max_abs * self._n_box
-            converged = float(np.dot(pg, pg)) <= (cfg.tol * max(scale, 1e-300)) ** 2
-        if not converged:
-            # start from the better of the clipped PDAS iterate and the warm start
-            y0 = np.zeros(12 * h) if shifted is None else shifted.reshape(-1) * self._sr
-            np.minimum(np.maximum(y0, self._lo_y), self._hi_y, out=y0)  # rounding of ·√ρ
-            np.minimum(np.maximum(y, self._lo_y), self._hi_y, out=y)
-            grad = ops.matvec(y)
-            grad += q
-            g0 = ops.matvec(y0)
-            g0 += q
-            if float(np.dot(y0, g0 + q)) < float(np.dot(y, grad + q)):
-                y, grad = y0, g0
-            budget = cfg.max_iterations - iterations
-            remaining = t_end - time.perf_counter()
-            if budget > 0 and remaining > 0.0:
-                y, _, more, status, _ = _projected_newton(
-                    ops, q, self._lo_y, self._hi_y, y, budget, remaining, cfg.tol, self._box
+        t_end = time.perf_counter() + cfg.time_limit
+        ops: _KroneckerQuadratic | None = None
+        z: FloatArray | None = None
+        Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
+        last = n + 1  # KKT violations of the previous iterate
+        converged = False
+        iterations = 0
+        for it in range(1, min(cfg.max_iterations, _PDAS_ITERATIONS) + 1):
+            iterations = it
+            n_act = idx.size
+            if n_act == 0:
+                z = (basis.Qa @ wq @ QgT).reshape(-1)
+                lam = self._no_b
+            elif 2 * n_act <= n:
+                # the face z_A = b by the Schur complement of H⁻¹ (size |A|): with S the
+                # rows A of P, z = P (wq + diag(inv) Sᵀ λ), (S diag(inv) Sᵀ) λ = b − S wq,
+                # and λ = ∇f(z)_A
+                S = (Qg[basis.j_of[idx]][:, None, :] * basis.Qa_of[idx][:, :, None]).reshape(
+                    n_act, n
                 )
-                iterations += more
-                grad = ops.matvec(y)
-                grad += q
-            else:
-                status = "iteration_limit" if budget <= 0 else "time_limit"
-        value = 0.5 * float(np.dot(y, grad + q))
-        e = E.reshape(-1)
-        cost = float(np.dot(self._w_flat * e, e)) + 2.0 * value  # eq44 = c + 2 φ(y)
-        # back to z; the clip only removes the rounding of the division at a bound
-        U = y.reshape(h, 12) / self._sr2
+                SI = S * inv_flat
+                _c, lam, info = lapack.dposv(SI @ S.T, b - S @ wq_flat)
+                if info != 0:  # (H⁻¹)_AA not numerically positive definite
+                    break
+                v = lam @ SI
+                v += wq_flat
+                z = (basis.Qa @ v.reshape(h, 12) @ QgT).reshape(-1)
+                z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
+            else:  # most bounds held: factor H_FF instead
+                if ops is None:
+                    ops = _KroneckerQuadratic(basis, G, (lg, Qg))
+                try:
+                    z, lam = ops.face_minimizer(
+                        (basis.Qa @ wq @ QgT).reshape(-1), Q.reshape(-1), idx, b
+                    )
+                except ValueError:  # H_FF not numerically positive definite
+                    break
+            # accepted only on the projected-gradient KKT test of box_qp, on the true
+            # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
+            # symmetric, y − P(y − ∇f) = y + clip(V)
+            Yf = np.maximum(z, self._lo_y)
+            np.minimum(Yf, hi, out=Yf)
+            Y = Yf.reshape(h, 12)
+            V = basis.At @ Y @ G
+            V += Q
+            R = np.maximum(V, lo2)
+            np.minimum(R, hi2, out=R)
+            R += Y
+            if float(np.vdot(R, R)) <= tol2:
+                converged = True
+                break
+            # KKT: the free entries inside the box (the held ones are on it exactly) and
+            # the held bounds' multipliers −λ of the right sign (∇f pushing out of the box)
+            out = (np.abs(z) > hi).nonzero()[0]
+            keep = lam * b < 0.0
+            n_keep = int(np.count_nonzero(keep))
+            violations = out.size + n_act - n_keep
+            if violations == 0 or violations >= last or time.perf_counter() > t_end:
+                break  # rounding, or not getting closer (PDAS can oscillate): stop here
+            last = violations
+            # release the held bounds of the wrong sign (never flip them to the opposite
+            # bound: that cycles), hold the free entries that left the box
+            if n_keep < n_act:
+                idx, b = idx[keep], b[keep]
+            if out.size:
+                idx = np.concatenate((idx, out))
+                b = np.concatenate((b, np.copysign(hi[out], z[out])))
+        status = "optimal"
+        if converged:
+            new_held = np.zeros(n)
+            new_held[idx] = np.sign(b)
+        else:
+            y, status, more = self._finish_fast(
+                basis, G, (lg, Qg), Q, wq, z, ops, iterations, t_end
+            )
+            iterations += more
+            Y = y.reshape(h, 12)
+            new_held = np.sign(y) * (np.abs(y) >= hi)
+        # back to u; the clip only removes the rounding of the division at a bound
+        U = Y / self._sr2
         np.maximum(U, self._neg_umax, out=U)
         np.minimum(U, self._umax, out=U)
-        self._prev = U.copy()  # the caller may write to U
+        self._prev = Y
+        self._prev_held = new_held.reshape(h, 12)
+        # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
+        D = (self._L @ U) @ J.T
+        pred = D + x.reshape(1, -1)
+        D += E
+        if self._w_uniform is not None:
+            cost = self._w_uniform * float(np.vdot(D, D))
+        else:
+            cost = float(np.vdot(self._w_flat * D.reshape(-1), D))
+        cost += float(np.vdot(Y, Y))  # Σ ρ_i ‖u_i‖² = ‖y‖²
         if status != "optimal":
             logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
-        return U, cost, status, iterations
+        return U, pred, cost, status, iterations
+
+    def _finish_fast(
+        self,
+        basis: _StepBasis,
+        G: FloatArray,
+        eig: tuple[FloatArray, FloatArray],
+        Q: FloatArray,
+        wq: FloatArray,
+        z: FloatArray | None,
+        ops: _KroneckerQuadratic | None,
+        iterations: int,
+        t_end: float,
+    ) -> tuple[FloatArray, str, int]:
+        """Projected Newton from the better of the active-set iterate ``z`` and the warm start.
+
+        Returns ``(y, status, iterations)``.
+        """
+        cfg = self.config
+        h = cfg.horizon
+        if ops is None:
+            ops = _KroneckerQuadratic(basis, G, eig)
+        if z is None:  # the first face solve failed: start from the free minimiser
+            z = (basis.Qa @ wq @ eig[1].T).reshape(-1)
+        q = Q.reshape(-1)
+        lo, hi = self._lo_y, self._hi_y
+        prev = self._prev if cfg.warm_start else None
+        if prev is None:
+            y0 = np.zeros(12 * h)
+        else:  # shifted by one step in u, whose bounds do not change with the step
+            y0 = ((prev / self._sr2)[self._shift] * self._sr2).reshape(-1)
+        np.minimum(np.maximum(y0, lo), hi, out=y0)  # rounding of ·√ρ
+        y = np.minimum(np.maximum(z, lo), hi)
+        grad = ops.matvec(y)
+        grad += q
+        g0 = ops.matvec(y0)
+        g0 += q
+        if float(np.dot(y0, g0 + q)) < float(np.dot(y, grad + q)):
+            y = y0
+        budget = cfg.max_iterations - iterations
+        remaining = t_end - time.perf_counter()
+        if budget <= 0 or remaining <= 0.0:
+            return y, ("iteration_limit" if budget <= 0 else "time_limit"), 0
+        y, _, more, status, _ = _projected_newton(
+            ops, q, lo, hi, y, budget, remaining, cfg.tol, self._box
+        )
+        return y, status, more
 
     def _solve_cvxpy(
         self, x: FloatArray, J: FloatArray, T: FloatArray
