@@ -316,6 +316,33 @@ def box_qp(
     )
 
 
+def _round_trip_bound(u_max: FloatArray, sr: FloatArray) -> FloatArray:
+    """The bound ``hi`` (h·12,) of ``y = √ρ_i u`` with ``|y| ≤ hi ⇒ |fl(y / √ρ_i)| ≤ u_max``.
+
+    ``u_max·√ρ_i`` moved by an ulp or two where needed, so that the division of a bound
+    back to ``u`` never leaves the box (correctly rounded division is monotone) and lands
+    on ``±u_max`` itself when some float does.
+    """
+    h = sr.size
+    up = np.tile(u_max, h)
+    s = np.repeat(sr, u_max.size)
+    hi = s * up
+    for _ in range(8):  # down until hi / s ≤ u_max (an ulp or two)
+        over = hi / s > up
+        if not over.any():
+            break
+        hi[over] = np.nextafter(hi[over], 0.0)
+    for _ in range(8):  # then up while the next float still maps into the box
+        nxt = np.nextafter(hi, np.inf)
+        ok = (hi / s < up) & (nxt / s <= up)
+        if not ok.any():
+            break
+        hi[ok] = nxt[ok]
+    if np.any(hi / s > up):  # pragma: no cover - monotone division makes this impossible
+        raise ValueError("no bound of y maps into the box of u")
+    return hi
+
+
 def _eigh(G: FloatArray) -> tuple[FloatArray, FloatArray]:
     """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyevd``)."""
     lg, Qg, info = lapack.dsyevd(G)
@@ -758,7 +785,7 @@ class ShapeMPC:
         self._basis = _StepBasis((L.T @ (self._w[:, None] * L)) / (sr[:, None] * sr[None, :]))
         self._C = (L.T * self._w[None, :]) / sr[:, None]  # q_y = vec(C B), C = R^-½ Lᵀ W
         self._w_flat = np.repeat(self._w, 3 * self.n_x)
-        self._hi_y = (sr[:, None] * self._umax[None, :]).ravel()
+        self._hi_y = _round_trip_bound(self._umax, sr)
         self._lo_y = -self._hi_y
         self._box = (float(self._hi_y.max()), float(2.0 * self._hi_y.min()))
         self._sr2 = self._sr.reshape(h, 12)
@@ -768,13 +795,12 @@ class ShapeMPC:
         self._lo_y2 = self._lo_y.reshape(h, 12)
         # the uniform Λ1 weight, when there is one (one dot product for the cost)
         self._w_uniform = float(self._w[0]) if np.all(self._w == self._w[0]) else None
-        self._shift = np.minimum(np.arange(1, h + 1), h - 1)  # rows of ū shifted by a step
         self._no_idx = np.zeros(0, dtype=np.intp)
         self._no_b = np.zeros(0)
-        # the warm start: the previous solution in y (h, 12) and the sign of its held
-        # bounds (h, 12), −1 / 0 / +1
+        # the warm start: the previous solution in y (h, 12), the flat indices of its held
+        # bounds and their values (±hi_y)
         self._prev: FloatArray | None = None
-        self._prev_held: FloatArray | None = None
+        self._prev_held: tuple[NDArray[np.intp], FloatArray] | None = None
         self._problem: CvxpyMPCProblem | None = None
 
     def __repr__(self) -> str:
@@ -922,37 +948,35 @@ class ShapeMPC:
             if unchecked:
                 self._validate(x, J, T, quick=False)  # names the argument holding NaN
             raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
-        # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]): Ã's
-        # eigendecomposition is the config's, Ĝ's (12 × 12) the only one per solve
+        # H⁻¹ = Ps Psᵀ with Ps = (Qa ⊗ Qg) diag(sq), sq = (la ⊗ lg + 1)^-½: row (k, j) of
+        # Ps is (Qa[k] ⊗ Qg[j]) ∘ sq.  Ã's eigendecomposition is the config's; Ĝ's
+        # (12 × 12) is the only one per solve
         lg, Qg = _eigh(G)
         QgT = Qg.T
-        inv = basis.la * lg
-        inv += 1.0
-        np.reciprocal(inv, out=inv)
-        inv_flat = inv.reshape(-1)
-        # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
-        wq = basis.neg_QaT @ Q @ Qg
-        wq *= inv
-        wq_flat = wq.reshape(-1)
+        sq = basis.la * lg
+        sq += 1.0
+        np.sqrt(sq, out=sq)
+        np.reciprocal(sq, out=sq)
+        sq_flat = sq.reshape(-1)
+        # the unconstrained minimiser is Ps ws with ws = −Psᵀ q
+        ws = basis.neg_QaT @ Q @ Qg
+        ws *= sq
+        ws_flat = ws.reshape(-1)
+        Qg_sq: FloatArray | None = None  # [j, p, l] = Qg[j, l] sq[p, l], for the rows of Ps
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
         tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
+        # the first guess of the held bounds: the previous solution's (unshifted: on the
+        # closed loop's sequences it is right more often than the solution shifted by a
+        # step, whether the waypoints advanced or not)
         held = self._prev_held if cfg.warm_start else None
-        if held is not None:
-            # the first guess of the held bounds: the previous solution's, shifted by
-            # one step and (where the shifted one is free) unshifted
-            shifted = held[self._shift]
-            guess = np.where(shifted, shifted, held).reshape(-1)
-            idx = guess.nonzero()[0]
-            b = guess[idx] * hi[idx]
-        else:
-            idx, b = self._no_idx, self._no_b
+        idx, b = (self._no_idx, self._no_b) if held is None else held
         # primal–dual active set: exact, and one or two face solves when it converges;
         # projected Newton (always converges) finishes otherwise
         t_end = time.perf_counter() + cfg.time_limit
         ops: _KroneckerQuadratic | None = None
         z: FloatArray | None = None
-        Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
+        Y = ws  # (the clipped iterate, (h, 12); set by the first iteration)
         last = n + 1  # KKT violations of the previous iterate
         converged = False
         iterations = 0
@@ -960,21 +984,20 @@ class ShapeMPC:
             iterations = it
             n_act = idx.size
             if n_act == 0:
-                z = (basis.Qa @ wq @ QgT).reshape(-1)
+                z = (basis.Qa @ (ws * sq) @ QgT).reshape(-1)
                 lam = self._no_b
             elif 2 * n_act <= n:
-                # the face z_A = b by the Schur complement of H⁻¹ (size |A|): with S the
-                # rows A of P, z = P (wq + diag(inv) Sᵀ λ), (S diag(inv) Sᵀ) λ = b − S wq,
-                # and λ = ∇f(z)_A
-                S = (Qg[basis.j_of[idx]][:, None, :] * basis.Qa_of[idx][:, :, None]).reshape(
-                    n_act, n
-                )
-                SI = S * inv_flat
-                _c, lam, info = lapack.dposv(SI @ S.T, b - S @ wq_flat)
+                # the face z_A = b by the Schur complement (H⁻¹)_AA = S Sᵀ, S the rows A
+                # of Ps: z = Ps (ws + Sᵀ λ) with (S Sᵀ) λ = b − S ws, and λ = ∇f(z)_A
+                if Qg_sq is None:
+                    Qg_sq = Qg[:, None, :] * sq
+                S = (basis.Qa_of[idx][:, :, None] * Qg_sq[basis.j_of[idx]]).reshape(n_act, n)
+                _c, lam, info = lapack.dposv(S @ S.T, b - S @ ws_flat)
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
                     break
-                v = lam @ SI
-                v += wq_flat
+                v = lam @ S
+                v += ws_flat
+                v *= sq_flat
                 z = (basis.Qa @ v.reshape(h, 12) @ QgT).reshape(-1)
                 z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
             else:  # most bounds held: factor H_FF instead
@@ -982,11 +1005,11 @@ class ShapeMPC:
                     ops = _KroneckerQuadratic(basis, G, (lg, Qg))
                 try:
                     z, lam = ops.face_minimizer(
-                        (basis.Qa @ wq @ QgT).reshape(-1), Q.reshape(-1), idx, b
+                        (basis.Qa @ (ws * sq) @ QgT).reshape(-1), Q.reshape(-1), idx, b
                     )
                 except ValueError:  # H_FF not numerically positive definite
                     break
-            # accepted only on the projected-gradient KKT test of box_qp, on the true
+        # accepted only on the projected-gradient KKT test of box_qp, on the true
             # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
             # symmetric, y − P(y − ∇f) = y + clip(V)
             Yf = np.maximum(z, self._lo_y)
@@ -1017,22 +1040,18 @@ class ShapeMPC:
                 idx = np.concatenate((idx, out))
                 b = np.concatenate((b, np.copysign(hi[out], z[out])))
         status = "optimal"
-        if converged:
-            new_held = np.zeros(n)
-            new_held[idx] = np.sign(b)
-        else:
+        if not converged:
             y, status, more = self._finish_fast(
-                basis, G, (lg, Qg), Q, wq, z, ops, iterations, t_end
+                basis, G, (lg, Qg), Q, ws * sq, z, ops, iterations, t_end
             )
             iterations += more
             Y = y.reshape(h, 12)
-            new_held = np.sign(y) * (np.abs(y) >= hi)
-        # back to u; the clip only removes the rounding of the division at a bound
-        U = Y / self._sr2
-        np.maximum(U, self._neg_umax, out=U)
-        np.minimum(U, self._umax, out=U)
+            idx = (np.abs(y) >= hi).nonzero()[0]
+            b = y[idx]
         self._prev = Y
-        self._prev_held = new_held.reshape(h, 12)
+        self._prev_held = (idx, b)
+        # back to u: |y| ≤ hi_y gives |u| ≤ u_max exactly (see _round_trip_bound)
+        U = Y / self._sr2
         # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
         D = (self._L @ U) @ J.T
         pred = D + x.reshape(1, -1)
@@ -1052,7 +1071,7 @@ class ShapeMPC:
         G: FloatArray,
         eig: tuple[FloatArray, FloatArray],
         Q: FloatArray,
-        wq: FloatArray,
+        zs: FloatArray,
         z: FloatArray | None,
         ops: _KroneckerQuadratic | None,
         iterations: int,
@@ -1060,6 +1079,7 @@ class ShapeMPC:
     ) -> tuple[FloatArray, str, int]:
         """Projected Newton from the better of the active-set iterate ``z`` and the warm start.
 
+        ``zs`` (h, 12) is the unconstrained minimiser, the start when ``z`` is None.
         Returns ``(y, status, iterations)``.
         """
         cfg = self.config
@@ -1067,15 +1087,11 @@ class ShapeMPC:
         if ops is None:
             ops = _KroneckerQuadratic(basis, G, eig)
         if z is None:  # the first face solve failed: start from the free minimiser
-            z = (basis.Qa @ wq @ eig[1].T).reshape(-1)
+            z = zs.reshape(-1)
         q = Q.reshape(-1)
         lo, hi = self._lo_y, self._hi_y
         prev = self._prev if cfg.warm_start else None
-        if prev is None:
-            y0 = np.zeros(12 * h)
-        else:  # shifted by one step in u, whose bounds do not change with the step
-            y0 = ((prev / self._sr2)[self._shift] * self._sr2).reshape(-1)
-        np.minimum(np.maximum(y0, lo), hi, out=y0)  # rounding of ·√ρ
+        y0 = np.zeros(12 * h) if prev is None else prev.reshape(-1)  # in the box already
         y = np.minimum(np.maximum(z, lo), hi)
         grad = ops.matvec(y)
         grad += q
