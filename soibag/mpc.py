@@ -344,8 +344,8 @@ def _round_trip_bound(u_max: FloatArray, sr: FloatArray) -> FloatArray:
 
 
 def _eigh(G: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyevd``)."""
-    lg, Qg, info = lapack.dsyevd(G)
+    """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyev``)."""
+    lg, Qg, info = lapack.dsyev(G)
     if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
         raise ValueError("eigendecomposition of JᵀJ failed")
     return lg, Qg
@@ -397,7 +397,8 @@ class _StepBasis:
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
         self.QaT_of = np.ascontiguousarray(self.QaT[:, self.k_of])  # column n: Qa[k_of[n]]
-        self.Qa_of = np.ascontiguousarray(Qa[self.k_of])  # row n: Qa[k_of[n]], (h·m, h)
+        # Qa_rep[n, (p, l)] = Qa[k_of[n], p]: the Qa factor of row n of Qa ⊗ Qg, (h·m, h·m)
+        self.Qa_rep = np.ascontiguousarray(np.repeat(Qa[self.k_of], m, axis=1))
         self.neg_QaT = -self.QaT
 
 
@@ -962,7 +963,7 @@ class ShapeMPC:
         ws = basis.neg_QaT @ Q @ Qg
         ws *= sq
         ws_flat = ws.reshape(-1)
-        Qg_sq: FloatArray | None = None  # [j, p, l] = Qg[j, l] sq[p, l], for the rows of Ps
+        Qg_sq: FloatArray | None = None  # [j, (p, l)] = Qg[j, l] sq[p, l], for the rows of Ps
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
         tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
@@ -990,8 +991,10 @@ class ShapeMPC:
                 # the face z_A = b by the Schur complement (H⁻¹)_AA = S Sᵀ, S the rows A
                 # of Ps: z = Ps (ws + Sᵀ λ) with (S Sᵀ) λ = b − S ws, and λ = ∇f(z)_A
                 if Qg_sq is None:
-                    Qg_sq = Qg[:, None, :] * sq
-                S = (basis.Qa_of[idx][:, :, None] * Qg_sq[basis.j_of[idx]]).reshape(n_act, n)
+                    Qg_sq = Qg.take(basis.j_of, axis=1)
+                    Qg_sq *= sq_flat
+                S = basis.Qa_rep.take(idx, axis=0)
+                S *= Qg_sq.take(basis.j_of.take(idx), axis=0)
                 _c, lam, info = lapack.dposv(S @ S.T, b - S @ ws_flat)
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
                     break
