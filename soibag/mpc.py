@@ -949,21 +949,20 @@ class ShapeMPC:
             if unchecked:
                 self._validate(x, J, T, quick=False)  # names the argument holding NaN
             raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
-        # H⁻¹ = Ps Psᵀ with Ps = (Qa ⊗ Qg) diag(sq), sq = (la ⊗ lg + 1)^-½: row (k, j) of
-        # Ps is (Qa[k] ⊗ Qg[j]) ∘ sq.  Ã's eigendecomposition is the config's; Ĝ's
-        # (12 × 12) is the only one per solve
+        # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]) and
+        # inv = 1 / (la ⊗ lg + 1): Ã's eigendecomposition is the config's, Ĝ's (12 × 12)
+        # the only one per solve
         lg, Qg = _eigh(G)
         QgT = Qg.T
-        sq = basis.la * lg
-        sq += 1.0
-        np.sqrt(sq, out=sq)
-        np.reciprocal(sq, out=sq)
-        sq_flat = sq.reshape(-1)
-        # the unconstrained minimiser is Ps ws with ws = −Psᵀ q
-        ws = basis.neg_QaT @ Q @ Qg
-        ws *= sq
-        ws_flat = ws.reshape(-1)
-        Qg_sq: FloatArray | None = None  # [j, (p, l)] = Qg[j, l] sq[p, l], for the rows of Ps
+        inv = basis.la * lg
+        inv += 1.0
+        np.reciprocal(inv, out=inv)
+        inv_flat = inv.reshape(-1)
+        # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
+        wq = basis.neg_QaT @ Q @ Qg
+        wq *= inv
+        wq_flat = wq.reshape(-1)
+        Qg_rep: FloatArray | None = None  # [j, (p, l)] = Qg[j, l], for the rows of P
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
         tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
@@ -977,7 +976,7 @@ class ShapeMPC:
         t_end = time.perf_counter() + cfg.time_limit
         ops: _KroneckerQuadratic | None = None
         z: FloatArray | None = None
-        Y = ws  # (the clipped iterate, (h, 12); set by the first iteration)
+        Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
         last = n + 1  # KKT violations of the previous iterate
         converged = False
         iterations = 0
@@ -985,22 +984,22 @@ class ShapeMPC:
             iterations = it
             n_act = idx.size
             if n_act == 0:
-                z = (basis.Qa @ (ws * sq) @ QgT).reshape(-1)
+                z = (basis.Qa @ wq @ QgT).reshape(-1)
                 lam = self._no_b
             elif 2 * n_act <= n:
-                # the face z_A = b by the Schur complement (H⁻¹)_AA = S Sᵀ, S the rows A
-                # of Ps: z = Ps (ws + Sᵀ λ) with (S Sᵀ) λ = b − S ws, and λ = ∇f(z)_A
-                if Qg_sq is None:
-                    Qg_sq = Qg.take(basis.j_of, axis=1)
-                    Qg_sq *= sq_flat
+                # the face z_A = b by the Schur complement (H⁻¹)_AA = S diag(inv) Sᵀ, S the
+                # rows A of P: z = P (wq + diag(inv) Sᵀ λ) with (S diag(inv) Sᵀ) λ = b − S wq,
+                # and λ = ∇f(z)_A
+                if Qg_rep is None:
+                    Qg_rep = Qg.take(basis.j_of, axis=1)
                 S = basis.Qa_rep.take(idx, axis=0)
-                S *= Qg_sq.take(basis.j_of.take(idx), axis=0)
-                _c, lam, info = lapack.dposv(S @ S.T, b - S @ ws_flat)
+                S *= Qg_rep.take(basis.j_of.take(idx), axis=0)
+                SI = S * inv_flat
+                _c, lam, info = lapack.dposv(SI @ S.T, b - S @ wq_flat)
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
                     break
-                v = lam @ S
-                v += ws_flat
-                v *= sq_flat
+                v = lam @ SI
+                v += wq_flat
                 z = (basis.Qa @ v.reshape(h, 12) @ QgT).reshape(-1)
                 z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
             else:  # most bounds held: factor H_FF instead
@@ -1008,7 +1007,7 @@ class ShapeMPC:
                     ops = _KroneckerQuadratic(basis, G, (lg, Qg))
                 try:
                     z, lam = ops.face_minimizer(
-                        (basis.Qa @ (ws * sq) @ QgT).reshape(-1), Q.reshape(-1), idx, b
+                        (basis.Qa @ wq @ QgT).reshape(-1), Q.reshape(-1), idx, b
                     )
                 except ValueError:  # H_FF not numerically positive definite
                     break
@@ -1045,7 +1044,7 @@ class ShapeMPC:
         status = "optimal"
         if not converged:
             y, status, more = self._finish_fast(
-                basis, G, (lg, Qg), Q, ws * sq, z, ops, iterations, t_end
+                basis, G, (lg, Qg), Q, basis.Qa @ wq @ QgT, z, ops, iterations, t_end
             )
             iterations += more
             Y = y.reshape(h, 12)
