@@ -392,6 +392,9 @@ class _StepBasis:
         la, Qa = np.linalg.eigh(At)
         self.At, self.Qa, self.h, self.m = At, Qa, h, m
         self.la = np.maximum(la, 0.0)[:, None]  # PSD; (h, 1) for the broadcast
+        # 1 / la when Ã is definite (every w_i > 0 makes it so): 1 / (la·lg + 1) is then
+        # (1/la) / (lg + 1/la), one numpy call fewer per solve
+        self.la_inv = 1.0 / self.la if float(la.min()) > 0.0 else None
         self.QaT = np.ascontiguousarray(Qa.T)
         self.neg_Qa = -Qa
         self.max_at = float(np.max(np.abs(At)))
@@ -940,7 +943,8 @@ class ShapeMPC:
         # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN); the
         # test comes after the products, which must not warn about it on the way
         with np.errstate(over="ignore", invalid="ignore"):
-            E = x.reshape(1, -1) - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
+            x_row = x.reshape(1, -1)
+            E = x_row - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
             G = J.T @ J  # ĴᵀĴ, (12, 12), once per solve
             Q = self._C @ (E @ J)  # q as (h, 12): rows b_i = Ĵᵀ e_i of E J, once per solve
             qq = float(np.vdot(Q, Q))
@@ -954,9 +958,13 @@ class ShapeMPC:
         # the only one per solve
         lg, Qg = _eigh(G)
         QgT = Qg.T
-        inv = basis.la * lg
-        inv += 1.0
-        np.reciprocal(inv, out=inv)
+        if basis.la_inv is not None:
+            inv = lg + basis.la_inv
+            np.divide(basis.la_inv, inv, out=inv)
+        else:
+            inv = basis.la * lg
+            inv += 1.0
+            np.reciprocal(inv, out=inv)
         inv_flat = inv.reshape(-1)
         # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
         wq = basis.neg_QaT @ Q @ Qg
@@ -1056,7 +1064,7 @@ class ShapeMPC:
         U = Y / self._sr2
         # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
         D = (self._L @ U) @ J.T
-        pred = D + x.reshape(1, -1)
+        pred = D + x_row
         D += E
         if self._w_uniform is not None:
             cost = self._w_uniform * float(np.vdot(D, D))
