@@ -940,13 +940,14 @@ class ShapeMPC:
         h = cfg.horizon
         n = 12 * h
         basis = self._basis
+        dot = np.dot  # cheaper than @ on these small matrices (no ufunc machinery)
         # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN); the
         # test comes after the products, which must not warn about it on the way
         with np.errstate(over="ignore", invalid="ignore"):
             x_row = x.reshape(1, -1)
             E = x_row - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
-            G = J.T @ J  # ĴᵀĴ, (12, 12), once per solve
-            Q = self._C @ (E @ J)  # q as (h, 12): rows b_i = Ĵᵀ e_i of E J, once per solve
+            G = dot(J.T, J)  # ĴᵀĴ, (12, 12), once per solve
+            Q = dot(self._C, dot(E, J))  # q as (h, 12): rows b_i = Ĵᵀ e_i of E J, once per solve
             qq = float(np.vdot(Q, Q))
             finite = math.isfinite(qq + float(G.trace()))
         if not finite:
@@ -967,7 +968,7 @@ class ShapeMPC:
             np.reciprocal(inv, out=inv)
         inv_flat = inv.reshape(-1)
         # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
-        wq = basis.neg_QaT @ Q @ Qg
+        wq = dot(dot(basis.neg_QaT, Q), Qg)
         wq *= inv
         wq_flat = wq.reshape(-1)
         Qg_rep: FloatArray | None = None  # [j, (p, l)] = Qg[j, l], for the rows of P
@@ -992,7 +993,7 @@ class ShapeMPC:
             iterations = it
             n_act = idx.size
             if n_act == 0:
-                z = (basis.Qa @ wq @ QgT).reshape(-1)
+                z = dot(dot(basis.Qa, wq), QgT).reshape(-1)
                 lam = self._no_b
             elif 2 * n_act <= n:
                 # the face z_A = b by the Schur complement (H⁻¹)_AA = S diag(inv) Sᵀ, S the
@@ -1003,12 +1004,12 @@ class ShapeMPC:
                 S = basis.Qa_rep.take(idx, axis=0)
                 S *= Qg_rep.take(basis.j_of.take(idx), axis=0)
                 SI = S * inv_flat
-                _c, lam, info = lapack.dposv(SI @ S.T, b - S @ wq_flat)
+                _c, lam, info = lapack.dposv(dot(SI, S.T), b - dot(S, wq_flat))
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
                     break
-                v = lam @ SI
+                v = dot(lam, SI)
                 v += wq_flat
-                z = (basis.Qa @ v.reshape(h, 12) @ QgT).reshape(-1)
+                z = dot(dot(basis.Qa, v.reshape(h, 12)), QgT).reshape(-1)
                 z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
             else:  # most bounds held: factor H_FF instead
                 if ops is None:
@@ -1025,7 +1026,7 @@ class ShapeMPC:
             Yf = np.maximum(z, self._lo_y)
             np.minimum(Yf, hi, out=Yf)
             Y = Yf.reshape(h, 12)
-            V = basis.At @ Y @ G
+            V = dot(dot(basis.At, Y), G)
             V += Q
             R = np.maximum(V, lo2)
             np.minimum(R, hi2, out=R)
@@ -1063,7 +1064,7 @@ class ShapeMPC:
         # back to u: |y| ≤ hi_y gives |u| ≤ u_max exactly (see _round_trip_bound)
         U = Y / self._sr2
         # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
-        D = (self._L @ U) @ J.T
+        D = dot(dot(self._L, U), J.T)
         pred = D + x_row
         D += E
         if self._w_uniform is not None:
