@@ -400,8 +400,10 @@ class _StepBasis:
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
         self.QaT_of = np.ascontiguousarray(self.QaT[:, self.k_of])  # column n: Qa[k_of[n]]
-        # Qa_rep[n, (p, l)] = Qa[k_of[n], p]: the Qa factor of row n of Qa ⊗ Qg, (h·m, h·m)
+        # row n of Qa ⊗ Qg is Qa_rep[n] ∘ Qgᵀ.flat[qg_index[n]], both (h·m, h·m):
+        # Qa_rep[n, (p, l)] = Qa[k_of[n], p] and qg_index[n, (p, l)] = m·l + j_of[n]
         self.Qa_rep = np.ascontiguousarray(np.repeat(Qa[self.k_of], m, axis=1))
+        self.qg_index = m * self.j_of[None, :] + self.j_of[:, None]
         self.neg_QaT = -self.QaT
 
 
@@ -544,6 +546,10 @@ class _KroneckerQuadratic:
 
 
 _Quadratic = _DenseQuadratic | _KroneckerQuadratic
+
+#: The warm start's guess of the held bounds: flat indices, their values (±hi_y), and
+#: the tables of the rows of ``Qa ⊗ Qg`` at them (or None, to be taken when needed).
+_HeldSet = tuple[NDArray[np.intp], FloatArray, tuple[FloatArray, NDArray[np.intp]] | None]
 
 
 def _box_qp(
@@ -804,7 +810,7 @@ class ShapeMPC:
         # the warm start: the previous solution in y (h, 12), the flat indices of its held
         # bounds and their values (±hi_y)
         self._prev: FloatArray | None = None
-        self._prev_held: tuple[NDArray[np.intp], FloatArray] | None = None
+        self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
 
     def __repr__(self) -> str:
@@ -971,7 +977,6 @@ class ShapeMPC:
         wq = dot(dot(basis.neg_QaT, Q), Qg)
         wq *= inv
         wq_flat = wq.reshape(-1)
-        Qg_rep: FloatArray | None = None  # [j, (p, l)] = Qg[j, l], for the rows of P
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
         tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
@@ -979,7 +984,8 @@ class ShapeMPC:
         # closed loop's sequences it is right more often than the solution shifted by a
         # step, whether the waypoints advanced or not)
         held = self._prev_held if cfg.warm_start else None
-        idx, b = (self._no_idx, self._no_b) if held is None else held
+        # rows: the two tables of the rows idx of P (see _StepBasis), kept with the guess
+        idx, b, rows = (self._no_idx, self._no_b, None) if held is None else held
         # primal–dual active set: exact, and one or two face solves when it converges;
         # projected Newton (always converges) finishes otherwise
         t_end = time.perf_counter() + cfg.time_limit
@@ -999,10 +1005,9 @@ class ShapeMPC:
                 # the face z_A = b by the Schur complement (H⁻¹)_AA = S diag(inv) Sᵀ, S the
                 # rows A of P: z = P (wq + diag(inv) Sᵀ λ) with (S diag(inv) Sᵀ) λ = b − S wq,
                 # and λ = ∇f(z)_A
-                if Qg_rep is None:
-                    Qg_rep = Qg.take(basis.j_of, axis=1)
-                S = basis.Qa_rep.take(idx, axis=0)
-                S *= Qg_rep.take(basis.j_of.take(idx), axis=0)
+                if rows is None:
+                    rows = (basis.Qa_rep.take(idx, axis=0), basis.qg_index.take(idx, axis=0))
+                S = rows[0] * QgT.take(rows[1])  # (QgT is C-contiguous: take reads it flat)
                 SI = S * inv_flat
                 _c, lam, info = lapack.dposv(dot(SI, S.T), b - dot(S, wq_flat))
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
@@ -1045,6 +1050,7 @@ class ShapeMPC:
             last = violations
             # release the held bounds of the wrong sign (never flip them to the opposite
             # bound: that cycles), hold the free entries that left the box
+            rows = None
             if n_keep < n_act:
                 idx, b = idx[keep], b[keep]
             if out.size:
@@ -1059,8 +1065,9 @@ class ShapeMPC:
             Y = y.reshape(h, 12)
             idx = (np.abs(y) >= hi).nonzero()[0]
             b = y[idx]
+            rows = None
         self._prev = Y
-        self._prev_held = (idx, b)
+        self._prev_held = (idx, b, rows)
         # back to u: |y| ≤ hi_y gives |u| ≤ u_max exactly (see _round_trip_bound)
         U = Y / self._sr2
         # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
