@@ -30,19 +30,22 @@ values).
 is), ``H = (L_hᵀ W L_h) ⊗ Ĝ + diag(ρ) ⊗ E_12`` and ``q = vec(L_hᵀ W B)``.  In the scaled
 variables ``y = (R^½ ⊗ E) z`` the Hessian is ``Ã ⊗ Ĝ + E`` with ``Ã = R^-½ L_hᵀ W L_h
 R^-½`` fixed by the config (its eigendecomposition is done once), so ``H⁻¹ = P D Pᵀ``
-with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve.  The box QP is then
-solved exactly by a primal–dual active-set method (Hintermüller, Ito & Kunisch 2002):
-each iteration minimises on the face of a guess of the held bounds through the Schur
-complement ``(H⁻¹)_AA`` (the columns ``A`` of ``H⁻¹`` cost one ``h × h`` by ``h × 12|A|``
-product) — or, when most bounds are held, by factoring ``H_FF`` — and then releases
-the held bounds whose multiplier has the wrong sign and holds the free entries that
-left the box.  The first guess is the bounds held by the previous solution, shifted by
-one step and unshifted, so one or two face solves usually finish.  The answer is
-accepted only when the projected-gradient KKT test of :func:`box_qp` passes on the true
-gradient; when the active-set phase stops improving (it can oscillate on strongly
-coupled steps) the projected Newton method of :func:`box_qp` finishes from the better of
-its iterate and the warm start.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is
-formed on the way (except ``H_FF`` when few entries are free).
+with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve.  Per-step weights
+``w_i`` and ``ρ_i`` only change ``Ã`` and the box of ``y``, so they keep this structure.
+The box QP is then solved exactly by a primal–dual active-set method (Hintermüller, Ito
+& Kunisch 2002): each iteration minimises on the face of a guess ``A`` of the held
+bounds through the Schur complement ``(H⁻¹)_AA = S D Sᵀ`` (``S`` the rows ``A`` of
+``P``, each the Kronecker product of a row of ``Q_Ã`` and one of ``Q_Ĝ``; size ``|A|``)
+— or, when most bounds are held, by factoring ``H_FF`` — and then releases the held
+bounds whose multiplier has the wrong sign and holds the free entries that left the
+box.  The first guess is the bounds held by the previous solution, so one face solve
+usually finishes.  The answer is accepted only when the projected-gradient KKT test of
+:func:`box_qp` passes on the true gradient at the returned point; when the active-set
+phase stops improving (it can oscillate on strongly coupled steps) the projected Newton
+method of :func:`box_qp` finishes from the better of its iterate and the previous
+solution.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is formed on the way (except
+``H_FF`` when few entries are free).  At 120 variables a solve costs its ~60 numpy
+calls, not its flops, and is written for that.
 
 ``"cvxpy"`` is the reference: the problem written literally with cvxpy Parameters (DPP,
 built once) and solved by Clarabel; it is the one to extend with constraints of your own
@@ -154,9 +157,11 @@ class MPCConfig:
         ``‖y − P(y − ∇f)‖₂`` is below ``tol`` times the problem's scale (see
         :func:`box_qp`; default 1e-10, far below what changes the command).
     warm_start : bool, optional
-        Start the fast solver from the previous solution: its held bounds (shifted by
-        one step, and unshifted) are the first guess of the active set, and the
-        shifted solution is the projected Newton start (default True).
+        Start the fast solver from the previous solution: its held bounds are the first
+        guess of the active set, and the solution itself a candidate start of the
+        projected Newton phase (default True).  (Shifting them by one step, as the
+        time shift of the horizon suggests, was right less often on the closed loop's
+        sequences, whether the waypoints advanced or not.)
 
     Notes
     -----
@@ -399,7 +404,6 @@ class _StepBasis:
         self.neg_Qa = -Qa
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
-        self.QaT_of = np.ascontiguousarray(self.QaT[:, self.k_of])  # column n: Qa[k_of[n]]
         # row n of Qa ⊗ Qg is Qa_rep[n] ∘ Qgᵀ.flat[qg_index[n]], both (h·m, h·m):
         # Qa_rep[n, (p, l)] = Qa[k_of[n], p] and qg_index[n, (p, l)] = m·l + j_of[n]
         self.Qa_rep = np.ascontiguousarray(np.repeat(Qa[self.k_of], m, axis=1))
@@ -413,11 +417,11 @@ class _KroneckerQuadratic:
     ``H⁻¹ = P diag(1 / (la ⊗ lg + 1)) Pᵀ`` with ``P = Qa ⊗ Qg`` from the two small
     eigendecompositions (``Ã``'s is the config's, done once in :class:`ShapeMPC`), so a
     solve with no bound held costs four ``h × m``-sized products; with bounds held the
-    face solve goes through the Schur complement ``(H⁻¹)_AA`` (size ``|A|``), whose
-    rows are built from the rows of ``Qa`` and ``Qg`` alone, or, when most bounds are
-    held, factors ``H_FF`` (size ``|F|``) — whichever takes fewer operations.  The
-    ``h·m × h·m`` basis ``P`` is never formed: at 120 variables the numpy calls, not the
-    flops, are what a solve costs.
+    face solve (of the projected Newton phase) goes through the Schur complement
+    ``(H⁻¹)_AA`` (size ``|A|``), whose rows are built from the rows of ``Qa`` and ``Qg``
+    alone, or, when most bounds are held, factors ``H_FF`` (size ``|F|``) — whichever
+    takes fewer operations.  The ``h·m × h·m`` basis ``P`` is never formed: at 120
+    variables the numpy calls, not the flops, are what a solve costs.
     """
 
     def __init__(
@@ -437,7 +441,6 @@ class _KroneckerQuadratic:
         self.k_of, self.j_of = basis.k_of, basis.j_of
         self.inv = 1.0 / (basis.la * lg + 1.0)  # (h, m); la, lg ≥ −rounding
         self.max_abs = basis.max_at * float(lg[-1]) + 1.0  # bounds max |H_ij|
-        self._M: FloatArray | None = None
 
     def matvec(self, v: FloatArray) -> FloatArray:
         V = v.reshape(self.h, self.m)
@@ -495,41 +498,15 @@ class _KroneckerQuadratic:
         d[free] = _cholesky_solve(H_ff, r[free])
         return d
 
-    def hinv_cols(self, idx: NDArray[np.intp]) -> FloatArray:
-        """Columns ``idx`` of ``H⁻¹``, shape (h·m, len(idx)), without forming ``H⁻¹``.
-
-        ``H⁻¹[(k', j'), (k, j)] = Σ_p Qa[k', p] Qa[k, p] M_p[j', j]`` with ``M_p = Qg
-        diag(1 / (la_p lg + 1)) Qgᵀ`` (built once per solve, stored as ``[(p, j'), j]``),
-        so the columns are one ``h × h`` by ``h × m·|idx|`` product.
-        """
-        h, n_act = self.h, idx.size
-        if self._M is None:
-            self._M = ((self.Qg[None, :, :] * self.inv[:, None, :]) @ self.QgT).reshape(-1, self.m)
-        Y = self._M.take(self.j_of[idx], axis=1).reshape(h, self.m, n_act)  # [p, j', a]
-        Y *= self.basis.QaT_of.take(idx, axis=1)[:, None, :]  # · Qa[k_a, p]
-        out: FloatArray = (self.Qa @ Y.reshape(h, -1)).reshape(-1, n_act)
-        return out
-
     def face_minimizer(
-        self, zs: FloatArray, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
+        self, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """The minimiser ``z`` on the face ``z_idx = b`` and ``λ = ∇f(z)_idx``.
+        """The minimiser ``z`` on the face ``z_idx = b`` and ``λ = ∇f(z)_idx``, via ``H_FF``.
 
-        ``zs = −H⁻¹ q`` is the unconstrained minimiser; ``∇f(z)`` is zero off ``idx``.
-        With few bounds held, ``z = zs + (H⁻¹)_{:,A} λ`` with ``(H⁻¹)_AA λ = b − zs_A``
-        (Schur complement); with most held, ``H_FF z_F = −q_F − H_FA b`` directly.
+        ``H_FF z_F = −q_F − H_FA b`` directly: the way when most bounds are held (with
+        few held, :meth:`ShapeMPC.solve` goes through the Schur complement instead).
         """
-        n_act = idx.size
-        n = zs.size
-        if n_act == 0:
-            return zs.copy(), np.zeros(0)
-        if n_act <= n - n_act:
-            C = self.hinv_cols(idx)
-            lam = _cholesky_solve(C[idx], b - zs[idx])
-            z = C @ lam
-            z += zs
-            z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
-            return z, lam
+        n = q.size
         z = np.zeros(n)
         z[idx] = b
         free = np.flatnonzero(np.isin(np.arange(n), idx, invert=True))
@@ -750,8 +727,9 @@ class ShapeMPC:
 
     Notes
     -----
-    The fast backend keeps the last solution and starts the next solve from it shifted
-    by one step (``config.warm_start``); :meth:`reset` forgets it (after a re-plan).
+    The fast backend keeps the last solution and starts the next solve from it
+    (``config.warm_start``); :meth:`reset` forgets it (after a re-plan).  ``config`` is
+    read-only: what the fast backend derives from it is computed once, here.
     The reference problem is available as :attr:`problem` (built on first access).
     """
 
@@ -773,7 +751,7 @@ class ShapeMPC:
             if unknown:
                 raise TypeError(f"unknown MPC option(s) {', '.join(unknown)}")
             config = dataclasses.replace(config, **options)
-        self.config: MPCConfig = config
+        self._config: MPCConfig = config
         if constraints is not None:
             if config.backend != "cvxpy":
                 raise ValueError(
@@ -816,6 +794,11 @@ class ShapeMPC:
     def __repr__(self) -> str:
         c = self.config
         return f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r})"
+
+    @property
+    def config(self) -> MPCConfig:
+        """The settings (read-only: the fast backend's tables are derived from them)."""
+        return self._config
 
     @property
     def horizon(self) -> int:
@@ -980,9 +963,7 @@ class ShapeMPC:
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
         tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
-        # the first guess of the held bounds: the previous solution's (unshifted: on the
-        # closed loop's sequences it is right more often than the solution shifted by a
-        # step, whether the waypoints advanced or not)
+        # the first guess of the held bounds: the previous solution's (see warm_start)
         held = self._prev_held if cfg.warm_start else None
         # rows: the two tables of the rows idx of P (see _StepBasis), kept with the guess
         idx, b, rows = (self._no_idx, self._no_b, None) if held is None else held
@@ -1020,12 +1001,10 @@ class ShapeMPC:
                 if ops is None:
                     ops = _KroneckerQuadratic(basis, G, (lg, Qg))
                 try:
-                    z, lam = ops.face_minimizer(
-                        (basis.Qa @ wq @ QgT).reshape(-1), Q.reshape(-1), idx, b
-                    )
+                    z, lam = ops.face_minimizer(Q.reshape(-1), idx, b)
                 except ValueError:  # H_FF not numerically positive definite
                     break
-        # accepted only on the projected-gradient KKT test of box_qp, on the true
+            # accepted only on the projected-gradient KKT test of box_qp, on the true
             # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
             # symmetric, y − P(y − ∇f) = y + clip(V)
             Yf = np.maximum(z, self._lo_y)

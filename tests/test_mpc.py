@@ -353,8 +353,8 @@ def test_benchmark_smoke_and_its_problems_have_bounds_active() -> None:
     assert "CPU time" in text and "max |du|" in text
 
 
-def test_kronecker_inverse_columns_match_the_dense_inverse() -> None:
-    """The fast backend's columns of H⁻¹ (never forming H⁻¹) against numpy's inverse."""
+def test_kronecker_quadratic_matches_the_dense_hessian() -> None:
+    """The fast backend's products with H and H⁻¹ (never forming them) against numpy."""
     from soibag import mpc as mpc_module
 
     h, m = 4, 12
@@ -365,12 +365,108 @@ def test_kronecker_inverse_columns_match_the_dense_inverse() -> None:
     G = J.T @ J
     ops = mpc_module._KroneckerQuadratic(mpc_module._StepBasis(A, m), G)
     H = np.kron(A, G) + np.eye(h * m)
-    idx = np.array([0, 7, 13, 30, 47])
-    np.testing.assert_allclose(ops.hinv_cols(idx), np.linalg.inv(H)[:, idx], rtol=0, atol=1e-12)
     v = rng.normal(size=h * m)
     np.testing.assert_allclose(ops.inv_matvec(v), np.linalg.solve(H, v), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ops.minimizer(v), -np.linalg.solve(H, v), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ops.matvec(v), H @ v, rtol=1e-13, atol=1e-12)
+    # face solves: d_A = 0 and (H d)_F = r_F, by the Schur complement (few held) and by
+    # H_FF (most held)
+    for n_held in (5, 40):
+        active = np.zeros(h * m, dtype=bool)
+        active[rng.choice(h * m, n_held, replace=False)] = True
+        d = ops.face_solve(active, v)
+        free = ~active
+        want = np.linalg.solve(H[np.ix_(free, free)], v[free])
+        np.testing.assert_array_equal(d[active], 0.0)
+        np.testing.assert_allclose(d[free], want, rtol=0, atol=1e-12)
+
+
+def test_rows_of_the_kronecker_basis_match_numpy_kron() -> None:
+    """Rows of Qa ⊗ Qg from the two per-config tables, as the Schur face solve builds them."""
+    from soibag import mpc as mpc_module
+
+    h, m = 5, 12
+    rng = np.random.default_rng(8)
+    M = rng.normal(size=(h, h))
+    basis = mpc_module._StepBasis(M @ M.T, m)
+    Qg = np.linalg.qr(rng.normal(size=(m, m)))[0]
+    QgT = np.ascontiguousarray(Qg.T)
+    P = np.kron(basis.Qa, Qg)
+    idx = np.array([0, 3, 13, 25, 47, 59])
+    rows = basis.Qa_rep.take(idx, axis=0) * QgT.take(basis.qg_index.take(idx, axis=0))
+    np.testing.assert_allclose(rows, P[idx], rtol=0, atol=1e-15)
+    # the same from an F-ordered Qg (as LAPACK returns it): take copies, same values
+    rows_f = basis.Qa_rep.take(idx, axis=0) * np.asfortranarray(Qg).T.take(
+        basis.qg_index.take(idx, axis=0)
+    )
+    np.testing.assert_array_equal(rows_f, rows)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_y_bound_maps_back_into_the_command_box(seed: int) -> None:
+    """|y| ≤ hi_y ⇒ |y / √ρ_i| ≤ u_max in floating point, and on the bound when it can be."""
+    from soibag import mpc as mpc_module
+
+    rng = np.random.default_rng(seed)
+    h = 7
+    u_max = rng.uniform(1e-4, 0.1, 12)
+    sr = np.sqrt(10.0 ** rng.uniform(-4, 1, h))
+    hi = mpc_module._round_trip_bound(u_max, sr)
+    s = np.repeat(sr, 12)
+    up = np.tile(u_max, h)
+    assert np.all(hi / s <= up)  # the bound itself maps into the box ...
+    assert np.all(np.nextafter(hi, 0.0) / s <= up)  # ... and so does all below it
+    assert np.all(np.abs(hi - s * up) <= 4 * np.spacing(s * up))  # an ulp or so moved
+    # where no float maps exactly onto u_max, the next one up leaves the box
+    short = hi / s < up
+    assert np.all(np.nextafter(hi[short], np.inf) / s[short] > up[short])
+    assert np.mean(hi / s == up) > 0.5  # and mostly one does
+
+
+def test_per_step_weights_with_zero_state_weights() -> None:
+    """w_i = 0 at some steps (Ã singular) and per-step ρ_i: still the exact solution."""
+    n_x, h = 5, 5
+    cfg = MPCConfig(
+        horizon=h,
+        state_weight=(0.0, 0.0, 1.0, 0.0, 2.0),
+        input_weight=(0.003, 0.05, 0.01, 0.2, 0.02),
+        u_max=0.004,
+    )
+    x, J, targets = random_problem(n_x, h, 123, 0.08)
+    u_ref, cost_ref = reference_solution(x, J, targets, cfg)
+    assert 0 < np.sum(np.isclose(np.abs(u_ref), cfg.u_bound, rtol=0, atol=1e-12)) < u_ref.size
+    sol = ShapeMPC(n_x, cfg).solve(x, J, targets)
+    assert sol.success
+    assert np.all(np.abs(sol.u_seq) <= cfg.u_bound)
+    np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
+    assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
+
+
+def test_warm_start_survives_a_jacobian_change() -> None:
+    """A new Ĵ (a re-probe) invalidates the held set: the warm solve stays exact."""
+    n_x, h = 6, 5
+    cfg = MPCConfig(horizon=h, u_max=0.003)
+    warm = ShapeMPC(n_x, cfg)
+    cold = ShapeMPC(n_x, cfg, warm_start=False)
+    x, J, targets = random_problem(n_x, h, 7, 0.06)
+    J_new = np.random.default_rng(99).normal(size=J.shape) * 0.5
+    held = []
+    for Jk in (J, J, J_new, J_new, -J):
+        u_ref, cost_ref = reference_solution(x, Jk, targets, cfg)
+        a, c = warm.solve(x, Jk, targets), cold.solve(x, Jk, targets)
+        assert a.success and c.success
+        np.testing.assert_allclose(a.u_seq, u_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(c.u_seq, u_ref, rtol=0, atol=1e-9)
+        assert a.cost == pytest.approx(cost_ref, rel=1e-10)
+        held.append(frozenset(np.flatnonzero(np.isclose(np.abs(u_ref), 0.003, rtol=0, atol=1e-12))))
+    assert held[1] != held[2] and held[3] != held[4]  # the change really moved the set
+
+
+def test_config_is_read_only() -> None:
+    mpc = ShapeMPC(5, horizon=3)
+    with pytest.raises(AttributeError):
+        mpc.config = MPCConfig(horizon=4)  # type: ignore[misc]
+    assert mpc.horizon == 3
 
 
 @pytest.mark.parametrize(("u_max", "reach"), [(1e-4, 0.2), (0.004, 0.3)])
