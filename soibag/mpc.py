@@ -851,7 +851,7 @@ class ShapeMPC:
         solve checks finiteness on the way (NaN and infinity propagate into ``ĴᵀĴ`` and
         ``q``), re-running the careful checks only to name the culprit.
         """
-        n, h = self.n_x, self.config.horizon
+        n, h = self.n_x, self._config.horizon
         if (
             quick
             and type(x) is np.ndarray
@@ -894,10 +894,10 @@ class ShapeMPC:
             ``x``, ``J`` or ``targets`` of the wrong shape or not finite.
         """
         t0 = time.perf_counter()
-        fast = self.config.backend == "fast"
+        fast = self._config.backend == "fast"
         xr, Jm, T, unchecked = self._validate(x, J, targets, quick=fast)
-        h = self.config.horizon
-        if self.config.backend == "cvxpy":
+        h = self._config.horizon
+        if self._config.backend == "cvxpy":
             U, status, iterations = self._solve_cvxpy(xr, Jm, T)
             pred = xr.reshape(1, -1) + np.cumsum(U, axis=0) @ Jm.T
             err = pred - T.reshape(h, -1)
@@ -925,7 +925,7 @@ class ShapeMPC:
         Written with few numpy calls (about 60 when the warm guess is right): at 120
         variables each call's overhead, not its arithmetic, is what a solve costs.
         """
-        cfg = self.config
+        cfg = self._config
         h = cfg.horizon
         n = 12 * h
         basis = self._basis
@@ -1079,7 +1079,7 @@ class ShapeMPC:
         ``zs`` (h, 12) is the unconstrained minimiser, the start when ``z`` is None.
         Returns ``(y, status, iterations)``.
         """
-        cfg = self.config
+        cfg = self._config
         h = cfg.horizon
         if ops is None:
             ops = _KroneckerQuadratic(basis, G, eig)
