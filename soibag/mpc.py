@@ -343,8 +343,8 @@ def _round_trip_bound(u_max: FloatArray, sr: FloatArray) -> FloatArray:
         if not ok.any():
             break
         hi[ok] = nxt[ok]
-    if np.any(hi / s > up):  # pragma: no cover - monotone division makes this impossible
-        raise ValueError("no bound of y maps into the box of u")
+    if not np.all(hi > 0.0) or np.any(hi / s > up):
+        raise ValueError("u_max·√input_weight underflows float64: scale the command units")
     return hi
 
 
@@ -399,7 +399,9 @@ class _StepBasis:
         self.la = np.maximum(la, 0.0)[:, None]  # PSD; (h, 1) for the broadcast
         # 1 / la when Ã is definite (every w_i > 0 makes it so): 1 / (la·lg + 1) is then
         # (1/la) / (lg + 1/la), one numpy call fewer per solve
-        self.la_inv = 1.0 / self.la if float(la.min()) > 0.0 else None
+        with np.errstate(divide="ignore", over="ignore"):
+            la_inv = 1.0 / self.la
+        self.la_inv = la_inv if bool(np.all(np.isfinite(la_inv))) else None
         self.QaT = np.ascontiguousarray(Qa.T)
         self.neg_Qa = -Qa
         self.max_at = float(np.max(np.abs(At)))

@@ -421,6 +421,8 @@ def test_y_bound_maps_back_into_the_command_box(seed: int) -> None:
     short = hi / s < up
     assert np.all(np.nextafter(hi[short], np.inf) / s[short] > up[short])
     assert np.mean(hi / s == up) > 0.5  # and mostly one does
+    with pytest.raises(ValueError, match="underflows"):
+        mpc_module._round_trip_bound(np.full(12, 1e-300), np.full(2, 1e-30))
 
 
 def test_per_step_weights_with_zero_state_weights() -> None:
@@ -433,9 +435,11 @@ def test_per_step_weights_with_zero_state_weights() -> None:
         u_max=0.004,
     )
     x, J, targets = random_problem(n_x, h, 123, 0.08)
+    mpc = ShapeMPC(n_x, cfg)
+    assert mpc._basis.la_inv is None  # Ã singular: the 1 / (la·lg + 1) path without 1 / la
     u_ref, cost_ref = reference_solution(x, J, targets, cfg)
     assert 0 < np.sum(np.isclose(np.abs(u_ref), cfg.u_bound, rtol=0, atol=1e-12)) < u_ref.size
-    sol = ShapeMPC(n_x, cfg).solve(x, J, targets)
+    sol = mpc.solve(x, J, targets)
     assert sol.success
     assert np.all(np.abs(sol.u_seq) <= cfg.u_bound)
     np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
