@@ -580,7 +580,8 @@ def _projected_newton(
     if box is None:
         box = (max(float(hi.max()), -float(lo.min())), float((hi - lo).min()))
     scale = math.sqrt(float(dot(q, q))) + ops.max_abs * q.size * box[0]
-    tol2 = (tol * max(scale, 1e-300)) ** 2
+    tol2 = tol * max(scale, 1e-300)
+    tol2 *= tol2  # (not ** 2, which raises OverflowError where * gives inf)
     eps_bar = 1e-3 * box[1]
     grad = ops.matvec(z)
     grad += q
@@ -780,6 +781,7 @@ class ShapeMPC:
         self._box = (float(self._hi_y.max()), float(2.0 * self._hi_y.min()))
         self._sr2 = self._sr.reshape(h, 12)
         self._n_box = 12 * h * self._box[0]  # the n·max|bound| of box_qp's stopping scale
+        self._input_limit = self._overflow_free_limit()
         self._neg_umax = -self._umax
         self._hi_y2 = self._hi_y.reshape(h, 12)
         self._lo_y2 = self._lo_y.reshape(h, 12)
@@ -792,6 +794,28 @@ class ShapeMPC:
         self._prev: FloatArray | None = None
         self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
+
+    def _overflow_free_limit(self) -> float:
+        """The ``s = ‖x‖² + ‖Ĵ‖²_F + ‖targets‖²`` below which the fast solve cannot overflow.
+
+        With every input norm at most ``M = √s``: ``‖E‖ ≤ (√h + 1) M``, ``‖Ĝ‖ ≤ M²``,
+        ``‖q‖ ≤ ‖C‖ (√h + 1) M²``; the rows of ``P`` and ``diag(inv)`` are bounded by 1 and
+        ``‖(S D Sᵀ)⁻¹‖ ≤ 1 + ‖Ã‖ M²``, so every multiplier, iterate, gradient and the
+        cost stay below ``k·max(M², M⁴)`` with ``k`` the product below of the config's
+        constants.  Capping that at 1e300 (float64 overflows at 1.8e308) leaves room for
+        the rounding; such inputs need no ``np.errstate`` (whose cost is a tenth of a
+        solve), larger or non-finite ones take the guarded path.
+        """
+        n = 12 * self._config.horizon
+        k = (
+            (1.0 + float(self._basis.la.max()))
+            * (1.0 + float(np.linalg.norm(self._C)))
+            * (1.0 + float(np.linalg.norm(self._hi_y)))
+            * (1.0 + float(self._w.max()))
+            * (1.0 + float(np.linalg.norm(self._umax)) * self._config.horizon**2) ** 2
+            * (n + 1.0) ** 2
+        )
+        return min(1e100, math.sqrt(1e300 / k))
 
     def __repr__(self) -> str:
         c = self.config
@@ -932,23 +956,28 @@ class ShapeMPC:
         n = 12 * h
         basis = self._basis
         dot = np.dot  # cheaper than @ on these small matrices (no ufunc machinery)
-        # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN); the
-        # test comes after the products, which must not warn about it on the way
-        with np.errstate(over="ignore", invalid="ignore"):
-            x_row = x.reshape(1, -1)
-            E = x_row - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
-            G = dot(J.T, J)  # ĴᵀĴ, (12, 12), once per solve
-            Q = dot(self._C, dot(E, J))  # q as (h, 12): rows b_i = Ĵᵀ e_i of E J, once per solve
-            qq = float(np.vdot(Q, Q))
-            finite = math.isfinite(qq + float(G.trace()))
-        if not finite:
-            if unchecked:
-                self._validate(x, J, T, quick=False)  # names the argument holding NaN
-            raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
+        # inputs of moderate size cannot overflow anywhere below (_overflow_free_limit;
+        # vdot, plain BLAS, never warns); NaN fails the test too.  Others are guarded:
+        # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN), and
+        # the products must not warn about it on the way
+        vdot = np.vdot
+        if float(vdot(x, x)) + float(vdot(J, J)) + float(vdot(T, T)) <= self._input_limit:
+            x_row, E, G, Q, qq = self._linear_terms(x, J, T)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):
+                x_row, E, G, Q, qq = self._linear_terms(x, J, T)
+                finite = math.isfinite(qq + float(G.trace()))
+            if not finite:
+                if unchecked:
+                    self._validate(x, J, T, quick=False)  # names the argument holding NaN
+                raise ValueError(
+                    "x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64"
+                )
         # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]) and
         # inv = 1 / (la ⊗ lg + 1): Ã's eigendecomposition is the config's, Ĝ's (12 × 12)
         # the only one per solve
         lg, Qg = _eigh(G)
+        np.maximum(lg, 0.0, out=lg)  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (1 / (la·lg + 1) > 0)
         QgT = Qg.T
         if basis.la_inv is not None:
             inv = lg + basis.la_inv
@@ -964,7 +993,8 @@ class ShapeMPC:
         wq_flat = wq.reshape(-1)
         hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
         scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
-        tol2 = (cfg.tol * max(scale, 1e-300)) ** 2
+        tol2 = cfg.tol * max(scale, 1e-300)
+        tol2 *= tol2  # (not ** 2, which raises OverflowError where * gives inf)
         # the first guess of the held bounds: the previous solution's (see warm_start)
         held = self._prev_held if cfg.warm_start else None
         # rows: the two tables of the rows idx of P (see _StepBasis), kept with the guess
@@ -1063,6 +1093,17 @@ class ShapeMPC:
         if status != "optimal":
             logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
         return U, pred, cost, status, iterations
+
+    def _linear_terms(
+        self, x: FloatArray, J: FloatArray, T: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """``(x_t row (1, 3n_x), E (h, 3n_x), Ĝ (12, 12), q (h, 12), ‖q‖²)`` of a solve."""
+        dot = np.dot
+        x_row = x.reshape(1, -1)
+        E = x_row - T.reshape(self._config.horizon, -1)  # e_i = x_t − G_{t+i}
+        G = dot(J.T, J)  # ĴᵀĴ, once per solve
+        Q = dot(self._C, dot(E, J))  # q: rows b_i = Ĵᵀ e_i of E J, once per solve
+        return x_row, E, G, Q, float(np.vdot(Q, Q))
 
     def _finish_fast(
         self,

@@ -4,6 +4,7 @@ closed form, the box QP against enumeration, closed-loop tracking and bad input.
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -464,6 +465,35 @@ def test_warm_start_survives_a_jacobian_change() -> None:
         assert a.cost == pytest.approx(cost_ref, rel=1e-10)
         held.append(frozenset(np.flatnonzero(np.isclose(np.abs(u_ref), 0.003, rtol=0, atol=1e-12))))
     assert held[1] != held[2] and held[3] != held[4]  # the change really moved the set
+
+
+@pytest.mark.parametrize(("x_scale", "j_scale"), [(1.0, 1e100), (1e150, 1.0), (1.0, 1e-60)])
+def test_extreme_but_finite_inputs_solve_without_warnings(x_scale: float, j_scale: float) -> None:
+    """Inputs past the overflow-free limit take the guarded path: no warning, a KKT point."""
+    x, J, targets = random_problem(5, 3, 0)
+    x, J, targets = x * x_scale, J * j_scale, targets * x_scale
+    mpc = ShapeMPC(5, horizon=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sol = mpc.solve(x, J, targets)
+    assert sol.success and np.isfinite(sol.cost)
+    assert np.all(np.abs(sol.u_seq) <= mpc.config.u_bound)
+    assert sol.cost == pytest.approx(mpc_cost(x, J, targets, sol.u_seq, mpc.config), rel=1e-9)
+
+
+def test_extreme_weights_take_the_guarded_path_and_stay_exact() -> None:
+    """A config whose constants leave no overflow-free range still solves exactly."""
+    n_x, h = 4, 3
+    cfg = MPCConfig(horizon=h, state_weight=1e200, input_weight=2e198, u_max=0.004)
+    mpc = ShapeMPC(n_x, cfg)
+    assert mpc._input_limit < 1.0  # every input goes through np.errstate
+    x, J, targets = random_problem(n_x, h, 1, 0.005)
+    u_ref, cost_ref = reference_solution(x, J, targets, cfg)
+    assert 0 < np.sum(np.isclose(np.abs(u_ref), 0.004, rtol=0, atol=1e-12)) < u_ref.size / 2
+    sol = mpc.solve(x, J, targets)
+    assert sol.success
+    np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
+    assert sol.cost == pytest.approx(cost_ref, rel=1e-9)
 
 
 def test_config_is_read_only() -> None:
