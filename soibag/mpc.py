@@ -977,7 +977,8 @@ class ShapeMPC:
         # inv = 1 / (la ⊗ lg + 1): Ã's eigendecomposition is the config's, Ĝ's (12 × 12)
         # the only one per solve
         lg, Qg = _eigh(G)
-        np.maximum(lg, 0.0, out=lg)  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (1 / (la·lg + 1) > 0)
+        if lg[0] < 0.0:  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (so 1 / (la·lg + 1) ∈ (0, 1])
+            np.maximum(lg, 0.0, out=lg)
         QgT = Qg.T
         if basis.la_inv is not None:
             inv = lg + basis.la_inv
