@@ -496,6 +496,22 @@ def test_extreme_weights_take_the_guarded_path_and_stay_exact() -> None:
     assert sol.cost == pytest.approx(cost_ref, rel=1e-9)
 
 
+def test_rank_deficient_jacobian() -> None:
+    """Ĵ with DoF that move nothing (ĴᵀĴ singular, eigenvalues at rounding level)."""
+    n_x, h = 5, 4
+    cfg = MPCConfig(horizon=h)
+    x, J, targets = random_problem(n_x, h, 17, 0.04)
+    J = J.copy()
+    J[:, [3, 4, 5]] = 0.0  # the left wrist does nothing
+    J[:, 9] = J[:, 10]  # two entries that act alike
+    u_ref, cost_ref = reference_solution(x, J, targets, cfg)
+    sol = ShapeMPC(n_x, cfg).solve(x, J, targets)
+    assert sol.success
+    np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
+    assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
+    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=1e-15)  # Λ2 alone acts
+
+
 def test_config_is_read_only() -> None:
     mpc = ShapeMPC(5, horizon=3)
     with pytest.raises(AttributeError):
