@@ -403,7 +403,6 @@ class _StepBasis:
             la_inv = 1.0 / self.la
         self.la_inv = la_inv if bool(np.all(np.isfinite(la_inv))) else None
         self.QaT = np.ascontiguousarray(Qa.T)
-        self.neg_Qa = -Qa
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
         # row n of Qa ⊗ Qg is Qa_rep[n] ∘ Qgᵀ.flat[qg_index[n]], both (h·m, h·m):
@@ -454,13 +453,6 @@ class _KroneckerQuadratic:
         W = self.QaT @ v.reshape(self.h, self.m) @ self.Qg
         W *= self.inv
         out: FloatArray = (self.Qa @ W @ self.QgT).reshape(-1)
-        return out
-
-    def minimizer(self, q: FloatArray) -> FloatArray:
-        """``−H⁻¹ q``, the unconstrained minimiser of ``½ zᵀHz + qᵀz``."""
-        W = self.QaT @ q.reshape(self.h, self.m) @ self.Qg
-        W *= self.inv
-        out: FloatArray = (self.basis.neg_Qa @ W @ self.QgT).reshape(-1)
         return out
 
     def face_solve(self, active: NDArray[np.bool_], r: FloatArray) -> FloatArray:
@@ -782,7 +774,6 @@ class ShapeMPC:
         self._sr2 = self._sr.reshape(h, 12)
         self._n_box = 12 * h * self._box[0]  # the n·max|bound| of box_qp's stopping scale
         self._input_limit = self._overflow_free_limit()
-        self._neg_umax = -self._umax
         self._hi_y2 = self._hi_y.reshape(h, 12)
         self._lo_y2 = self._lo_y.reshape(h, 12)
         # the uniform Λ1 weight, when there is one (one dot product for the cost)

@@ -368,7 +368,6 @@ def test_kronecker_quadratic_matches_the_dense_hessian() -> None:
     H = np.kron(A, G) + np.eye(h * m)
     v = rng.normal(size=h * m)
     np.testing.assert_allclose(ops.inv_matvec(v), np.linalg.solve(H, v), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ops.minimizer(v), -np.linalg.solve(H, v), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ops.matvec(v), H @ v, rtol=1e-13, atol=1e-12)
     # face solves: d_A = 0 and (H d)_F = r_F, by the Schur complement (few held) and by
     # H_FF (most held)
