@@ -30,19 +30,22 @@ values).
 is), ``H = (L_hᵀ W L_h) ⊗ Ĝ + diag(ρ) ⊗ E_12`` and ``q = vec(L_hᵀ W B)``.  In the scaled
 variables ``y = (R^½ ⊗ E) z`` the Hessian is ``Ã ⊗ Ĝ + E`` with ``Ã = R^-½ L_hᵀ W L_h
 R^-½`` fixed by the config (its eigendecomposition is done once), so ``H⁻¹ = P D Pᵀ``
-with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve.  The box QP is then
-solved exactly by a primal–dual active-set method (Hintermüller, Ito & Kunisch 2002):
-each iteration minimises on the face of a guess of the held bounds through the Schur
-complement ``(H⁻¹)_AA`` (the columns ``A`` of ``H⁻¹`` cost one ``h × h`` by ``h × 12|A|``
-product) — or, when most bounds are held, by factoring ``H_FF`` — and then releases
-the held bounds whose multiplier has the wrong sign and holds the free entries that
-left the box.  The first guess is the bounds held by the previous solution, shifted by
-one step and unshifted, so one or two face solves usually finish.  The answer is
-accepted only when the projected-gradient KKT test of :func:`box_qp` passes on the true
-gradient; when the active-set phase stops improving (it can oscillate on strongly
-coupled steps) the projected Newton method of :func:`box_qp` finishes from the better of
-its iterate and the warm start.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is
-formed on the way (except ``H_FF`` when few entries are free).
+with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve.  Per-step weights
+``w_i`` and ``ρ_i`` only change ``Ã`` and the box of ``y``, so they keep this structure.
+The box QP is then solved exactly by a primal–dual active-set method (Hintermüller, Ito
+& Kunisch 2002): each iteration minimises on the face of a guess ``A`` of the held
+bounds through the Schur complement ``(H⁻¹)_AA = S D Sᵀ`` (``S`` the rows ``A`` of
+``P``, each the Kronecker product of a row of ``Q_Ã`` and one of ``Q_Ĝ``; size ``|A|``)
+— or, when most bounds are held, by factoring ``H_FF`` — and then releases the held
+bounds whose multiplier has the wrong sign and holds the free entries that left the
+box.  The first guess is the bounds held by the previous solution, so one face solve
+usually finishes.  The answer is accepted only when the projected-gradient KKT test of
+:func:`box_qp` passes on the true gradient at the returned point; when the active-set
+phase stops improving (it can oscillate on strongly coupled steps) the projected Newton
+method of :func:`box_qp` finishes from the better of its iterate and the previous
+solution.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is formed on the way (except
+``H_FF`` when few entries are free).  At 120 variables a solve costs its ~60 numpy
+calls, not its flops, and is written for that.
 
 ``"cvxpy"`` is the reference: the problem written literally with cvxpy Parameters (DPP,
 built once) and solved by Clarabel; it is the one to extend with constraints of your own
@@ -154,9 +157,11 @@ class MPCConfig:
         ``‖y − P(y − ∇f)‖₂`` is below ``tol`` times the problem's scale (see
         :func:`box_qp`; default 1e-10, far below what changes the command).
     warm_start : bool, optional
-        Start the fast solver from the previous solution: its held bounds (shifted by
-        one step, and unshifted) are the first guess of the active set, and the
-        shifted solution is the projected Newton start (default True).
+        Start the fast solver from the previous solution: its held bounds are the first
+        guess of the active set, and the solution itself a candidate start of the
+        projected Newton phase (default True).  (Shifting them by one step, as the
+        time shift of the horizon suggests, was right less often on the closed loop's
+        sequences, whether the waypoints advanced or not.)
 
     Notes
     -----
@@ -316,6 +321,41 @@ def box_qp(
     )
 
 
+def _round_trip_bound(u_max: FloatArray, sr: FloatArray) -> FloatArray:
+    """The bound ``hi`` (h·12,) of ``y = √ρ_i u`` with ``|y| ≤ hi ⇒ |fl(y / √ρ_i)| ≤ u_max``.
+
+    ``u_max·√ρ_i`` moved by an ulp or two where needed, so that the division of a bound
+    back to ``u`` never leaves the box (correctly rounded division is monotone) and lands
+    on ``±u_max`` itself when some float does.
+    """
+    h = sr.size
+    up = np.tile(u_max, h)
+    s = np.repeat(sr, u_max.size)
+    hi = s * up
+    for _ in range(8):  # down until hi / s ≤ u_max (an ulp or two)
+        over = hi / s > up
+        if not over.any():
+            break
+        hi[over] = np.nextafter(hi[over], 0.0)
+    for _ in range(8):  # then up while the next float still maps into the box
+        nxt = np.nextafter(hi, np.inf)
+        ok = (hi / s < up) & (nxt / s <= up)
+        if not ok.any():
+            break
+        hi[ok] = nxt[ok]
+    if not np.all(hi > 0.0) or np.any(hi / s > up):
+        raise ValueError("u_max·√input_weight underflows float64: scale the command units")
+    return hi
+
+
+def _eigh(G: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyev``)."""
+    lg, Qg, info = lapack.dsyev(G)
+    if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
+        raise ValueError("eigendecomposition of JᵀJ failed")
+    return lg, Qg
+
+
 def _cholesky_solve(A: FloatArray, b: FloatArray) -> FloatArray:
     _c, x, info = lapack.dposv(A, b)
     if info != 0:
@@ -357,11 +397,19 @@ class _StepBasis:
         la, Qa = np.linalg.eigh(At)
         self.At, self.Qa, self.h, self.m = At, Qa, h, m
         self.la = np.maximum(la, 0.0)[:, None]  # PSD; (h, 1) for the broadcast
+        # 1 / la when Ã is definite (every w_i > 0 makes it so): 1 / (la·lg + 1) is then
+        # (1/la) / (lg + 1/la), one numpy call fewer per solve
+        with np.errstate(divide="ignore", over="ignore"):
+            la_inv = 1.0 / self.la
+        self.la_inv = la_inv if bool(np.all(np.isfinite(la_inv))) else None
         self.QaT = np.ascontiguousarray(Qa.T)
-        self.neg_Qa = -Qa
         self.max_at = float(np.max(np.abs(At)))
         self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
-        self.QaT_of = np.ascontiguousarray(self.QaT[:, self.k_of])  # column n: Qa[k_of[n]]
+        # row n of Qa ⊗ Qg is Qa_rep[n] ∘ Qgᵀ.flat[qg_index[n]], both (h·m, h·m):
+        # Qa_rep[n, (p, l)] = Qa[k_of[n], p] and qg_index[n, (p, l)] = m·l + j_of[n]
+        self.Qa_rep = np.ascontiguousarray(np.repeat(Qa[self.k_of], m, axis=1))
+        self.qg_index = m * self.j_of[None, :] + self.j_of[:, None]
+        self.neg_QaT = -self.QaT
 
 
 class _KroneckerQuadratic:
@@ -370,17 +418,23 @@ class _KroneckerQuadratic:
     ``H⁻¹ = P diag(1 / (la ⊗ lg + 1)) Pᵀ`` with ``P = Qa ⊗ Qg`` from the two small
     eigendecompositions (``Ã``'s is the config's, done once in :class:`ShapeMPC`), so a
     solve with no bound held costs four ``h × m``-sized products; with bounds held the
-    face solve goes through the Schur complement ``(H⁻¹)_AA`` (size ``|A|``), whose
-    rows are built from the rows of ``Qa`` and ``Qg`` alone, or, when most bounds are
-    held, factors ``H_FF`` (size ``|F|``) — whichever takes fewer operations.  The
-    ``h·m × h·m`` basis ``P`` is never formed: at 120 variables the numpy calls, not the
-    flops, are what a solve costs.
+    face solve (of the projected Newton phase) goes through the Schur complement
+    ``(H⁻¹)_AA`` (size ``|A|``), whose rows are built from the rows of ``Qa`` and ``Qg``
+    alone, or, when most bounds are held, factors ``H_FF`` (size ``|F|``) — whichever
+    takes fewer operations.  The ``h·m × h·m`` basis ``P`` is never formed: at 120
+    variables the numpy calls, not the flops, are what a solve costs.
     """
 
-    def __init__(self, basis: _StepBasis, G: FloatArray) -> None:
-        lg, Qg, info = lapack.dsyev(G)
-        if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
-            raise ValueError("eigendecomposition of JᵀJ failed")
+    def __init__(
+        self,
+        basis: _StepBasis,
+        G: FloatArray,
+        eig: tuple[FloatArray, FloatArray] | None = None,
+    ) -> None:
+        if eig is None:
+            lg, Qg = _eigh(G)
+        else:  # the caller's eigendecomposition of G, (ascending values, vectors)
+            lg, Qg = eig
         self.basis = basis
         self.Qa, self.QaT, self.At = basis.Qa, basis.QaT, basis.At
         self.Qg, self.QgT, self.G = Qg, Qg.T, G
@@ -388,7 +442,6 @@ class _KroneckerQuadratic:
         self.k_of, self.j_of = basis.k_of, basis.j_of
         self.inv = 1.0 / (basis.la * lg + 1.0)  # (h, m); la, lg ≥ −rounding
         self.max_abs = basis.max_at * float(lg[-1]) + 1.0  # bounds max |H_ij|
-        self._M: FloatArray | None = None
 
     def matvec(self, v: FloatArray) -> FloatArray:
         V = v.reshape(self.h, self.m)
@@ -400,13 +453,6 @@ class _KroneckerQuadratic:
         W = self.QaT @ v.reshape(self.h, self.m) @ self.Qg
         W *= self.inv
         out: FloatArray = (self.Qa @ W @ self.QgT).reshape(-1)
-        return out
-
-    def minimizer(self, q: FloatArray) -> FloatArray:
-        """``−H⁻¹ q``, the unconstrained minimiser of ``½ zᵀHz + qᵀz``."""
-        W = self.QaT @ q.reshape(self.h, self.m) @ self.Qg
-        W *= self.inv
-        out: FloatArray = (self.basis.neg_Qa @ W @ self.QgT).reshape(-1)
         return out
 
     def face_solve(self, active: NDArray[np.bool_], r: FloatArray) -> FloatArray:
@@ -446,41 +492,15 @@ class _KroneckerQuadratic:
         d[free] = _cholesky_solve(H_ff, r[free])
         return d
 
-    def hinv_cols(self, idx: NDArray[np.intp]) -> FloatArray:
-        """Columns ``idx`` of ``H⁻¹``, shape (h·m, len(idx)), without forming ``H⁻¹``.
-
-        ``H⁻¹[(k', j'), (k, j)] = Σ_p Qa[k', p] Qa[k, p] M_p[j', j]`` with ``M_p = Qg
-        diag(1 / (la_p lg + 1)) Qgᵀ`` (built once per solve, stored as ``[(p, j'), j]``),
-        so the columns are one ``h × h`` by ``h × m·|idx|`` product.
-        """
-        h, n_act = self.h, idx.size
-        if self._M is None:
-            self._M = ((self.Qg[None, :, :] * self.inv[:, None, :]) @ self.QgT).reshape(-1, self.m)
-        Y = self._M.take(self.j_of[idx], axis=1).reshape(h, self.m, n_act)  # [p, j', a]
-        Y *= self.basis.QaT_of.take(idx, axis=1)[:, None, :]  # · Qa[k_a, p]
-        out: FloatArray = (self.Qa @ Y.reshape(h, -1)).reshape(-1, n_act)
-        return out
-
     def face_minimizer(
-        self, zs: FloatArray, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
+        self, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        """The minimiser ``z`` on the face ``z_idx = b`` and ``λ = ∇f(z)_idx``.
+        """The minimiser ``z`` on the face ``z_idx = b`` and ``λ = ∇f(z)_idx``, via ``H_FF``.
 
-        ``zs = −H⁻¹ q`` is the unconstrained minimiser; ``∇f(z)`` is zero off ``idx``.
-        With few bounds held, ``z = zs + (H⁻¹)_{:,A} λ`` with ``(H⁻¹)_AA λ = b − zs_A``
-        (Schur complement); with most held, ``H_FF z_F = −q_F − H_FA b`` directly.
+        ``H_FF z_F = −q_F − H_FA b`` directly: the way when most bounds are held (with
+        few held, :meth:`ShapeMPC.solve` goes through the Schur complement instead).
         """
-        n_act = idx.size
-        n = zs.size
-        if n_act == 0:
-            return zs.copy(), np.zeros(0)
-        if n_act <= n - n_act:
-            C = self.hinv_cols(idx)
-            lam = _cholesky_solve(C[idx], b - zs[idx])
-            z = C @ lam
-            z += zs
-            z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
-            return z, lam
+        n = q.size
         z = np.zeros(n)
         z[idx] = b
         free = np.flatnonzero(np.isin(np.arange(n), idx, invert=True))
@@ -498,55 +518,9 @@ class _KroneckerQuadratic:
 
 _Quadratic = _DenseQuadratic | _KroneckerQuadratic
 
-
-def _pdas(
-    ops: _KroneckerQuadratic,
-    q: FloatArray,
-    hi: FloatArray,
-    idx: NDArray[np.intp],
-    b: FloatArray,
-    max_iterations: int,
-    t_end: float,
-) -> tuple[FloatArray, int, bool]:
-    """Primal–dual active-set iterations on ``min ½ yᵀHy + qᵀy, |y| ≤ hi``.
-
-    Each iteration minimises on the face of the current guess of the held bounds
-    (:meth:`_KroneckerQuadratic.face_minimizer`), then releases the held bounds whose
-    multiplier has the wrong sign and holds the free entries that left the box
-    (Hintermüller, Ito & Kunisch 2002, without their jump of a held entry to the
-    opposite bound, which cycles here).  No violation left means the KKT conditions
-    hold exactly.  The first guess holds entries ``idx`` at ``b`` (``±hi``).  Returns ``(z,
-    iterations, converged)``; when the number of violations stops decreasing (the method
-    can oscillate when ``H`` is far from an M-matrix) the caller finishes with the
-    projected Newton method.
-    """
-    zs = ops.minimizer(q)
-    z = zs
-    last = zs.size + 1  # KKT violations of the previous iterate
-    for it in range(1, max_iterations + 1):
-        try:
-            z, lam = ops.face_minimizer(zs, q, idx, b)
-        except ValueError:  # (H⁻¹)_AA or H_FF not numerically positive definite
-            return z, it, False
-        # KKT: the free entries inside the box (the held ones are on it exactly) and the
-        # held bounds' multipliers −λ of the right sign (∇f pushing out of the box)
-        out = (np.abs(z) > hi).nonzero()[0]
-        keep = lam * b < 0.0
-        n_keep = int(np.count_nonzero(keep))
-        violations = out.size + idx.size - n_keep
-        if violations == 0:
-            return z, it, True
-        if violations >= last or time.perf_counter() > t_end:
-            return z, it, False  # not getting closer (PDAS can oscillate): stop here
-        last = violations
-        # release the held bounds of the wrong sign (never flip them to the opposite
-        # bound: that cycles), hold the free entries that left the box
-        if n_keep < idx.size:
-            idx, b = idx[keep], b[keep]
-        if out.size:
-            idx = np.concatenate((idx, out))
-            b = np.concatenate((b, np.copysign(hi[out], z[out])))
-    return z, max_iterations, False
+#: The warm start's guess of the held bounds: flat indices, their values (±hi_y), and
+#: the tables of the rows of ``Qa ⊗ Qg`` at them (or None, to be taken when needed).
+_HeldSet = tuple[NDArray[np.intp], FloatArray, tuple[FloatArray, NDArray[np.intp]] | None]
 
 
 def _box_qp(
@@ -598,7 +572,8 @@ def _projected_newton(
     if box is None:
         box = (max(float(hi.max()), -float(lo.min())), float((hi - lo).min()))
     scale = math.sqrt(float(dot(q, q))) + ops.max_abs * q.size * box[0]
-    tol2 = (tol * max(scale, 1e-300)) ** 2
+    tol2 = tol * max(scale, 1e-300)
+    tol2 *= tol2  # (not ** 2, which raises OverflowError where * gives inf)
     eps_bar = 1e-3 * box[1]
     grad = ops.matvec(z)
     grad += q
@@ -747,8 +722,9 @@ class ShapeMPC:
 
     Notes
     -----
-    The fast backend keeps the last solution and starts the next solve from it shifted
-    by one step (``config.warm_start``); :meth:`reset` forgets it (after a re-plan).
+    The fast backend keeps the last solution and starts the next solve from it
+    (``config.warm_start``); :meth:`reset` forgets it (after a re-plan).  ``config`` is
+    read-only: what the fast backend derives from it is computed once, here.
     The reference problem is available as :attr:`problem` (built on first access).
     """
 
@@ -770,7 +746,7 @@ class ShapeMPC:
             if unknown:
                 raise TypeError(f"unknown MPC option(s) {', '.join(unknown)}")
             config = dataclasses.replace(config, **options)
-        self.config: MPCConfig = config
+        self._config: MPCConfig = config
         if constraints is not None:
             if config.backend != "cvxpy":
                 raise ValueError(
@@ -792,19 +768,54 @@ class ShapeMPC:
         self._basis = _StepBasis((L.T @ (self._w[:, None] * L)) / (sr[:, None] * sr[None, :]))
         self._C = (L.T * self._w[None, :]) / sr[:, None]  # q_y = vec(C B), C = R^-½ Lᵀ W
         self._w_flat = np.repeat(self._w, 3 * self.n_x)
-        self._hi_y = (sr[:, None] * self._umax[None, :]).ravel()
+        self._hi_y = _round_trip_bound(self._umax, sr)
         self._lo_y = -self._hi_y
         self._box = (float(self._hi_y.max()), float(2.0 * self._hi_y.min()))
         self._sr2 = self._sr.reshape(h, 12)
         self._n_box = 12 * h * self._box[0]  # the n·max|bound| of box_qp's stopping scale
-        self._neg_umax = -self._umax
-        self._umax_flat = np.tile(self._umax, h)
+        self._input_limit = self._overflow_free_limit()
+        self._hi_y2 = self._hi_y.reshape(h, 12)
+        self._lo_y2 = self._lo_y.reshape(h, 12)
+        # the uniform Λ1 weight, when there is one (one dot product for the cost)
+        self._w_uniform = float(self._w[0]) if np.all(self._w == self._w[0]) else None
+        self._no_idx = np.zeros(0, dtype=np.intp)
+        self._no_b = np.zeros(0)
+        # the warm start: the previous solution in y (h, 12), the flat indices of its held
+        # bounds and their values (±hi_y)
         self._prev: FloatArray | None = None
+        self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
+
+    def _overflow_free_limit(self) -> float:
+        """The ``s = ‖x‖² + ‖Ĵ‖²_F + ‖targets‖²`` below which the fast solve cannot overflow.
+
+        With every input norm at most ``M = √s``: ``‖E‖ ≤ (√h + 1) M``, ``‖Ĝ‖ ≤ M²``,
+        ``‖q‖ ≤ ‖C‖ (√h + 1) M²``; the rows of ``P`` and ``diag(inv)`` are bounded by 1 and
+        ``‖(S D Sᵀ)⁻¹‖ ≤ 1 + ‖Ã‖ M²``, so every multiplier, iterate, gradient and the
+        cost stay below ``k·max(M², M⁴)`` with ``k`` the product below of the config's
+        constants.  Capping that at 1e300 (float64 overflows at 1.8e308) leaves room for
+        the rounding; such inputs need no ``np.errstate`` (whose cost is a tenth of a
+        solve), larger or non-finite ones take the guarded path.
+        """
+        n = 12 * self._config.horizon
+        k = (
+            (1.0 + float(self._basis.la.max()))
+            * (1.0 + float(np.linalg.norm(self._C)))
+            * (1.0 + float(np.linalg.norm(self._hi_y)))
+            * (1.0 + float(self._w.max()))
+            * (1.0 + float(np.linalg.norm(self._umax)) * self._config.horizon**2) ** 2
+            * (n + 1.0) ** 2
+        )
+        return min(1e100, math.sqrt(1e300 / k))
 
     def __repr__(self) -> str:
         c = self.config
         return f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r})"
+
+    @property
+    def config(self) -> MPCConfig:
+        """The settings (read-only: the fast backend's tables are derived from them)."""
+        return self._config
 
     @property
     def horizon(self) -> int:
@@ -814,6 +825,7 @@ class ShapeMPC:
     def reset(self) -> None:
         """Forget the warm start (the next solve starts from zero commands)."""
         self._prev = None
+        self._prev_held = None
 
     @property
     def problem(self) -> CvxpyMPCProblem:
@@ -856,7 +868,7 @@ class ShapeMPC:
         solve checks finiteness on the way (NaN and infinity propagate into ``ĴᵀĴ`` and
         ``q``), re-running the careful checks only to name the culprit.
         """
-        n, h = self.n_x, self.config.horizon
+        n, h = self.n_x, self._config.horizon
         if (
             quick
             and type(x) is np.ndarray
@@ -899,10 +911,10 @@ class ShapeMPC:
             ``x``, ``J`` or ``targets`` of the wrong shape or not finite.
         """
         t0 = time.perf_counter()
-        fast = self.config.backend == "fast"
+        fast = self._config.backend == "fast"
         xr, Jm, T, unchecked = self._validate(x, J, targets, quick=fast)
-        h = self.config.horizon
-        if self.config.backend == "cvxpy":
+        h = self._config.horizon
+        if self._config.backend == "cvxpy":
             U, status, iterations = self._solve_cvxpy(xr, Jm, T)
             pred = xr.reshape(1, -1) + np.cumsum(U, axis=0) @ Jm.T
             err = pred - T.reshape(h, -1)
@@ -910,9 +922,7 @@ class ShapeMPC:
                 self._w @ np.einsum("ij,ij->i", err, err) + self._rho @ np.einsum("ij,ij->i", U, U)
             )
         else:
-            U, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
-            pred = (self._L @ U) @ Jm.T
-            pred += xr.reshape(1, -1)
+            U, pred, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
         return MPCSolution(
             u=U[0].copy(),
             u_seq=U,
@@ -926,85 +936,209 @@ class ShapeMPC:
 
     def _solve_fast(
         self, x: FloatArray, J: FloatArray, T: FloatArray, unchecked: bool
-    ) -> tuple[FloatArray, float, str, int]:
-        cfg = self.config
+    ) -> tuple[FloatArray, FloatArray, float, str, int]:
+        """``(U (h, 12), predicted (h, 3 n_x), cost, status, iterations)`` of the fast backend.
+
+        Written with few numpy calls (about 60 when the warm guess is right): at 120
+        variables each call's overhead, not its arithmetic, is what a solve costs.
+        """
+        cfg = self._config
         h = cfg.horizon
-        # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN); the
-        # test comes after the products, which must not warn about it on the way
-        with np.errstate(over="ignore", invalid="ignore"):
-            E = x.reshape(1, -1) - T.reshape(h, -1)  # e_i = x_t − G_{t+i}, (h, 3n_x)
-            G = J.T @ J  # ĴᵀĴ, (12, 12), once per solve
-            q = (self._C @ (E @ J)).ravel()  # rows b_i = Ĵᵀ e_i of E J, once per solve
-            qq = float(np.dot(q, q))
-            finite = math.isfinite(qq + float(G.trace()))
-        if not finite:
-            if unchecked:
-                self._validate(x, J, T, quick=False)  # names the argument holding NaN
-            raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
-        ops = _KroneckerQuadratic(self._basis, G)
-        prev = self._prev
-        t_end = time.perf_counter() + cfg.time_limit
-        if cfg.warm_start and prev is not None:
-            # the first guess of the held bounds: the previous solution's, shifted by one
-            # step and (where the shifted one is free) unshifted; decided on u, whose
-            # bounds do not change with the step as y's do when ρ_i does
-            shifted = np.concatenate((prev[1:], prev[-1:]))
-            guess = np.where(np.abs(shifted) >= self._umax, shifted, prev).reshape(-1)
-            idx = (np.abs(guess) >= self._umax_flat).nonzero()[0]
-            b = np.copysign(self._hi_y[idx], guess[idx])
+        n = 12 * h
+        basis = self._basis
+        dot = np.dot  # cheaper than @ on these small matrices (no ufunc machinery)
+        # inputs of moderate size cannot overflow anywhere below (_overflow_free_limit;
+        # vdot, plain BLAS, never warns); NaN fails the test too.  Others are guarded:
+        # NaN or inf anywhere in x, J, targets reaches tr(ĴᵀĴ) or q (0·NaN is NaN), and
+        # the products must not warn about it on the way
+        vdot = np.vdot
+        if float(vdot(x, x)) + float(vdot(J, J)) + float(vdot(T, T)) <= self._input_limit:
+            x_row, E, G, Q, qq = self._linear_terms(x, J, T)
         else:
-            shifted = None
-            idx = np.zeros(0, dtype=np.intp)
-            b = np.zeros(0)
+            with np.errstate(over="ignore", invalid="ignore"):
+                x_row, E, G, Q, qq = self._linear_terms(x, J, T)
+                finite = math.isfinite(qq + float(G.trace()))
+            if not finite:
+                if unchecked:
+                    self._validate(x, J, T, quick=False)  # names the argument holding NaN
+                raise ValueError(
+                    "x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64"
+                )
+        # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]) and
+        # inv = 1 / (la ⊗ lg + 1): Ã's eigendecomposition is the config's, Ĝ's (12 × 12)
+        # the only one per solve
+        lg, Qg = _eigh(G)
+        if lg[0] < 0.0:  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (so 1 / (la·lg + 1) ∈ (0, 1])
+            np.maximum(lg, 0.0, out=lg)
+        QgT = Qg.T
+        if basis.la_inv is not None:
+            inv = lg + basis.la_inv
+            np.divide(basis.la_inv, inv, out=inv)
+        else:
+            inv = basis.la * lg
+            inv += 1.0
+            np.reciprocal(inv, out=inv)
+        inv_flat = inv.reshape(-1)
+        # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
+        wq = dot(dot(basis.neg_QaT, Q), Qg)
+        wq *= inv
+        wq_flat = wq.reshape(-1)
+        hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
+        scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
+        tol2 = cfg.tol * max(scale, 1e-300)
+        tol2 *= tol2  # (not ** 2, which raises OverflowError where * gives inf)
+        # the first guess of the held bounds: the previous solution's (see warm_start)
+        held = self._prev_held if cfg.warm_start else None
+        # rows: the two tables of the rows idx of P (see _StepBasis), kept with the guess
+        idx, b, rows = (self._no_idx, self._no_b, None) if held is None else held
         # primal–dual active set: exact, and one or two face solves when it converges;
         # projected Newton (always converges) finishes otherwise
-        y, iterations, converged = _pdas(
-            ops, q, self._hi_y, idx, b, min(cfg.max_iterations, _PDAS_ITERATIONS), t_end
-        )
+        t_end = time.perf_counter() + cfg.time_limit
+        ops: _KroneckerQuadratic | None = None
+        z: FloatArray | None = None
+        Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
+        last = n + 1  # KKT violations of the previous iterate
+        converged = False
+        iterations = 0
+        for it in range(1, min(cfg.max_iterations, _PDAS_ITERATIONS) + 1):
+            iterations = it
+            n_act = idx.size
+            if n_act == 0:
+                z = dot(dot(basis.Qa, wq), QgT).reshape(-1)
+                lam = self._no_b
+            elif 2 * n_act <= n:
+                # the face z_A = b by the Schur complement (H⁻¹)_AA = S diag(inv) Sᵀ, S the
+                # rows A of P: z = P (wq + diag(inv) Sᵀ λ) with (S diag(inv) Sᵀ) λ = b − S wq,
+                # and λ = ∇f(z)_A
+                if rows is None:
+                    rows = (basis.Qa_rep.take(idx, axis=0), basis.qg_index.take(idx, axis=0))
+                S = rows[0] * QgT.take(rows[1])  # (QgT is C-contiguous: take reads it flat)
+                SI = S * inv_flat
+                _c, lam, info = lapack.dposv(dot(SI, S.T), b - dot(S, wq_flat))
+                if info != 0:  # (H⁻¹)_AA not numerically positive definite
+                    break
+                v = dot(lam, SI)
+                v += wq_flat
+                z = dot(dot(basis.Qa, v.reshape(h, 12)), QgT).reshape(-1)
+                z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
+            else:  # most bounds held: factor H_FF instead
+                if ops is None:
+                    ops = _KroneckerQuadratic(basis, G, (lg, Qg))
+                try:
+                    z, lam = ops.face_minimizer(Q.reshape(-1), idx, b)
+                except ValueError:  # H_FF not numerically positive definite
+                    break
+            # accepted only on the projected-gradient KKT test of box_qp, on the true
+            # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
+            # symmetric, y − P(y − ∇f) = y + clip(V)
+            Yf = np.maximum(z, self._lo_y)
+            np.minimum(Yf, hi, out=Yf)
+            Y = Yf.reshape(h, 12)
+            V = dot(dot(basis.At, Y), G)
+            V += Q
+            R = np.maximum(V, lo2)
+            np.minimum(R, hi2, out=R)
+            R += Y
+            if float(np.vdot(R, R)) <= tol2:
+                converged = True
+                break
+            # KKT: the free entries inside the box (the held ones are on it exactly) and
+            # the held bounds' multipliers −λ of the right sign (∇f pushing out of the box)
+            out = (np.abs(z) > hi).nonzero()[0]
+            keep = lam * b < 0.0
+            n_keep = int(np.count_nonzero(keep))
+            violations = out.size + n_act - n_keep
+            if violations == 0 or violations >= last or time.perf_counter() > t_end:
+                break  # rounding, or not getting closer (PDAS can oscillate): stop here
+            last = violations
+            # release the held bounds of the wrong sign (never flip them to the opposite
+            # bound: that cycles), hold the free entries that left the box
+            rows = None
+            if n_keep < n_act:
+                idx, b = idx[keep], b[keep]
+            if out.size:
+                idx = np.concatenate((idx, out))
+                b = np.concatenate((b, np.copysign(hi[out], z[out])))
         status = "optimal"
-        grad = ops.matvec(y)
-        grad += q
-        if converged:
-            # the KKT test of the projected Newton method, on the true gradient
-            pg = y - grad
-            np.maximum(pg, self._lo_y, out=pg)
-            np.minimum(pg, self._hi_y, out=pg)
-            pg -= y
-            scale = math.sqrt(qq) + ops.max_abs * self._n_box
-            converged = float(np.dot(pg, pg)) <= (cfg.tol * max(scale, 1e-300)) ** 2
         if not converged:
-            # start from the better of the clipped PDAS iterate and the warm start
-            y0 = np.zeros(12 * h) if shifted is None else shifted.reshape(-1) * self._sr
-            np.minimum(np.maximum(y0, self._lo_y), self._hi_y, out=y0)  # rounding of ·√ρ
-            np.minimum(np.maximum(y, self._lo_y), self._hi_y, out=y)
-            grad = ops.matvec(y)
-            grad += q
-            g0 = ops.matvec(y0)
-            g0 += q
-            if float(np.dot(y0, g0 + q)) < float(np.dot(y, grad + q)):
-                y, grad = y0, g0
-            budget = cfg.max_iterations - iterations
-            remaining = t_end - time.perf_counter()
-            if budget > 0 and remaining > 0.0:
-                y, _, more, status, _ = _projected_newton(
-                    ops, q, self._lo_y, self._hi_y, y, budget, remaining, cfg.tol, self._box
-                )
-                iterations += more
-                grad = ops.matvec(y)
-                grad += q
-            else:
-                status = "iteration_limit" if budget <= 0 else "time_limit"
-        value = 0.5 * float(np.dot(y, grad + q))
-        e = E.reshape(-1)
-        cost = float(np.dot(self._w_flat * e, e)) + 2.0 * value  # eq44 = c + 2 φ(y)
-        # back to z; the clip only removes the rounding of the division at a bound
-        U = y.reshape(h, 12) / self._sr2
-        np.maximum(U, self._neg_umax, out=U)
-        np.minimum(U, self._umax, out=U)
-        self._prev = U.copy()  # the caller may write to U
+            y, status, more = self._finish_fast(
+                basis, G, (lg, Qg), Q, basis.Qa @ wq @ QgT, z, ops, iterations, t_end
+            )
+            iterations += more
+            Y = y.reshape(h, 12)
+            idx = (np.abs(y) >= hi).nonzero()[0]
+            b = y[idx]
+            rows = None
+        self._prev = Y
+        self._prev_held = (idx, b, rows)
+        # back to u: |y| ≤ hi_y gives |u| ≤ u_max exactly (see _round_trip_bound)
+        U = Y / self._sr2
+        # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
+        D = dot(dot(self._L, U), J.T)
+        pred = D + x_row
+        D += E
+        if self._w_uniform is not None:
+            cost = self._w_uniform * float(np.vdot(D, D))
+        else:
+            cost = float(np.vdot(self._w_flat * D.reshape(-1), D))
+        cost += float(np.vdot(Y, Y))  # Σ ρ_i ‖u_i‖² = ‖y‖²
         if status != "optimal":
             logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
-        return U, cost, status, iterations
+        return U, pred, cost, status, iterations
+
+    def _linear_terms(
+        self, x: FloatArray, J: FloatArray, T: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """``(x_t row (1, 3n_x), E (h, 3n_x), Ĝ (12, 12), q (h, 12), ‖q‖²)`` of a solve."""
+        dot = np.dot
+        x_row = x.reshape(1, -1)
+        E = x_row - T.reshape(self._config.horizon, -1)  # e_i = x_t − G_{t+i}
+        G = dot(J.T, J)  # ĴᵀĴ, once per solve
+        Q = dot(self._C, dot(E, J))  # q: rows b_i = Ĵᵀ e_i of E J, once per solve
+        return x_row, E, G, Q, float(np.vdot(Q, Q))
+
+    def _finish_fast(
+        self,
+        basis: _StepBasis,
+        G: FloatArray,
+        eig: tuple[FloatArray, FloatArray],
+        Q: FloatArray,
+        zs: FloatArray,
+        z: FloatArray | None,
+        ops: _KroneckerQuadratic | None,
+        iterations: int,
+        t_end: float,
+    ) -> tuple[FloatArray, str, int]:
+        """Projected Newton from the better of the active-set iterate ``z`` and the warm start.
+
+        ``zs`` (h, 12) is the unconstrained minimiser, the start when ``z`` is None.
+        Returns ``(y, status, iterations)``.
+        """
+        cfg = self._config
+        h = cfg.horizon
+        if ops is None:
+            ops = _KroneckerQuadratic(basis, G, eig)
+        if z is None:  # the first face solve failed: start from the free minimiser
+            z = zs.reshape(-1)
+        q = Q.reshape(-1)
+        lo, hi = self._lo_y, self._hi_y
+        prev = self._prev if cfg.warm_start else None
+        y0 = np.zeros(12 * h) if prev is None else prev.reshape(-1)  # in the box already
+        y = np.minimum(np.maximum(z, lo), hi)
+        grad = ops.matvec(y)
+        grad += q
+        g0 = ops.matvec(y0)
+        g0 += q
+        if float(np.dot(y0, g0 + q)) < float(np.dot(y, grad + q)):
+            y = y0
+        budget = cfg.max_iterations - iterations
+        remaining = t_end - time.perf_counter()
+        if budget <= 0 or remaining <= 0.0:
+            return y, ("iteration_limit" if budget <= 0 else "time_limit"), 0
+        y, _, more, status, _ = _projected_newton(
+            ops, q, lo, hi, y, budget, remaining, cfg.tol, self._box
+        )
+        return y, status, more
 
     def _solve_cvxpy(
         self, x: FloatArray, J: FloatArray, T: FloatArray
