@@ -8,6 +8,7 @@ wrong with it.  None of them uses ``assert``.
 from __future__ import annotations
 
 import logging
+import math
 import numbers
 from collections.abc import Sequence
 
@@ -76,13 +77,16 @@ def check_array(
     ndarray
         A float64 copy-or-view with the required shape.
     """
-    arr = _as_float_array(value, name)
+    # a float64 array is taken as it is (np.asarray would return it unchanged)
+    arr = value if type(value) is np.ndarray and value.dtype == np.float64 else (
+        _as_float_array(value, name)
+    )
     if arr.ndim != len(shape) or any(
         s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)
     ):
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if finite and not np.all(np.isfinite(arr)):
+    if finite and not np.isfinite(arr).all():
         raise ValueError(f"{name} contains NaN or infinite values")
     return arr
 
@@ -224,6 +228,8 @@ def check_rigid_transform(value: ArrayLike, name: str) -> FloatArray:
 
 def check_finite_scalar(value: object, name: str) -> float:
     """Return ``value`` as a finite float, raising ``TypeError``/``ValueError`` otherwise."""
+    if type(value) is float and math.isfinite(value):  # the common case, without the ABCs
+        return value
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "fiu":
             value = value.item()
@@ -258,6 +264,10 @@ def check_unit_interval(value: object, name: str, *, open_low: bool = False) -> 
 
 def check_int(value: object, name: str, *, minimum: int | None = None) -> int:
     """Return ``value`` as an int, at least ``minimum`` if given."""
+    if type(value) is int:  # the common case, without the ABCs (bool is not int's type)
+        if minimum is not None and value < minimum:
+            raise ValueError(f"{name} must be at least {minimum}, got {value}")
+        return value
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
     out = int(value)

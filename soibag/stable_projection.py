@@ -541,20 +541,19 @@ class _Eval:
 
 
 def _make_sample_tables(m: int) -> tuple[FloatArray, FloatArray]:
-    """Rows ``(cos θ_j, sin θ_j, 0, 1)`` (M, 4) and ``(cos θ_j, sin θ_j)`` (2, M), read-only.
+    """Rows ``(cos θ_j, sin θ_j, 1)`` (M, 3) and ``(cos θ_j, sin θ_j)`` (2, M), read-only.
 
     The score of keypoint ``i`` for sample ``j`` is ``ℓ_j·p_i − ½|p_i|²`` (largest =
-    nearest): the first table scaled by ``(a, b, 0, −½)`` times ``(p_x, p_y, p_z, |p|²)``.
+    nearest): the first table times the rows ``(a·p_x, b·p_y, −½|p|²)``.
     """
     th = np.arange(m) * (2.0 * np.pi / m)
-    cs4 = np.zeros((m, 4))
-    np.cos(th, out=cs4[:, 0])
-    np.sin(th, out=cs4[:, 1])
-    cs4[:, 3] = 1.0
-    cs2 = np.ascontiguousarray(cs4[:, 0:2].T)
-    cs4.setflags(write=False)
+    cs3 = np.ones((m, 3))
+    np.cos(th, out=cs3[:, 0])
+    np.sin(th, out=cs3[:, 1])
+    cs2 = np.ascontiguousarray(cs3[:, 0:2].T)
+    cs3.setflags(write=False)
     cs2.setflags(write=False)
-    return cs4, cs2
+    return cs3, cs2
 
 
 # the default sampling (n_samples = 128, n_x <= 32), built once (read-only constants)
@@ -575,14 +574,25 @@ class _Problem:
     so the number of calls, not the arithmetic, sets the time.
     """
 
-    def __init__(self, x: FloatArray, perimeter: float, n_samples: int, beta: float) -> None:
+    def __init__(
+        self, x: FloatArray, centroid: FloatArray, perimeter: float, n_samples: int, beta: float
+    ) -> None:
         m = n_samples
         n = x.shape[0]
         self.n = n
         self.m = m
         self.perimeter = perimeter
-        self.xt = np.ascontiguousarray(x.T)  # (3, n)
-        self.cs4, self.cs2 = _sample_tables(m)
+        self.centroid = centroid
+        # keypoints about their centroid in homogeneous form, with half their square norm:
+        # rows (x, y, z, 1, ½|x|²), so that one (6, 5) product gives the keypoints in the
+        # ellipse frame and the score rows (module notes of _make_sample_tables)
+        xh = np.empty((5, n))
+        np.subtract(x.T, centroid[:, None], out=xh[0:3])
+        xh[3] = 1.0
+        np.einsum("ij,ij->j", xh[0:3], xh[0:3], out=xh[4])
+        xh[4] *= 0.5
+        self.xh = xh
+        self.cs3, self.cs2 = _sample_tables(m)
         self.wgrad = np.empty(m + n)
         self.wgrad[:m] = 1.0 / m
         self.wgrad[m:] = 1.0 / n
@@ -621,14 +631,31 @@ class _Problem:
         k *= math.exp(zeta)
         a = k * math.exp(eta)
         b = k * math.exp(-eta)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
+        cx, cy, cz = (c - self.centroid).tolist()
+        # p = Rᵀ(x − c) and ½|p|² = ½|x|² − c·x + ½|c|² (x, c about the centroid)
+        t0 = -(r00 * cx + r10 * cy + r20 * cz)
+        t1 = -(r01 * cx + r11 * cy + r21 * cz)
+        t2 = -(r02 * cx + r12 * cy + r22 * cz)
+        hc = -0.5 * (cx * cx + cy * cy + cz * cz)
+        mat = np.array(
+            [
+                r00, r10, r20, t0, 0.0,
+                r01, r11, r21, t1, 0.0,
+                r02, r12, r22, t2, 0.0,
+                a * r00, a * r10, a * r20, a * t0, 0.0,
+                b * r01, b * r11, b * r21, b * t1, 0.0,
+                cx, cy, cz, hc, -1.0,
+            ]
+        ).reshape(6, 5)  # fmt: skip
         buf = np.empty((14, big + n))
-        kp = buf[3:7, m:big]  # keypoints in the ellipse frame, then |p|² (row 6, scratch)
-        np.matmul(rot.T, self.xt - c[:, None], out=buf[3:6, m:big])
-        q = buf[3:6, m:big]
-        np.einsum("ij,ij->j", q, q, out=buf[6, m:big])
+        # keypoints in the ellipse frame (rows 3..5) and the score rows (a·p_x, b·p_y,
+        # −½|p|²) in rows 6..8, overwritten by the residuals below
+        kp = buf[3:9, m:big]
+        np.matmul(mat, self.xh, out=kp)
         # nearest keypoint of each sample: one (M, n) product and an argmax
-        score = (self.cs4 * np.array([a, b, 0.0, -0.5])) @ kp
-        np.take(kp, score.argmax(axis=1), axis=1, out=buf[3:7, :m])
+        score = self.cs3 @ kp[3:6]
+        np.take(kp[0:3], score.argmax(axis=1), axis=1, out=buf[3:6, :m])
         q2 = buf[3:5, m:big]  # (q_x, q_y)
         ab = np.array(((a,), (b,)))
         tan_scale = np.array(((-a,), (b,)))
@@ -933,7 +960,7 @@ def project_stable(
     # perimeter (shorter by a relative 4e-7) also satisfies it
     lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
     zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
-    prob = _Problem(xa, omega, n_samples, _BETA)
+    prob = _Problem(xa, centroid, omega, n_samples, _BETA)
     floor = 1e-9 * omega
 
     def _start(
