@@ -474,13 +474,12 @@ class StableProjection:
     __repr__ = summary_repr
 
 
-def _rotvec_matrix(w: FloatArray) -> FloatArray:
-    """Rotation matrix ``exp([w]×)`` (Rodrigues' formula).
+def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
+    """Rows of the rotation matrix ``exp([w]×)``, ``w = (x, y, z)`` (Rodrigues' formula).
 
-    Used in the hot loop instead of ``scipy.spatial.transform.Rotation`` whose per-call
-    overhead (~25 µs) is a tenth of the whole projection; tested against it.
+    Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
+    calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
     """
-    x, y, z = w.tolist()
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
         s, c1 = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
@@ -488,13 +487,29 @@ def _rotvec_matrix(w: FloatArray) -> FloatArray:
         th = math.sqrt(th2)
         s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
-    return np.array(
-        [
-            [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
-            [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
-            [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
-        ]
-    )
+    return [
+        [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
+        [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
+        [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
+    ]
+
+
+def _rotvec_matrix(w: FloatArray) -> FloatArray:
+    """Rotation matrix ``exp([w]×)`` of a rotation vector ``w`` (3,): :func:`_rotvec_rows`."""
+    x, y, z = w.tolist()
+    return np.array(_rotvec_rows(x, y, z))
+
+
+def _clip_center_rows(
+    c: list[float], centroid: list[float], radius: float
+) -> list[float]:
+    """``c`` moved radially into the closed ball of ``radius`` about ``centroid`` (C5)."""
+    dx, dy, dz = c[0] - centroid[0], c[1] - centroid[1], c[2] - centroid[2]
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if r > radius:
+        f = radius / r
+        return [centroid[0] + dx * f, centroid[1] + dy * f, centroid[2] + dz * f]
+    return c
 
 
 def _shape_scale(eta: float, perimeter: float) -> tuple[float, float]:
@@ -582,7 +597,7 @@ class _Problem:
         self.n = n
         self.m = m
         self.perimeter = perimeter
-        self.centroid = centroid
+        self.centroid_list: list[float] = centroid.tolist()
         # keypoints about their centroid in homogeneous form, with half their square norm:
         # rows (x, y, z, 1, ½|x|²), so that one (6, 5) product gives the keypoints in the
         # ellipse frame and the score rows (module notes of _make_sample_tables)
@@ -610,8 +625,8 @@ class _Problem:
 
     def evaluate(
         self,
-        c: FloatArray,
-        rot: FloatArray,
+        c: list[float],
+        rot: list[list[float]],
         eta: float,
         zeta: float,
         t: FloatArray | None,
@@ -620,7 +635,8 @@ class _Problem:
     ) -> _Eval:
         """Cost and the pieces the Gauss–Newton step needs at one iterate.
 
-        The ellipse has centre ``c``, axes ``R[:, 0], R[:, 1]``, log axis ratio ``η`` and
+        The ellipse has centre ``c`` and axes ``R[:, 0], R[:, 1]`` (plain floats: ``c`` a
+        3-list, ``R`` a list of rows), log axis ratio ``η`` and
         perimeter ``ω·e^ζ``.  ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the
         previous foot parameters (``None``: the radial guess ``atan2(a·y, b·x)``); each of
         the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.
@@ -631,8 +647,9 @@ class _Problem:
         k *= math.exp(zeta)
         a = k * math.exp(eta)
         b = k * math.exp(-eta)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
-        cx, cy, cz = (c - self.centroid).tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot
+        ox, oy, oz = self.centroid_list
+        cx, cy, cz = c[0] - ox, c[1] - oy, c[2] - oz
         # p = Rᵀ(x − c) and ½|p|² = ½|x|² − c·x + ½|c|² (x, c about the centroid)
         t0 = -(r00 * cx + r10 * cy + r20 * cz)
         t1 = -(r01 * cx + r11 * cy + r21 * cz)
@@ -794,16 +811,6 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
     return np.asarray(step, dtype=np.float64)
 
 
-def _clip_center(c: FloatArray, centroid: FloatArray, radius: float) -> FloatArray:
-    """``c`` moved radially into the closed ball of ``radius`` about ``centroid`` (C5)."""
-    d = c - centroid
-    r = math.sqrt(float(d @ d))
-    if r > radius:
-        out: FloatArray = centroid + d * (radius / r)
-        return out
-    return c
-
-
 def _canonical(
     c: FloatArray, rot: FloatArray, a: float, b: float, t: FloatArray
 ) -> tuple[Ellipse3D, FloatArray]:
@@ -963,14 +970,17 @@ def project_stable(
     prob = _Problem(xa, centroid, omega, n_samples, _BETA)
     floor = 1e-9 * omega
 
-    def _start(
-        c0: FloatArray, rot0: FloatArray, a0: float, b0: float
-    ) -> tuple[FloatArray, FloatArray, float, float, _Eval]:
+    centroid_l: list[float] = centroid.tolist()
+    # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
+    Start = tuple[list[float], list[list[float]], float, float, _Eval]
+
+    def _start(c0: FloatArray, rot0: FloatArray, a0: float, b0: float) -> Start:
         eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
-        c0 = _clip_center(c0, centroid, radius)
+        c0l = _clip_center_rows(c0.tolist(), centroid_l, radius)
+        rot0l: list[list[float]] = rot0.tolist()
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
-        return c0, rot0, eta0, zeta0, prob.evaluate(c0, rot0, eta0, zeta0, None, None, 1)
+        return c0l, rot0l, eta0, zeta0, prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1)
 
     c, rot, eta, zeta, ev = _start(*starts[0])
     for cand in starts[1:]:
@@ -1008,15 +1018,26 @@ def project_stable(
                 if pred <= tol * ev.cd:
                     stop = "converged (predicted decrease below tol)"
                     break
-            dc = step[0:3]
-            dpsi = step[3:6]
             s0, s1, s2, s3, s4, s5, deta, dzeta = step.tolist()
             # how far the step moves the curve (an in-plane turn moves a circle nowhere)
             move = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
             move += (abs(deta) * (1.0 + abs(ev.kappa)) + abs(dzeta)) * scale_len
             move += math.hypot(s3, s4) * scale_len + abs(s5) * abs(ev.a - ev.b)
-            c_new = _clip_center(c + rot @ dc, centroid, radius)
-            rot_new = rot @ _rotvec_matrix(dpsi)
+            # c ← c + R·δc (C5 by the radial clip), R ← R·exp([δψ]×)
+            c_new = _clip_center_rows(
+                [c[i] + rot[i][0] * s0 + rot[i][1] * s1 + rot[i][2] * s2 for i in range(3)],
+                centroid_l,
+                radius,
+            )
+            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows(s3, s4, s5)
+            rot_new = [
+                [
+                    ri0 * e00 + ri1 * e10 + ri2 * e20,
+                    ri0 * e01 + ri1 * e11 + ri2 * e21,
+                    ri0 * e02 + ri1 * e12 + ri2 * e22,
+                ]
+                for ri0, ri1, ri2 in rot
+            ]
             eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
             zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
             ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1)
@@ -1052,7 +1073,7 @@ def project_stable(
             message = "time budget exhausted"
             break
     # (Ellipse3D re-orthonormalises u, v: the accumulated rotation drifts by rounding only)
-    ellipse, t_fin = _canonical(c, rot, ev.a, ev.b, ev.t)
+    ellipse, t_fin = _canonical(np.array(c), np.array(rot), ev.a, ev.b, ev.t)
     x_out = _equal_arc_keypoints(ellipse, t_fin) if spacing == "arc" else ellipse.point_at(t_fin)
     ratio = ellipse.perimeter / omega
     dx, dy, dz = (ellipse.center - centroid).tolist()
