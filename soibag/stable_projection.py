@@ -604,17 +604,27 @@ class _Problem:
         xh = np.empty((5, n))
         np.subtract(x.T, centroid[:, None], out=xh[0:3])
         xh[3] = 1.0
-        np.einsum("ij,ij->j", xh[0:3], xh[0:3], out=xh[4])
+        sq = xh[0:3] * xh[0:3]
+        np.add.reduce(sq, axis=0, out=xh[4])
         xh[4] *= 0.5
         self.xh = xh
         self.cs3, self.cs2 = _sample_tables(m)
         self.wgrad = np.empty(m + n)
         self.wgrad[:m] = 1.0 / m
         self.wgrad[m:] = 1.0 / n
+        # two work buffers (see _Eval): an iterate and a trial step; row 2 is constant
+        self._bufs = (np.empty((14, m + 2 * n)), np.empty((14, m + 2 * n)))
+        for work in self._bufs:
+            work[2, : m + n] = 1.0
         self.keep = 1.0 - beta
         self.sqrt_keep = math.sqrt(1.0 - beta)
         self._eta = math.nan
         self._k = (math.nan, math.nan)
+
+    def buffer(self, avoid: _Eval | None) -> FloatArray:
+        """The work buffer that ``avoid``'s arrays do not live in."""
+        first, second = self._bufs
+        return second if avoid is not None and avoid.buf is first else first
 
     def scale(self, eta: float) -> tuple[float, float]:
         """``(k, κ)`` of :func:`_shape_scale` for ``χ = ω``, cached for the last ``η``."""
@@ -632,6 +642,7 @@ class _Problem:
         t: FloatArray | None,
         cs: FloatArray | None,
         newton_iters: int,
+        avoid: _Eval | None = None,
     ) -> _Eval:
         """Cost and the pieces the Gauss–Newton step needs at one iterate.
 
@@ -639,7 +650,9 @@ class _Problem:
         3-list, ``R`` a list of rows), log axis ratio ``η`` and
         perimeter ``ω·e^ζ``.  ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the
         previous foot parameters (``None``: the radial guess ``atan2(a·y, b·x)``); each of
-        the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.
+        the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.  The result
+        is written to the work buffer that ``avoid`` (an iterate still in use) does not
+        hold.
         """
         m, n = self.m, self.n
         big = m + n
@@ -665,11 +678,11 @@ class _Problem:
                 cx, cy, cz, hc, -1.0,
             ]
         ).reshape(6, 5)  # fmt: skip
-        buf = np.empty((14, big + n))
-        # keypoints in the ellipse frame (rows 3..5) and the score rows (a·p_x, b·p_y,
-        # −½|p|²) in rows 6..8, overwritten by the residuals below
-        kp = buf[3:9, m:big]
-        np.matmul(mat, self.xh, out=kp)
+        buf = self.buffer(avoid)
+        # keypoints in the ellipse frame (rows 0..2) and the score rows (a·p_x, b·p_y,
+        # −½|p|²) (rows 3..5); contiguous, so that both products below are BLAS calls
+        kp = mat @ self.xh
+        buf[3:6, m:big] = kp[0:3]
         # nearest keypoint of each sample: one (M, n) product and an argmax
         score = self.cs3 @ kp[3:6]
         np.take(kp[0:3], score.argmax(axis=1), axis=1, out=buf[3:6, :m])
@@ -703,12 +716,12 @@ class _Problem:
             np.sin(t, out=cs[1])
         np.multiply(self.cs2, ab, out=buf[0:2, :m])
         np.multiply(cs, ab, out=buf[0:2, m:big])
-        buf[2, :big] = 1.0
         res = buf[6:9, :big]
         np.subtract(buf[0:2, :big], buf[3:5, :big], out=res[0:2])
         np.negative(buf[5, :big], out=res[2])
-        dist = np.hypot(res[0], res[1])
-        np.hypot(dist, res[2], out=dist)
+        dist = res * res
+        dist = np.add.reduce(dist, axis=0)
+        np.sqrt(dist, out=dist)
         return _Eval(float(dist @ self.wgrad), a, b, kappa, t, cs, buf, dist)
 
     def system(self, ev: _Eval, floor: float) -> tuple[FloatArray, FloatArray]:
@@ -743,7 +756,9 @@ class _Problem:
         # scaling makes the product below carry (1 − β) on both correction sums)
         tcols = buf[:, big:]
         tcols[0:6] = buf[0:6, m:big]
-        np.multiply(ev.cs[::-1], np.array(((-ev.a,), (ev.b,))), out=tcols[6:8])
+        cs = ev.cs
+        np.multiply(cs[1], -ev.a, out=tcols[6])
+        np.multiply(cs[0], ev.b, out=tcols[7])
         tcols[8] = 0.0
         sd = np.empty(big + n)
         np.maximum(ev.dist, floor, out=sd[:big])
@@ -974,17 +989,20 @@ def project_stable(
     # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
     Start = tuple[list[float], list[list[float]], float, float, _Eval]
 
-    def _start(c0: FloatArray, rot0: FloatArray, a0: float, b0: float) -> Start:
+    def _start(
+        c0: FloatArray, rot0: FloatArray, a0: float, b0: float, avoid: _Eval | None
+    ) -> Start:
         eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
         c0l = _clip_center_rows(c0.tolist(), centroid_l, radius)
         rot0l: list[list[float]] = rot0.tolist()
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
-        return c0l, rot0l, eta0, zeta0, prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1)
+        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1, avoid)
+        return c0l, rot0l, eta0, zeta0, ev0
 
-    c, rot, eta, zeta, ev = _start(*starts[0])
+    c, rot, eta, zeta, ev = _start(*starts[0], None)
     for cand in starts[1:]:
-        other = _start(*cand)
+        other = _start(*cand, ev)
         if other[4].cd < ev.cd:
             c, rot, eta, zeta, ev = other
     mu = 1e-4  # Marquardt damping, relative to diag(H)
@@ -1040,7 +1058,7 @@ def project_stable(
             ]
             eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
             zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
-            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1)
+            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1, ev)
             if ev_new.cd <= ev.cd:
                 accepted = True
                 break
