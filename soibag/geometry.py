@@ -378,11 +378,16 @@ class Ellipse3D:
 
     def __post_init__(self, check: bool) -> None:
         if not check:
-            uu = np.asarray(self.u, dtype=np.float64)
-            uu = uu / math.sqrt(float(uu @ uu))
-            vv = np.asarray(self.v, dtype=np.float64)
-            vv = vv - float(vv @ uu) * uu
-            vv = vv / math.sqrt(float(vv @ vv))
+            # Gram–Schmidt on plain floats (a hot path: numpy calls on 3-vectors cost more)
+            ux, uy, uz = np.asarray(self.u, dtype=np.float64).tolist()
+            vx, vy, vz = np.asarray(self.v, dtype=np.float64).tolist()
+            nu = math.sqrt(ux * ux + uy * uy + uz * uz)
+            ux, uy, uz = ux / nu, uy / nu, uz / nu
+            d = vx * ux + vy * uy + vz * uz
+            vx, vy, vz = vx - d * ux, vy - d * uy, vz - d * uz
+            nv = math.sqrt(vx * vx + vy * vy + vz * vz)
+            uu = np.array((ux, uy, uz))
+            vv = np.array((vx / nv, vy / nv, vz / nv))
             cc = np.array(self.center, dtype=np.float64)
             for arr in (cc, uu, vv):
                 arr.setflags(write=False)
@@ -667,8 +672,7 @@ class Ellipse3D:
         theta -= resid
         np.cos(theta, out=cs[:, 0])
         np.sin(theta, out=sin_t)
-        basis = np.array((self.u, self.v))
-        basis *= ((a,), (b,))
+        basis = np.array((self.u * a, self.v * b))
         out: FloatArray = cs @ basis
         out += self.center
         return out

@@ -280,19 +280,19 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
 
     Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with ``a >= b`` and
     the major axis direction — or ``None`` when the fit degenerates (no real ellipse).
-    After one scatter matrix of the design, everything is 3×3 algebra on floats.
+    After one scatter matrix of the design, everything is 3×3 algebra on floats.  ``xy``
+    must be centred (as :func:`_plane` gives them): the fit works on ``xy`` scaled to
+    unit RMS radius about the origin.
     """
     npts = xy.shape[0]
-    mx, my = (np.add.reduce(xy, axis=0) * (1.0 / npts)).tolist()
-    # mean square radius about the mean, Σ|xy|²/N − |mean|² (the plane's xy are centred)
-    ms = float(np.vdot(xy, xy)) / npts - (mx * mx + my * my)
+    mx = my = 0.0
+    ms = float(np.vdot(xy, xy)) / npts  # mean square radius (about the centroid)
     if not ms > 0.0:
         return None
     scale = math.sqrt(ms)
     design = np.empty((npts, 6))
     z = design[:, 3:5]
-    np.subtract(xy, [mx, my], out=z)
-    z *= 1.0 / scale
+    np.multiply(xy, 1.0 / scale, out=z)
     design[:, 5] = 1.0
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
