@@ -616,6 +616,9 @@ class _Problem:
         self._bufs = (np.empty((14, m + 2 * n)), np.empty((14, m + 2 * n)))
         for work in self._bufs:
             work[2, : m + n] = 1.0
+            work[8, m + n :] = 0.0  # τ_z of the tangent columns
+        self._sd = np.empty(m + 2 * n)  # scratch of system(): norms and weights
+        self._wk = np.empty(m + 2 * n)
         self.keep = 1.0 - beta
         self.sqrt_keep = math.sqrt(1.0 - beta)
         self._eta = math.nan
@@ -759,8 +762,7 @@ class _Problem:
         cs = ev.cs
         np.multiply(cs[1], -ev.a, out=tcols[6])
         np.multiply(cs[0], ev.b, out=tcols[7])
-        tcols[8] = 0.0
-        sd = np.empty(big + n)
+        sd = self._sd
         np.maximum(ev.dist, floor, out=sd[:big])
         np.hypot(tcols[6], tcols[7], out=sd[big:])
         sd[big:] *= self.sqrt_keep
@@ -781,7 +783,7 @@ class _Problem:
         g /= sd
         grad: FloatArray = g[:, :big] @ self.wgrad
         tcols[0:6] = 0.0  # the moments below are over the distance columns only
-        wk = np.empty(big + n)
+        wk = self._wk
         np.divide(self.wgrad, sd[:big], out=wk[:big])
         wk[big:] = wk[m:big]
         prod = (buf * wk) @ buf.T
