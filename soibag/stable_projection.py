@@ -40,8 +40,15 @@ own frame; the ``JᵀJ`` sums (weighted moments) and both rank-one correction su
 blocks of one weighted product of a coordinate-major work array with itself, so an
 iteration is a few dozen numpy operations on arrays of ~200 columns — at ``n_x = 30`` the
 number of numpy calls, not the arithmetic, sets the time — with no scipy.optimize call
-(the 8×8 step goes straight to LAPACK ``gesv``).  Marquardt damping with step rejection
-handles the kinks of the Chamfer distance (pairings that switch).  The solver stops when
+(the 8×8 step goes straight to LAPACK ``gesv``; the keypoints' frame coordinates and the
+nearest-keypoint scores come from one small product, and the centre and rotation are
+updated on plain floats).  Marquardt damping with step rejection handles the kinks of the
+Chamfer distance (pairings that switch).  Convergence is linear, at a rate of ~0.2–0.5
+per iteration: the keypoint→ellipse term is a sum of *unsquared* distances, and at the
+optimum the ellipse typically passes through one or two keypoints (``‖r_i‖ = 0``, a kink
+of ``‖r_i‖``), which Newton-type steps approach only geometrically; the matrix above is
+within ~1 % of the exact Hessian of the smooth pieces, so second-order terms do not
+change that (the ellipse→keypoint term alone converges superlinearly).  The solver stops when
 the model's predicted decrease, the last step's decrease, or the decrease still to come
 at the observed linear rate (``d_k·r/(1 − r)``, ``r = d_k/d_{k−1}``, against a quarter of
 the tolerance) is below ``tol``.  The start is the closed-form fit on the least-squares
