@@ -183,6 +183,8 @@ class _Plane:
     """The least-squares plane of a point set, oriented by the points' winding."""
 
     centroid: FloatArray  # (3,)
+    centroid_list: list[float]  # the same, as floats
+    centred: FloatArray  # (N, 3) the points minus their centroid
     e1: list[float]  # major principal direction
     e2: list[float]  # in-plane, with e1 × e2 = n following the winding
     n: list[float]  # unit normal
@@ -223,7 +225,9 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
         e2x, e2y, e2z = -e2x, -e2y, -e2z
         xy[:, 1] *= -1.0
     n = [e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x]
-    return _Plane(centroid, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms)
+    return _Plane(
+        centroid, centroid.tolist(), centred, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms
+    )
 
 
 def _eig3_real(mat: list[list[float]]) -> list[tuple[float, list[float]]]:
@@ -397,26 +401,32 @@ def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
     if fit is None:
         raise ValueError("points are not fitted by an ellipse (the best conic is not one)")
     c, rot, a, b = fit
-    return Ellipse3D(c, a, b, rot[:, 0], rot[:, 1])
+    (ux, vx, _), (uy, vy, _), (uz, vz, _) = rot
+    return Ellipse3D(np.array(c), a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]))
+
+
+#: A start of the solver: centre (3 floats), rotation ``R = [u, v, n]`` as rows of floats,
+#: semi-axes ``a, b``.
+_Raw = tuple[list[float], list[list[float]], float, float]
 
 
 def _start_from_axes(
     plane: _Plane, cx: float, cy: float, dx: float, dy: float
-) -> tuple[FloatArray, FloatArray]:
-    """Centre (3,) and rotation ``R = [u, v, n]`` of an ellipse in the plane's coordinates.
+) -> tuple[list[float], list[list[float]]]:
+    """Centre and rotation rows ``R = [u, v, n]`` of an ellipse in the plane's coordinates.
 
     ``(cx, cy)`` is its centre and ``(dx, dy)`` the unit direction of its ``u`` axis, both
-    in ``(e1, e2)`` coordinates; ``v = n × u``.
+    in ``(e1, e2)`` coordinates; ``v = n × u``.  Plain floats (the solver's loop uses them).
     """
-    e1, e2, n = plane.e1, plane.e2, plane.n
-    u = [dx * e1[i] + dy * e2[i] for i in range(3)]
-    v = [n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]]
-    rot = np.array([[u[i], v[i], n[i]] for i in range(3)])
-    center = plane.centroid + np.array([cx * e1[i] + cy * e2[i] for i in range(3)])
-    return center, rot
+    (e1x, e1y, e1z), (e2x, e2y, e2z), (nx, ny, nz) = plane.e1, plane.e2, plane.n
+    ux, uy, uz = dx * e1x + dy * e2x, dx * e1y + dy * e2y, dx * e1z + dy * e2z
+    vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+    ox, oy, oz = plane.centroid_list
+    center = [ox + cx * e1x + cy * e2x, oy + cx * e1y + cy * e2y, oz + cx * e1z + cy * e2z]
+    return center, [[ux, vx, nx], [uy, vy, ny], [uz, vz, nz]]
 
 
-def _fit_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float] | None:
+def _fit_raw(plane: _Plane) -> _Raw | None:
     """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits."""
     fit = _fit_conic_2d(plane.xy)
     if fit is None:
@@ -426,7 +436,7 @@ def _fit_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float] | Non
     return center, rot, a, b
 
 
-def _pca_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float]:
+def _pca_raw(plane: _Plane) -> _Raw:
     """Principal-axes start ``(centroid, R, a, b)`` with ``a, b = √2·std`` along u, v."""
     ms = (plane.xy * plane.xy).mean(axis=0).tolist()
     a = math.sqrt(2.0 * ms[0])
@@ -597,19 +607,24 @@ class _Problem:
     """
 
     def __init__(
-        self, x: FloatArray, centroid: FloatArray, perimeter: float, n_samples: int, beta: float
+        self,
+        centred: FloatArray,
+        centroid: list[float],
+        perimeter: float,
+        n_samples: int,
+        beta: float,
     ) -> None:
         m = n_samples
-        n = x.shape[0]
+        n = centred.shape[0]
         self.n = n
         self.m = m
         self.perimeter = perimeter
-        self.centroid_list: list[float] = centroid.tolist()
+        self.centroid_list = centroid
         # keypoints about their centroid in homogeneous form, with half their square norm:
         # rows (x, y, z, 1, ½|x|²), so that one (6, 5) product gives the keypoints in the
         # ellipse frame and the score rows (module notes of _make_sample_tables)
         xh = np.empty((5, n))
-        np.subtract(x.T, centroid[:, None], out=xh[0:3])
+        xh[0:3] = centred.T
         xh[3] = 1.0
         sq = xh[0:3] * xh[0:3]
         np.add.reduce(sq, axis=0, out=xh[4])
@@ -980,31 +995,31 @@ def project_stable(
 
     # candidate starts: the closed-form fit (principal axes when it fails) and the warm
     # start; the solver starts from the one with the lower cost
-    starts: list[tuple[FloatArray, FloatArray, float, float]] = []
+    starts: list[_Raw] = []
     fit = _fit_raw(plane) if n >= 5 else None
     starts.append(fit if fit is not None else _pca_raw(plane))
     if init is not None:
+        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
         starts.append(
-            (np.array(init.center), np.column_stack([init.u, init.v, init.normal]), init.a, init.b)
+            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
         )
     # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
     # perimeter (shorter by a relative 4e-7) also satisfies it
     lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
     zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
-    prob = _Problem(xa, centroid, omega, n_samples, _BETA)
+    prob = _Problem(plane.centred, plane.centroid_list, omega, n_samples, _BETA)
     floor = 1e-9 * omega
 
-    centroid_l: list[float] = centroid.tolist()
+    centroid_l = plane.centroid_list
     # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
     Start = tuple[list[float], list[list[float]], float, float, _Eval]
 
     def _start(
-        c0: FloatArray, rot0: FloatArray, a0: float, b0: float, avoid: _Eval | None
+        c0: list[float], rot0l: list[list[float]], a0: float, b0: float, avoid: _Eval | None
     ) -> Start:
         eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
-        c0l = _clip_center_rows(c0.tolist(), centroid_l, radius)
-        rot0l: list[list[float]] = rot0.tolist()
+        c0l = _clip_center_rows(c0, centroid_l, radius)
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
         ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1, avoid)
         return c0l, rot0l, eta0, zeta0, ev0
