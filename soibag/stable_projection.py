@@ -405,6 +405,8 @@ def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
     return Ellipse3D(np.array(c), a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]))
 
 
+#: An evaluated start: centre, rotation rows, η, ζ and the evaluation.
+_Start = tuple[list[float], list[list[float]], float, float, "_Eval"]
 #: A start of the solver: centre (3 floats), rotation ``R = [u, v, n]`` as rows of floats,
 #: semi-axes ``a, b``.
 _Raw = tuple[list[float], list[list[float]], float, float]
@@ -851,15 +853,19 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
 
 
 def _canonical(
-    c: FloatArray, rot: FloatArray, a: float, b: float, t: FloatArray
+    c: list[float], rot: list[list[float]], a: float, b: float, t: FloatArray
 ) -> tuple[Ellipse3D, FloatArray]:
-    """Ellipse with ``a >= b`` and the foot parameters expressed for it."""
-    u = rot[:, 0]
-    v = rot[:, 1]
+    """Ellipse with ``a >= b`` and the foot parameters expressed for it.
+
+    ``c`` and the rows of ``R = [u, v, n]`` are plain floats, as the solver keeps them.
+    """
+    (ux, vx, _), (uy, vy, _), (uz, vz, _) = rot
+    center = np.array(c)
     if b > a:
         # swap axes, keep the normal: u' = v, v' = -u, θ' = θ - π/2
-        return Ellipse3D(c, b, a, v, -u, check=False), t - 0.5 * np.pi
-    return Ellipse3D(c, a, b, u, v, check=False), t
+        u_new, v_new = np.array([vx, vy, vz]), np.array([-ux, -uy, -uz])
+        return Ellipse3D(center, b, a, u_new, v_new, check=False), t - 0.5 * np.pi
+    return Ellipse3D(center, a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]), check=False), t
 
 
 def _equal_arc_keypoints(e: Ellipse3D, t_foot: FloatArray) -> FloatArray:
@@ -1012,11 +1018,10 @@ def project_stable(
 
     centroid_l = plane.centroid_list
     # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
-    Start = tuple[list[float], list[list[float]], float, float, _Eval]
 
     def _start(
         c0: list[float], rot0l: list[list[float]], a0: float, b0: float, avoid: _Eval | None
-    ) -> Start:
+    ) -> _Start:
         eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
         c0l = _clip_center_rows(c0, centroid_l, radius)
@@ -1115,7 +1120,7 @@ def project_stable(
             message = "time budget exhausted"
             break
     # (Ellipse3D re-orthonormalises u, v: the accumulated rotation drifts by rounding only)
-    ellipse, t_fin = _canonical(np.array(c), np.array(rot), ev.a, ev.b, ev.t)
+    ellipse, t_fin = _canonical(c, rot, ev.a, ev.b, ev.t)
     x_out = _equal_arc_keypoints(ellipse, t_fin) if spacing == "arc" else ellipse.point_at(t_fin)
     ratio = ellipse.perimeter / omega
     dx, dy, dz = (ellipse.center - centroid).tolist()
