@@ -40,8 +40,15 @@ own frame; the ``JᵀJ`` sums (weighted moments) and both rank-one correction su
 blocks of one weighted product of a coordinate-major work array with itself, so an
 iteration is a few dozen numpy operations on arrays of ~200 columns — at ``n_x = 30`` the
 number of numpy calls, not the arithmetic, sets the time — with no scipy.optimize call
-(the 8×8 step goes straight to LAPACK ``gesv``).  Marquardt damping with step rejection
-handles the kinks of the Chamfer distance (pairings that switch).  The solver stops when
+(the 8×8 step goes straight to LAPACK ``gesv``; the keypoints' frame coordinates and the
+nearest-keypoint scores come from one small product, and the centre and rotation are
+updated on plain floats).  Marquardt damping with step rejection handles the kinks of the
+Chamfer distance (pairings that switch).  Convergence is linear, at a rate of ~0.2–0.5
+per iteration: the keypoint→ellipse term is a sum of *unsquared* distances, and at the
+optimum the ellipse typically passes through one or two keypoints (``‖r_i‖ = 0``, a kink
+of ``‖r_i‖``), which Newton-type steps approach only geometrically; the matrix above is
+within ~1 % of the exact Hessian of the smooth pieces, so second-order terms do not
+change that (the ellipse→keypoint term alone converges superlinearly).  The solver stops when
 the model's predicted decrease, the last step's decrease, or the decrease still to come
 at the observed linear rate (``d_k·r/(1 − r)``, ``r = d_k/d_{k−1}``, against a quarter of
 the tolerance) is below ``tol``.  The start is the closed-form fit on the least-squares
@@ -176,6 +183,8 @@ class _Plane:
     """The least-squares plane of a point set, oriented by the points' winding."""
 
     centroid: FloatArray  # (3,)
+    centroid_list: list[float]  # the same, as floats
+    centred: FloatArray  # (N, 3) the points minus their centroid
     e1: list[float]  # major principal direction
     e2: list[float]  # in-plane, with e1 × e2 = n following the winding
     n: list[float]  # unit normal
@@ -216,7 +225,9 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
         e2x, e2y, e2z = -e2x, -e2y, -e2z
         xy[:, 1] *= -1.0
     n = [e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x]
-    return _Plane(centroid, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms)
+    return _Plane(
+        centroid, centroid.tolist(), centred, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms
+    )
 
 
 def _eig3_real(mat: list[list[float]]) -> list[tuple[float, list[float]]]:
@@ -280,19 +291,19 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
 
     Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with ``a >= b`` and
     the major axis direction — or ``None`` when the fit degenerates (no real ellipse).
-    After one scatter matrix of the design, everything is 3×3 algebra on floats.
+    After one scatter matrix of the design, everything is 3×3 algebra on floats.  ``xy``
+    must be centred (as :func:`_plane` gives them): the fit works on ``xy`` scaled to
+    unit RMS radius about the origin.
     """
     npts = xy.shape[0]
-    mx, my = (np.add.reduce(xy, axis=0) * (1.0 / npts)).tolist()
-    # mean square radius about the mean, Σ|xy|²/N − |mean|² (the plane's xy are centred)
-    ms = float(np.vdot(xy, xy)) / npts - (mx * mx + my * my)
+    mx = my = 0.0
+    ms = float(np.vdot(xy, xy)) / npts  # mean square radius (about the centroid)
     if not ms > 0.0:
         return None
     scale = math.sqrt(ms)
     design = np.empty((npts, 6))
     z = design[:, 3:5]
-    np.subtract(xy, [mx, my], out=z)
-    z *= 1.0 / scale
+    np.multiply(xy, 1.0 / scale, out=z)
     design[:, 5] = 1.0
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
@@ -390,26 +401,34 @@ def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
     if fit is None:
         raise ValueError("points are not fitted by an ellipse (the best conic is not one)")
     c, rot, a, b = fit
-    return Ellipse3D(c, a, b, rot[:, 0], rot[:, 1])
+    (ux, vx, _), (uy, vy, _), (uz, vz, _) = rot
+    return Ellipse3D(np.array(c), a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]))
+
+
+#: An evaluated start: centre, rotation rows, η, ζ and the evaluation.
+_Start = tuple[list[float], list[list[float]], float, float, "_Eval"]
+#: A start of the solver: centre (3 floats), rotation ``R = [u, v, n]`` as rows of floats,
+#: semi-axes ``a, b``.
+_Raw = tuple[list[float], list[list[float]], float, float]
 
 
 def _start_from_axes(
     plane: _Plane, cx: float, cy: float, dx: float, dy: float
-) -> tuple[FloatArray, FloatArray]:
-    """Centre (3,) and rotation ``R = [u, v, n]`` of an ellipse in the plane's coordinates.
+) -> tuple[list[float], list[list[float]]]:
+    """Centre and rotation rows ``R = [u, v, n]`` of an ellipse in the plane's coordinates.
 
     ``(cx, cy)`` is its centre and ``(dx, dy)`` the unit direction of its ``u`` axis, both
-    in ``(e1, e2)`` coordinates; ``v = n × u``.
+    in ``(e1, e2)`` coordinates; ``v = n × u``.  Plain floats (the solver's loop uses them).
     """
-    e1, e2, n = plane.e1, plane.e2, plane.n
-    u = [dx * e1[i] + dy * e2[i] for i in range(3)]
-    v = [n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]]
-    rot = np.array([[u[i], v[i], n[i]] for i in range(3)])
-    center = plane.centroid + np.array([cx * e1[i] + cy * e2[i] for i in range(3)])
-    return center, rot
+    (e1x, e1y, e1z), (e2x, e2y, e2z), (nx, ny, nz) = plane.e1, plane.e2, plane.n
+    ux, uy, uz = dx * e1x + dy * e2x, dx * e1y + dy * e2y, dx * e1z + dy * e2z
+    vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+    ox, oy, oz = plane.centroid_list
+    center = [ox + cx * e1x + cy * e2x, oy + cx * e1y + cy * e2y, oz + cx * e1z + cy * e2z]
+    return center, [[ux, vx, nx], [uy, vy, ny], [uz, vz, nz]]
 
 
-def _fit_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float] | None:
+def _fit_raw(plane: _Plane) -> _Raw | None:
     """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits."""
     fit = _fit_conic_2d(plane.xy)
     if fit is None:
@@ -419,7 +438,7 @@ def _fit_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float] | Non
     return center, rot, a, b
 
 
-def _pca_raw(plane: _Plane) -> tuple[FloatArray, FloatArray, float, float]:
+def _pca_raw(plane: _Plane) -> _Raw:
     """Principal-axes start ``(centroid, R, a, b)`` with ``a, b = √2·std`` along u, v."""
     ms = (plane.xy * plane.xy).mean(axis=0).tolist()
     a = math.sqrt(2.0 * ms[0])
@@ -474,13 +493,12 @@ class StableProjection:
     __repr__ = summary_repr
 
 
-def _rotvec_matrix(w: FloatArray) -> FloatArray:
-    """Rotation matrix ``exp([w]×)`` (Rodrigues' formula).
+def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
+    """Rows of the rotation matrix ``exp([w]×)``, ``w = (x, y, z)`` (Rodrigues' formula).
 
-    Used in the hot loop instead of ``scipy.spatial.transform.Rotation`` whose per-call
-    overhead (~25 µs) is a tenth of the whole projection; tested against it.
+    Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
+    calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
     """
-    x, y, z = w.tolist()
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
         s, c1 = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
@@ -488,13 +506,29 @@ def _rotvec_matrix(w: FloatArray) -> FloatArray:
         th = math.sqrt(th2)
         s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
-    return np.array(
-        [
-            [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
-            [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
-            [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
-        ]
-    )
+    return [
+        [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
+        [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
+        [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
+    ]
+
+
+def _rotvec_matrix(w: FloatArray) -> FloatArray:
+    """Rotation matrix ``exp([w]×)`` of a rotation vector ``w`` (3,): :func:`_rotvec_rows`."""
+    x, y, z = w.tolist()
+    return np.array(_rotvec_rows(x, y, z))
+
+
+def _clip_center_rows(
+    c: list[float], centroid: list[float], radius: float
+) -> list[float]:
+    """``c`` moved radially into the closed ball of ``radius`` about ``centroid`` (C5)."""
+    dx, dy, dz = c[0] - centroid[0], c[1] - centroid[1], c[2] - centroid[2]
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if r > radius:
+        f = radius / r
+        return [centroid[0] + dx * f, centroid[1] + dy * f, centroid[2] + dz * f]
+    return c
 
 
 def _shape_scale(eta: float, perimeter: float) -> tuple[float, float]:
@@ -541,20 +575,19 @@ class _Eval:
 
 
 def _make_sample_tables(m: int) -> tuple[FloatArray, FloatArray]:
-    """Rows ``(cos θ_j, sin θ_j, 0, 1)`` (M, 4) and ``(cos θ_j, sin θ_j)`` (2, M), read-only.
+    """Rows ``(cos θ_j, sin θ_j, 1)`` (M, 3) and ``(cos θ_j, sin θ_j)`` (2, M), read-only.
 
     The score of keypoint ``i`` for sample ``j`` is ``ℓ_j·p_i − ½|p_i|²`` (largest =
-    nearest): the first table scaled by ``(a, b, 0, −½)`` times ``(p_x, p_y, p_z, |p|²)``.
+    nearest): the first table times the rows ``(a·p_x, b·p_y, −½|p|²)``.
     """
     th = np.arange(m) * (2.0 * np.pi / m)
-    cs4 = np.zeros((m, 4))
-    np.cos(th, out=cs4[:, 0])
-    np.sin(th, out=cs4[:, 1])
-    cs4[:, 3] = 1.0
-    cs2 = np.ascontiguousarray(cs4[:, 0:2].T)
-    cs4.setflags(write=False)
+    cs3 = np.ones((m, 3))
+    np.cos(th, out=cs3[:, 0])
+    np.sin(th, out=cs3[:, 1])
+    cs2 = np.ascontiguousarray(cs3[:, 0:2].T)
+    cs3.setflags(write=False)
     cs2.setflags(write=False)
-    return cs4, cs2
+    return cs3, cs2
 
 
 # the default sampling (n_samples = 128, n_x <= 32), built once (read-only constants)
@@ -575,21 +608,50 @@ class _Problem:
     so the number of calls, not the arithmetic, sets the time.
     """
 
-    def __init__(self, x: FloatArray, perimeter: float, n_samples: int, beta: float) -> None:
+    def __init__(
+        self,
+        centred: FloatArray,
+        centroid: list[float],
+        perimeter: float,
+        n_samples: int,
+        beta: float,
+    ) -> None:
         m = n_samples
-        n = x.shape[0]
+        n = centred.shape[0]
         self.n = n
         self.m = m
         self.perimeter = perimeter
-        self.xt = np.ascontiguousarray(x.T)  # (3, n)
-        self.cs4, self.cs2 = _sample_tables(m)
+        self.centroid_list = centroid
+        # keypoints about their centroid in homogeneous form, with half their square norm:
+        # rows (x, y, z, 1, ½|x|²), so that one (6, 5) product gives the keypoints in the
+        # ellipse frame and the score rows (module notes of _make_sample_tables)
+        xh = np.empty((5, n))
+        xh[0:3] = centred.T
+        xh[3] = 1.0
+        sq = xh[0:3] * xh[0:3]
+        np.add.reduce(sq, axis=0, out=xh[4])
+        xh[4] *= 0.5
+        self.xh = xh
+        self.cs3, self.cs2 = _sample_tables(m)
         self.wgrad = np.empty(m + n)
         self.wgrad[:m] = 1.0 / m
         self.wgrad[m:] = 1.0 / n
+        # two work buffers (see _Eval): an iterate and a trial step; row 2 is constant
+        self._bufs = (np.empty((14, m + 2 * n)), np.empty((14, m + 2 * n)))
+        for work in self._bufs:
+            work[2, : m + n] = 1.0
+            work[8, m + n :] = 0.0  # τ_z of the tangent columns
+        self._sd = np.empty(m + 2 * n)  # scratch of system(): norms and weights
+        self._wk = np.empty(m + 2 * n)
         self.keep = 1.0 - beta
         self.sqrt_keep = math.sqrt(1.0 - beta)
         self._eta = math.nan
         self._k = (math.nan, math.nan)
+
+    def buffer(self, avoid: _Eval | None) -> FloatArray:
+        """The work buffer that ``avoid``'s arrays do not live in."""
+        first, second = self._bufs
+        return second if avoid is not None and avoid.buf is first else first
 
     def scale(self, eta: float) -> tuple[float, float]:
         """``(k, κ)`` of :func:`_shape_scale` for ``χ = ω``, cached for the last ``η``."""
@@ -600,20 +662,24 @@ class _Problem:
 
     def evaluate(
         self,
-        c: FloatArray,
-        rot: FloatArray,
+        c: list[float],
+        rot: list[list[float]],
         eta: float,
         zeta: float,
         t: FloatArray | None,
         cs: FloatArray | None,
         newton_iters: int,
+        avoid: _Eval | None = None,
     ) -> _Eval:
         """Cost and the pieces the Gauss–Newton step needs at one iterate.
 
-        The ellipse has centre ``c``, axes ``R[:, 0], R[:, 1]``, log axis ratio ``η`` and
+        The ellipse has centre ``c`` and axes ``R[:, 0], R[:, 1]`` (plain floats: ``c`` a
+        3-list, ``R`` a list of rows), log axis ratio ``η`` and
         perimeter ``ω·e^ζ``.  ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the
         previous foot parameters (``None``: the radial guess ``atan2(a·y, b·x)``); each of
-        the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.
+        the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.  The result
+        is written to the work buffer that ``avoid`` (an iterate still in use) does not
+        hold.
         """
         m, n = self.m, self.n
         big = m + n
@@ -621,14 +687,32 @@ class _Problem:
         k *= math.exp(zeta)
         a = k * math.exp(eta)
         b = k * math.exp(-eta)
-        buf = np.empty((14, big + n))
-        kp = buf[3:7, m:big]  # keypoints in the ellipse frame, then |p|² (row 6, scratch)
-        np.matmul(rot.T, self.xt - c[:, None], out=buf[3:6, m:big])
-        q = buf[3:6, m:big]
-        np.einsum("ij,ij->j", q, q, out=buf[6, m:big])
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot
+        ox, oy, oz = self.centroid_list
+        cx, cy, cz = c[0] - ox, c[1] - oy, c[2] - oz
+        # p = Rᵀ(x − c) and ½|p|² = ½|x|² − c·x + ½|c|² (x, c about the centroid)
+        t0 = -(r00 * cx + r10 * cy + r20 * cz)
+        t1 = -(r01 * cx + r11 * cy + r21 * cz)
+        t2 = -(r02 * cx + r12 * cy + r22 * cz)
+        hc = -0.5 * (cx * cx + cy * cy + cz * cz)
+        mat = np.array(
+            [
+                r00, r10, r20, t0, 0.0,
+                r01, r11, r21, t1, 0.0,
+                r02, r12, r22, t2, 0.0,
+                a * r00, a * r10, a * r20, a * t0, 0.0,
+                b * r01, b * r11, b * r21, b * t1, 0.0,
+                cx, cy, cz, hc, -1.0,
+            ]
+        ).reshape(6, 5)  # fmt: skip
+        buf = self.buffer(avoid)
+        # keypoints in the ellipse frame (rows 0..2) and the score rows (a·p_x, b·p_y,
+        # −½|p|²) (rows 3..5); contiguous, so that both products below are BLAS calls
+        kp = mat @ self.xh
+        buf[3:6, m:big] = kp[0:3]
         # nearest keypoint of each sample: one (M, n) product and an argmax
-        score = (self.cs4 * np.array([a, b, 0.0, -0.5])) @ kp
-        np.take(kp, score.argmax(axis=1), axis=1, out=buf[3:7, :m])
+        score = self.cs3 @ kp[3:6]
+        np.take(kp[0:3], score.argmax(axis=1), axis=1, out=buf[3:6, :m])
         q2 = buf[3:5, m:big]  # (q_x, q_y)
         ab = np.array(((a,), (b,)))
         tan_scale = np.array(((-a,), (b,)))
@@ -659,12 +743,12 @@ class _Problem:
             np.sin(t, out=cs[1])
         np.multiply(self.cs2, ab, out=buf[0:2, :m])
         np.multiply(cs, ab, out=buf[0:2, m:big])
-        buf[2, :big] = 1.0
         res = buf[6:9, :big]
         np.subtract(buf[0:2, :big], buf[3:5, :big], out=res[0:2])
         np.negative(buf[5, :big], out=res[2])
-        dist = np.hypot(res[0], res[1])
-        np.hypot(dist, res[2], out=dist)
+        dist = res * res
+        dist = np.add.reduce(dist, axis=0)
+        np.sqrt(dist, out=dist)
         return _Eval(float(dist @ self.wgrad), a, b, kappa, t, cs, buf, dist)
 
     def system(self, ev: _Eval, floor: float) -> tuple[FloatArray, FloatArray]:
@@ -699,9 +783,10 @@ class _Problem:
         # scaling makes the product below carry (1 − β) on both correction sums)
         tcols = buf[:, big:]
         tcols[0:6] = buf[0:6, m:big]
-        np.multiply(ev.cs[::-1], np.array(((-ev.a,), (ev.b,))), out=tcols[6:8])
-        tcols[8] = 0.0
-        sd = np.empty(big + n)
+        cs = ev.cs
+        np.multiply(cs[1], -ev.a, out=tcols[6])
+        np.multiply(cs[0], ev.b, out=tcols[7])
+        sd = self._sd
         np.maximum(ev.dist, floor, out=sd[:big])
         np.hypot(tcols[6], tcols[7], out=sd[big:])
         sd[big:] *= self.sqrt_keep
@@ -722,7 +807,7 @@ class _Problem:
         g /= sd
         grad: FloatArray = g[:, :big] @ self.wgrad
         tcols[0:6] = 0.0  # the moments below are over the distance columns only
-        wk = np.empty(big + n)
+        wk = self._wk
         np.divide(self.wgrad, sd[:big], out=wk[:big])
         wk[big:] = wk[m:big]
         prod = (buf * wk) @ buf.T
@@ -767,26 +852,20 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
     return np.asarray(step, dtype=np.float64)
 
 
-def _clip_center(c: FloatArray, centroid: FloatArray, radius: float) -> FloatArray:
-    """``c`` moved radially into the closed ball of ``radius`` about ``centroid`` (C5)."""
-    d = c - centroid
-    r = math.sqrt(float(d @ d))
-    if r > radius:
-        out: FloatArray = centroid + d * (radius / r)
-        return out
-    return c
-
-
 def _canonical(
-    c: FloatArray, rot: FloatArray, a: float, b: float, t: FloatArray
+    c: list[float], rot: list[list[float]], a: float, b: float, t: FloatArray
 ) -> tuple[Ellipse3D, FloatArray]:
-    """Ellipse with ``a >= b`` and the foot parameters expressed for it."""
-    u = rot[:, 0]
-    v = rot[:, 1]
+    """Ellipse with ``a >= b`` and the foot parameters expressed for it.
+
+    ``c`` and the rows of ``R = [u, v, n]`` are plain floats, as the solver keeps them.
+    """
+    (ux, vx, _), (uy, vy, _), (uz, vz, _) = rot
+    center = np.array(c)
     if b > a:
         # swap axes, keep the normal: u' = v, v' = -u, θ' = θ - π/2
-        return Ellipse3D(c, b, a, v, -u, check=False), t - 0.5 * np.pi
-    return Ellipse3D(c, a, b, u, v, check=False), t
+        u_new, v_new = np.array([vx, vy, vz]), np.array([-ux, -uy, -uz])
+        return Ellipse3D(center, b, a, u_new, v_new, check=False), t - 0.5 * np.pi
+    return Ellipse3D(center, a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]), check=False), t
 
 
 def _equal_arc_keypoints(e: Ellipse3D, t_foot: FloatArray) -> FloatArray:
@@ -922,32 +1001,37 @@ def project_stable(
 
     # candidate starts: the closed-form fit (principal axes when it fails) and the warm
     # start; the solver starts from the one with the lower cost
-    starts: list[tuple[FloatArray, FloatArray, float, float]] = []
+    starts: list[_Raw] = []
     fit = _fit_raw(plane) if n >= 5 else None
     starts.append(fit if fit is not None else _pca_raw(plane))
     if init is not None:
+        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
         starts.append(
-            (np.array(init.center), np.column_stack([init.u, init.v, init.normal]), init.a, init.b)
+            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
         )
     # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
     # perimeter (shorter by a relative 4e-7) also satisfies it
     lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
     zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
-    prob = _Problem(xa, omega, n_samples, _BETA)
+    prob = _Problem(plane.centred, plane.centroid_list, omega, n_samples, _BETA)
     floor = 1e-9 * omega
 
+    centroid_l = plane.centroid_list
+    # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
+
     def _start(
-        c0: FloatArray, rot0: FloatArray, a0: float, b0: float
-    ) -> tuple[FloatArray, FloatArray, float, float, _Eval]:
+        c0: list[float], rot0l: list[list[float]], a0: float, b0: float, avoid: _Eval | None
+    ) -> _Start:
         eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
-        c0 = _clip_center(c0, centroid, radius)
+        c0l = _clip_center_rows(c0, centroid_l, radius)
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
-        return c0, rot0, eta0, zeta0, prob.evaluate(c0, rot0, eta0, zeta0, None, None, 1)
+        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1, avoid)
+        return c0l, rot0l, eta0, zeta0, ev0
 
-    c, rot, eta, zeta, ev = _start(*starts[0])
+    c, rot, eta, zeta, ev = _start(*starts[0], None)
     for cand in starts[1:]:
-        other = _start(*cand)
+        other = _start(*cand, ev)
         if other[4].cd < ev.cd:
             c, rot, eta, zeta, ev = other
     mu = 1e-4  # Marquardt damping, relative to diag(H)
@@ -981,18 +1065,29 @@ def project_stable(
                 if pred <= tol * ev.cd:
                     stop = "converged (predicted decrease below tol)"
                     break
-            dc = step[0:3]
-            dpsi = step[3:6]
             s0, s1, s2, s3, s4, s5, deta, dzeta = step.tolist()
             # how far the step moves the curve (an in-plane turn moves a circle nowhere)
             move = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
             move += (abs(deta) * (1.0 + abs(ev.kappa)) + abs(dzeta)) * scale_len
             move += math.hypot(s3, s4) * scale_len + abs(s5) * abs(ev.a - ev.b)
-            c_new = _clip_center(c + rot @ dc, centroid, radius)
-            rot_new = rot @ _rotvec_matrix(dpsi)
+            # c ← c + R·δc (C5 by the radial clip), R ← R·exp([δψ]×)
+            c_new = _clip_center_rows(
+                [c[i] + rot[i][0] * s0 + rot[i][1] * s1 + rot[i][2] * s2 for i in range(3)],
+                centroid_l,
+                radius,
+            )
+            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows(s3, s4, s5)
+            rot_new = [
+                [
+                    ri0 * e00 + ri1 * e10 + ri2 * e20,
+                    ri0 * e01 + ri1 * e11 + ri2 * e21,
+                    ri0 * e02 + ri1 * e12 + ri2 * e22,
+                ]
+                for ri0, ri1, ri2 in rot
+            ]
             eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
             zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
-            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1)
+            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1, ev)
             if ev_new.cd <= ev.cd:
                 accepted = True
                 break
