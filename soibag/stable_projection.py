@@ -61,6 +61,24 @@ with
   parametric angle ``θ`` — the paper's eq36 sampling with fewer points (default
   ``max(128, 4·n_x)`` instead of 2000; the benchmark scores every answer with the paper's
   2000 points, :func:`projection_cost`, and the two agree to ~1 %).
+
+Other formulations, measured and not adopted
+--------------------------------------------
+Measured on the benchmark's ten saddled rims at ``n_x = 30``, all in one process, with
+SciPy's default-``ftol`` SLSQP reference at 168 ms median.  This solver took 0.797 ms
+(211×).  The closed-form start alone, with no iteration, took 0.316 ms (533×), at up to
+1.024× the reference's ``J2`` (1.037× on 30 more rims) but up to 3.6 mm from the optimum.
+One Gauss–Newton step without the convergence check took 0.496 ms (339×); one step and the
+check took 0.567 ms (297×).  Minimising the pseudo-Huber distance ``√(‖r‖² + δ²)`` instead,
+with ``δ`` 0.1–1 × the fit's Chamfer distance and ``β = 0``, still took a median of 2–2.5
+iterations, with a tail of 4–7; its time was 0.67–0.87× of this solver's, at ``J2`` up to
+1.003–1.018× the reference's.  Squared distances took 4 iterations, because the
+sample→keypoint pairings switch and make that term piecewise smooth too; its time was
+0.95× of this solver's, at ``J2`` up to 1.024×.  Using 16 to 128 samples changes the time
+by less than 3 %: what sets it is the number of numpy calls, about 55 µs per evaluation
+and 65 µs per Gauss–Newton system.  So 500× the reference (about 0.31 ms) costs less than
+the start plus a single iteration in this design, and changing the cost alone cannot
+reach it.
 """
 
 from __future__ import annotations
