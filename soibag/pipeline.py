@@ -1093,7 +1093,7 @@ class BaggingController:
         if plan is None:  # pragma: no cover - step() plans first
             raise ControlFault("no plan")
         cfg = self.config
-        G = self._aligned(plan.waypoints, x) + self._offset
+        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
         K = G.shape[0]
         remaining = _mean_distance(x, G[self.index :])
         if float(remaining.min()) > cfg.replan_distance:
@@ -1105,7 +1105,7 @@ class BaggingController:
             self.n_replans += 1
             logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
             plan = self.plan(x)
-            G = self._aligned(plan.waypoints, x) + self._offset
+            G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
             K = G.shape[0]
             remaining = _mean_distance(x, G)
         near = int(np.argmin(remaining[: cfg.lookahead + 1]))
@@ -1121,8 +1121,7 @@ class BaggingController:
         low_goal: FloatArray | None = None
         cap = K - 1
         if cfg.encircle_fraction is not None and not self.encircles:
-            zb = float(self._bottom[:, 2].min())
-            ceiling = zb - float(x[:, 2].max() - x[:, 2].mean()) - cfg.encircle_clearance
+            ceiling = self._ceiling(x)
             xd = G[plan.pre_bagging.shape[0] - 1]
             low_goal = xd + np.array([0.0, 0.0, min(0.0, ceiling - float(xd[:, 2].mean()))])
             above = np.nonzero(G[:, :, 2].mean(axis=1) > ceiling)[0]
@@ -1183,6 +1182,37 @@ class BaggingController:
             self._maybe_lift()
             goal = G[-1] + np.array([0.0, 0.0, self.lift])
         return np.repeat(goal[None], self.horizon, axis=0)
+
+    def _ceiling(self, x: FloatArray) -> float:
+        """Mean height at which the rim's highest point is encircle_clearance under the bottom."""
+        zb = float(self._bottom[:, 2].min())
+        return zb - float(x[:, 2].max() - x[:, 2].mean()) - self.config.encircle_clearance
+
+    def _vertical_rise(self, G: FloatArray, x: FloatArray) -> FloatArray:
+        """``G`` with its pre-bagging waypoints above the gate's ceiling replaced by ``x†``.
+
+        The planned pre-bagging stage interpolates shape, position and height together,
+        so from an off-centre start its last waypoints under the object still carry part
+        of the start's horizontal offset (a centimetre or more).  The gate holds the rim
+        at ``x†`` lowered to the ceiling; a rim released from there to those waypoints is
+        pulled sideways as it rises and loses the clearance it was released with.  Above
+        the ceiling the rim therefore rises vertically into ``x†``: each such waypoint is
+        ``x†`` lowered to the waypoint's mean height.
+        """
+        plan = self.plan_result
+        if self.config.encircle_fraction is None or plan is None:
+            return G
+        n_pre = plan.pre_bagging.shape[0]
+        heights = G[: n_pre - 1, :, 2].mean(axis=1)
+        rise = np.nonzero(heights > self._ceiling(x))[0]
+        if rise.size == 0:
+            return G
+        xd = G[n_pre - 1]
+        out = G.copy()
+        out[rise] = xd[None] + np.array([0.0, 0.0, 1.0]) * (
+            heights[rise] - float(xd[:, 2].mean())
+        )[:, None, None]
+        return out
 
     def _check_agreement(self, x: FloatArray) -> None:
         # trust-region style ratio: realised over predicted improvement of the last
