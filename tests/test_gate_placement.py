@@ -155,3 +155,95 @@ def test_judge_bagging_enclose_margin_by_hand() -> None:
         judge_bagging(rim, v, gamma=0.05, enclose_margin=-0.001)
     with pytest.raises(ValueError, match="enclose_margin"):
         LoopConfig(enclose_margin=float("nan"))
+
+
+# ------------------------------------------------- the rise through the gate is vertical
+
+BOX = catalogue()["coffee_box"]
+
+
+def _diagonal_plan(zb: float, centre: np.ndarray, n_pre: int = 16) -> SOIPlan:
+    # what the planner gives from an off-centre start: pre-bagging interpolates the
+    # position and the height together, so it reaches x† (at the bottom plane) obliquely
+    xd = ellipse(0.11, 0.09, z=zb) + np.array([centre[0], centre[1], 0.0])
+    x0 = xd + np.array([0.06, 0.04, -0.15])
+    s = np.linspace(0.0, 1.0, n_pre)[:, None, None]
+    pre = (1.0 - s) * x0[None] + s * xd[None]
+    up = np.array([0.0, 0.0, 0.025])
+    bag = np.stack([xd + k * up for k in range(3)])
+    return SOIPlan(
+        pre_bagging=pre,
+        bagging=bag,
+        waypoints=np.concatenate([pre, bag[1:]]),
+        success=True,
+        time_s=0.0,
+    )
+
+
+def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
+    # the regression (coffee box, bagging_start seed 1003 of the closed_loop kernel; the
+    # gate chatter of grapefruit seed 1734663679): the planned approach to x† is oblique,
+    # so the waypoints just under the object still carry part of the start's offset; a
+    # rim the gate released there was pulled 1-1.5 cm sideways as it rose, lost the few
+    # mm of clearance the gate opened with, and the gate shut again, over and over.
+    # Reference by hand: every pre-bagging waypoint whose mean height lies above the
+    # ceiling zb − (max z − mean z of the rim) − encircle_clearance is x† lowered to that
+    # height; the others, and the bagging stage, are the planned waypoints.
+    cfg = LoopConfig(realign_targets=False)
+    bc = BaggingController(BaggingTask(BOX, 0.68), config=cfg)
+    zb = float(BOX.bottom_vertices()[:, 2].min())
+    centre = BOX.bottom_vertices()[:, :2].mean(axis=0)
+    plan = _diagonal_plan(zb, centre)
+    bc.plan_result = plan
+    # a tilted rim (spread 4 cm above its mean) held centred 6 cm under the bottom,
+    # clearing the box's outline by ~4 cm: the gate opens
+    t = 2 * np.pi * np.arange(32) / 32
+    x = np.column_stack(
+        [centre[0] + 0.11 * np.cos(t), centre[1] + 0.09 * np.sin(t), zb - 0.06 + 0.04 * np.cos(t)]
+    )
+    bc.index = 9
+    targets = bc._targets(x)
+    assert bc.encircles
+    ceiling = zb - 0.04 - cfg.encircle_clearance
+    W = plan.waypoints
+    xd = plan.pre_bagging[-1]
+    n_pre = plan.pre_bagging.shape[0]
+    expected = []
+    for i in range(bc.index + 1, bc.index + 1 + targets.shape[0]):
+        i = min(i, W.shape[0] - 1)
+        h = float(W[i, :, 2].mean())
+        if i < n_pre - 1 and h > ceiling:
+            expected.append(xd + np.array([0.0, 0.0, h - zb]))
+        else:
+            expected.append(W[i])
+    np.testing.assert_allclose(targets, np.stack(expected), atol=1e-12)
+    # the test bites: some target is in the rise, and its planned waypoint is off-centre
+    # by more than the clearance a gate opens with
+    rise = [
+        i for i in range(bc.index + 1, n_pre - 1) if float(W[i, :, 2].mean()) > ceiling
+    ]
+    assert rise and rise[0] <= bc.index + targets.shape[0]
+    off = np.linalg.norm(W[rise[0], :, :2].mean(axis=0) - centre)
+    assert off > 0.008
+    # with the gate off the loop follows the plan as planned
+    bc2 = BaggingController(
+        BaggingTask(BOX, 0.68), config=LoopConfig(realign_targets=False, encircle_fraction=None)
+    )
+    bc2.plan_result = plan
+    bc2.index = 9
+    got = bc2._targets(x)
+    idx = np.minimum(np.arange(bc2.index + 1, bc2.index + 1 + got.shape[0]), W.shape[0] - 1)
+    np.testing.assert_allclose(got, W[idx], atol=1e-12)
+
+
+def test_closed_loop_kernel_coffee_bag_3_bags() -> None:
+    # the kernel's bag 3 of the coffee box (start and bag from seed 1003, camera noise
+    # and planner from 3): before the vertical rise the gate chattered, the Broyden
+    # estimate came out of it with the wrong sign of the rim's width against the grasps'
+    # separation (the plant narrows 4-7 mm per cm, Ĵ said +0.2-0.5 mm), the grasps went
+    # to their distance limit and the rim, 2 mm clear at the goal, was lowered again
+    from soibag.benchmarks.closed_loop import closed_loop_trial
+
+    out = closed_loop_trial(BOX, 3, "mpc", start_seed=1003)
+    assert out.success, out.reason
+    assert out.truth  # the simulator's ground truth agrees
