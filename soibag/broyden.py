@@ -33,6 +33,7 @@ from soibag._validate import (
 )
 from soibag.errors import RobotError
 from soibag.hardware.protocols import DualArm
+from soibag.hardware.safety import SafetyLimits, saturate
 
 __all__ = [
     "DEFAULT_PROBE_STEP",
@@ -224,6 +225,7 @@ def probe_jacobian(
     min_motion: float = 0.5,
     return_tol: float = 1e-6,
     max_return_steps: int = 10,
+    limits: SafetyLimits | None = None,
 ) -> FloatArray:
     """The initial Jacobian ``Ĵ_0`` from small ± motions of each degree of freedom.
 
@@ -254,6 +256,13 @@ def probe_jacobian(
         1e-6 m or rad).
     max_return_steps : int, optional
         Corrective steps allowed to get back to the start (default 10).
+    limits : SafetyLimits, optional
+        The per-period limits of the loop's own commands: every probe, undo and return
+        motion passes through :func:`~soibag.hardware.safety.saturate` first, so a
+        probe never moves an arm further in one period than a command may, nor pulls
+        the grasps past their distance limit.  A probe cut short on one side gives a
+        one-sided difference (the slope uses the measured poses); default None sends
+        the motions as they are (an arm that saturates itself).
 
     Returns
     -------
@@ -273,8 +282,10 @@ def probe_jacobian(
         A bad ``step`` or an observation that is not a finite ``(n_x, 3)`` ring (or
         changes size).
     RobotError
-        A probe motion that was not executed, or an arm that does not return to its
-        start.  On any error the arm is stopped (``arm.stop()``) before it propagates.
+        A probe motion that was not executed, the limits leaving less than
+        ``min_motion · s_k`` of motion along entry ``k`` in both directions together,
+        or an arm that does not return to its start.  On any error the arm is stopped
+        (``arm.stop()``) before it propagates.
     """
     if not isinstance(arm, DualArm):
         raise TypeError(f"arm must implement DualArm, got {type(arm).__name__}")
@@ -290,6 +301,15 @@ def probe_jacobian(
     min_motion = check_unit_interval(min_motion, "min_motion")
     return_tol = check_positive(return_tol, "return_tol")
     max_return_steps = check_int(max_return_steps, "max_return_steps", minimum=0)
+    if limits is not None and not isinstance(limits, SafetyLimits):
+        raise TypeError(f"limits must be a SafetyLimits or None, got {type(limits).__name__}")
+
+    def send(u: FloatArray) -> FloatArray:
+        if limits is not None:
+            u = saturate(u, limits, check_array(arm.poses(), "arm.poses()", shape=(12,)))
+        arm.step(u)
+        return u
+
     try:
         r0 = check_array(arm.poses(), "arm.poses()", shape=(12,)).copy()
         n_x = _observe(observe, None, settle).size // 3
@@ -298,20 +318,27 @@ def probe_jacobian(
             e = np.zeros(12)
             e[k] = s[k]
             samples: list[tuple[FloatArray, float]] = []
+            allowed = 0.0  # the motion along k the limits let through, both sides
             for sign in (1.0, -1.0):
-                arm.step(sign * e)
+                u = send(sign * e)
+                allowed += sign * float(u[k])
                 r = check_array(arm.poses(), "arm.poses()", shape=(12,))
                 samples.append((_observe(observe, n_x, settle), float(r[k])))
-                arm.step(-sign * e)
+                send(-u)
             (xp, rp), (xm, rm) = samples
             moved = rp - rm
-            if not moved >= min_motion * 2.0 * s[k]:
+            if not allowed >= min_motion * s[k]:
                 raise RobotError(
-                    f"probe of pose entry {k} moved {moved:.3g} instead of {2.0 * s[k]:.3g}: "
+                    f"probe of pose entry {k}: the safety limits allow only {allowed:.3g} "
+                    f"of motion (the probe asks {2.0 * s[k]:.3g})"
+                )
+            if not moved >= min_motion * allowed:
+                raise RobotError(
+                    f"probe of pose entry {k} moved {moved:.3g} instead of {allowed:.3g}: "
                     "the arm refused or saturated it (lower step or check the limits)"
                 )
             J[:, k] = (xp - xm) / moved
-        _return_to(arm, r0, s, return_tol, max_return_steps)
+        _return_to(send, arm, r0, s, return_tol, max_return_steps)
     except BaseException:
         arm.stop()
         raise
@@ -319,13 +346,20 @@ def probe_jacobian(
     return J
 
 
-def _return_to(arm: DualArm, r0: FloatArray, s: FloatArray, tol: float, max_steps: int) -> None:
-    """Step the arm back to ``r0`` in moves no larger than the probe steps."""
+def _return_to(
+    send: Callable[[FloatArray], FloatArray],
+    arm: DualArm,
+    r0: FloatArray,
+    s: FloatArray,
+    tol: float,
+    max_steps: int,
+) -> None:
+    """Step the arm back to ``r0`` in moves no larger than the probe steps (``send``)."""
     for _ in range(max_steps):
         err = r0 - check_array(arm.poses(), "arm.poses()", shape=(12,))
         if float(np.max(np.abs(err))) <= tol:
             return
-        arm.step(np.clip(err, -s, s))
+        send(np.clip(err, -s, s))
     off = float(np.max(np.abs(r0 - check_array(arm.poses(), "arm.poses()", shape=(12,)))))
     if off > tol:
         raise RobotError(

@@ -1739,7 +1739,7 @@ def run_bagging(
         emit(header)
         t0 = time.perf_counter()
         probe = np.tile(np.r_[[cfg.probe_translation] * 3, [cfg.probe_rotation] * 3], 2)
-        J0 = probe_jacobian(arm, observe_now, step=probe)
+        J0 = probe_jacobian(arm, observe_now, step=probe, limits=bc.limits)
         bc.set_jacobian(J0)
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -1766,7 +1766,7 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe))
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue

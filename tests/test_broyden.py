@@ -237,3 +237,68 @@ def test_probe_bad_arguments() -> None:
     with pytest.raises(ValueError, match="step"):
         probe_jacobian(arm, arm.observe, step=np.ones(11))
     assert len(DEFAULT_PROBE_STEP) == 12
+
+
+class RecordingArm(LinearArm):
+    """A LinearArm that keeps every command with the pose it was sent from."""
+
+    def __init__(self, J: np.ndarray, x0: np.ndarray, r0: np.ndarray) -> None:
+        super().__init__(J, x0)
+        self.r0 = r0.copy()
+        self.r = r0.copy()
+        self.sent: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def step(self, u: np.ndarray) -> None:
+        self.sent.append((np.asarray(u, dtype=float).copy(), self.r.copy()))
+        super().step(u)
+
+
+def test_probe_respects_the_loops_limits_at_the_grasp_distance_limit() -> None:
+    # the safety gap: the probe's ±5 mm motions bypassed the saturation of the loop's
+    # commands, so a re-probe with the grasps at their distance limit pulled them past
+    # it.  With limits every motion is saturated; on a linear plant the one-sided
+    # difference of a probe cut short is still the exact slope.
+    from soibag.hardware.safety import SafetyLimits
+
+    rng = np.random.default_rng(9)
+    J = rng.normal(size=(3 * N_X, 12))
+    limits = SafetyLimits(max_translation_step=0.01, max_rotation_step=0.05,
+                          max_grasp_distance=0.30)
+    r0 = np.zeros(12)
+    # 0.1 mm inside the distance limit, where the loop's grasp guard leaves them: a 5 mm
+    # sideways probe lengthens the distance by 0.005² / 0.6 ≈ 42 µm, which passes
+    r0[0:3] = [-0.14995, 0.0, 0.4]
+    r0[6:9] = [0.14995, 0.0, 0.4]
+    arm = RecordingArm(J, rng.normal(size=(N_X, 3)), r0)
+    got = probe_jacobian(arm, arm.observe, limits=limits)
+    np.testing.assert_allclose(got, J, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(arm.poses(), r0, rtol=0, atol=1e-12)
+    assert arm.sent  # every motion, probe, undo or return, within the limits
+    for u, r in arm.sent:
+        assert limits.violations(u, r) == []
+    def widest(a: RecordingArm) -> float:
+        return max(float(np.linalg.norm((r + u)[6:9] - (r + u)[0:3])) for u, r in a.sent)
+
+    # the outward probes along the grasp axis were cut to the 0.1 mm left (one-sided)
+    assert widest(arm) <= 0.30
+    # without the limits the same probe pulls the grasps ~5 mm past the limit
+    bare = RecordingArm(J, rng.normal(size=(N_X, 3)), r0)
+    probe_jacobian(bare, bare.observe)
+    assert any(limits.violations(u, r) for u, r in bare.sent)
+    assert widest(bare) == pytest.approx(0.3049, abs=1e-6)
+
+
+def test_probe_limits_leaving_no_room_raise() -> None:
+    from soibag.hardware.safety import SafetyLimits
+
+    rng = np.random.default_rng(10)
+    arm = LinearArm(rng.normal(size=(3 * N_X, 12)), rng.normal(size=(N_X, 3)))
+    # a step limit of 1 mm lets through 2 mm of a 10 mm (±5 mm) probe: below half a step
+    limits = SafetyLimits(max_translation_step=0.001, max_rotation_step=0.05,
+                          max_grasp_distance=1.0, min_grasp_distance=0.0)
+    arm.r = arm.r0 = np.r_[0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.2, 0.0, 0.4, 0.0, 0.0, 0.0]
+    with pytest.raises(RobotError, match="safety limits allow only"):
+        probe_jacobian(arm, arm.observe, limits=limits)
+    assert arm.stopped == 1
+    with pytest.raises(TypeError, match="limits"):
+        probe_jacobian(arm, arm.observe, limits=object())  # type: ignore[arg-type]
