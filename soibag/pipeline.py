@@ -208,7 +208,11 @@ class LoopConfig:
         then it is held below the object:
         waypoints are not followed past the height where the rim's highest point (its
         tracked spread above its mean height) would come within ``encircle_clearance``
-        of the bottom, and there its target is ``x†`` lowered to that height.  A rim that
+        of the bottom, and there its target is ``x†`` lowered to that height; above that
+        height the rim rises vertically into ``x†`` (every pre-bagging waypoint of ``G``
+        whose mean height lies above it is ``x†`` lowered to that waypoint's height: the
+        planned approach from an off-centre start is oblique and would pull the rim
+        sideways out of the clearance it was released with).  A rim that
         stops improving there for ``stall_steps`` steps gets that target shifted
         horizontally so its centroid is where the rim's own tracked shape would clear the
         outline most (:func:`encircle_placement`; the rest of ``G`` is shifted by the
@@ -692,11 +696,11 @@ class BaggingController:
     A robot stack drives it from its own loop::
 
         bc = BaggingController(task)
-        bc.set_jacobian(probe_jacobian(arm, observe))   # or any initial estimate
+        bc.set_jacobian(probe_jacobian(arm, observe, limits=bc.limits))  # or any estimate
         while not bc.finished:
             u = bc.step(cloud, arm.poses())              # raises ControlFault on bad data
             if bc.wants_probe:                           # the estimate stopped predicting
-                bc.offer_jacobian(probe_jacobian(arm, observe))
+                bc.offer_jacobian(probe_jacobian(arm, observe, limits=bc.limits))
                 continue                                 # u came from the old estimate
             arm.step(u)
 
