@@ -1201,11 +1201,12 @@ class BaggingController:
         at ``x†`` lowered to the ceiling; a rim released from there to those waypoints is
         pulled sideways as it rises and loses the clearance it was released with.  Above
         the ceiling the rim therefore rises vertically into ``x†``: each such waypoint is
-        ``x†`` lowered to the waypoint's mean height.
+        ``x†`` lowered to the waypoint's mean height.  Only for a controller that follows
+        the path; the static-goal baselines get ``x†`` and ``x*`` themselves.
         """
         plan = self.plan_result
-        if self.config.encircle_fraction is None or plan is None:
-            return G
+        if self.config.encircle_fraction is None or plan is None or not self.follows_path:
+            return G  # a static-goal controller is never sent these waypoints
         n_pre = plan.pre_bagging.shape[0]
         heights = G[: n_pre - 1, :, 2].mean(axis=1)
         rise = np.nonzero(heights > self._ceiling(x))[0]
