@@ -234,6 +234,13 @@ def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
     got = bc2._targets(x)
     idx = np.minimum(np.arange(bc2.index + 1, bc2.index + 1 + got.shape[0]), W.shape[0] - 1)
     np.testing.assert_allclose(got, W[idx], atol=1e-12)
+    # a static-goal baseline is never sent those waypoints: its path is left as planned
+    ibvs = BaggingController(BaggingTask(BOX, 0.68), controller="ibvs", config=cfg)
+    ibvs.plan_result = plan
+    np.testing.assert_array_equal(ibvs._vertical_rise(W, x), W)
+    np.testing.assert_allclose(bc._vertical_rise(W, x)[rise], np.stack(
+        [xd + np.array([0.0, 0.0, float(W[i, :, 2].mean()) - zb]) for i in rise]
+    ), atol=1e-12)
 
 
 def test_closed_loop_kernel_coffee_bag_3_bags() -> None:
