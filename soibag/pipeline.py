@@ -208,7 +208,11 @@ class LoopConfig:
         then it is held below the object:
         waypoints are not followed past the height where the rim's highest point (its
         tracked spread above its mean height) would come within ``encircle_clearance``
-        of the bottom, and there its target is ``x†`` lowered to that height.  A rim that
+        of the bottom, and there its target is ``x†`` lowered to that height; above that
+        height the rim rises vertically into ``x†`` (every pre-bagging waypoint of ``G``
+        whose mean height lies above it is ``x†`` lowered to that waypoint's height: the
+        planned approach from an off-centre start is oblique and would pull the rim
+        sideways out of the clearance it was released with).  A rim that
         stops improving there for ``stall_steps`` steps gets that target shifted
         horizontally so its centroid is where the rim's own tracked shape would clear the
         outline most (:func:`encircle_placement`; the rest of ``G`` is shifted by the
@@ -692,11 +696,11 @@ class BaggingController:
     A robot stack drives it from its own loop::
 
         bc = BaggingController(task)
-        bc.set_jacobian(probe_jacobian(arm, observe))   # or any initial estimate
+        bc.set_jacobian(probe_jacobian(arm, observe, limits=bc.limits))  # or any estimate
         while not bc.finished:
             u = bc.step(cloud, arm.poses())              # raises ControlFault on bad data
             if bc.wants_probe:                           # the estimate stopped predicting
-                bc.offer_jacobian(probe_jacobian(arm, observe))
+                bc.offer_jacobian(probe_jacobian(arm, observe, limits=bc.limits))
                 continue                                 # u came from the old estimate
             arm.step(u)
 
@@ -1093,7 +1097,7 @@ class BaggingController:
         if plan is None:  # pragma: no cover - step() plans first
             raise ControlFault("no plan")
         cfg = self.config
-        G = self._aligned(plan.waypoints, x) + self._offset
+        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
         K = G.shape[0]
         remaining = _mean_distance(x, G[self.index :])
         if float(remaining.min()) > cfg.replan_distance:
@@ -1105,7 +1109,7 @@ class BaggingController:
             self.n_replans += 1
             logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
             plan = self.plan(x)
-            G = self._aligned(plan.waypoints, x) + self._offset
+            G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
             K = G.shape[0]
             remaining = _mean_distance(x, G)
         near = int(np.argmin(remaining[: cfg.lookahead + 1]))
@@ -1121,8 +1125,7 @@ class BaggingController:
         low_goal: FloatArray | None = None
         cap = K - 1
         if cfg.encircle_fraction is not None and not self.encircles:
-            zb = float(self._bottom[:, 2].min())
-            ceiling = zb - float(x[:, 2].max() - x[:, 2].mean()) - cfg.encircle_clearance
+            ceiling = self._ceiling(x)
             xd = G[plan.pre_bagging.shape[0] - 1]
             low_goal = xd + np.array([0.0, 0.0, min(0.0, ceiling - float(xd[:, 2].mean()))])
             above = np.nonzero(G[:, :, 2].mean(axis=1) > ceiling)[0]
@@ -1183,6 +1186,38 @@ class BaggingController:
             self._maybe_lift()
             goal = G[-1] + np.array([0.0, 0.0, self.lift])
         return np.repeat(goal[None], self.horizon, axis=0)
+
+    def _ceiling(self, x: FloatArray) -> float:
+        """Mean height at which the rim's highest point is encircle_clearance under the bottom."""
+        zb = float(self._bottom[:, 2].min())
+        return zb - float(x[:, 2].max() - x[:, 2].mean()) - self.config.encircle_clearance
+
+    def _vertical_rise(self, G: FloatArray, x: FloatArray) -> FloatArray:
+        """``G`` with its pre-bagging waypoints above the gate's ceiling replaced by ``x†``.
+
+        The planned pre-bagging stage interpolates shape, position and height together,
+        so from an off-centre start its last waypoints under the object still carry part
+        of the start's horizontal offset (a centimetre or more).  The gate holds the rim
+        at ``x†`` lowered to the ceiling; a rim released from there to those waypoints is
+        pulled sideways as it rises and loses the clearance it was released with.  Above
+        the ceiling the rim therefore rises vertically into ``x†``: each such waypoint is
+        ``x†`` lowered to the waypoint's mean height.  Only for a controller that follows
+        the path; the static-goal baselines get ``x†`` and ``x*`` themselves.
+        """
+        plan = self.plan_result
+        if self.config.encircle_fraction is None or plan is None or not self.follows_path:
+            return G  # a static-goal controller is never sent these waypoints
+        n_pre = plan.pre_bagging.shape[0]
+        heights = G[: n_pre - 1, :, 2].mean(axis=1)
+        rise = np.nonzero(heights > self._ceiling(x))[0]
+        if rise.size == 0:
+            return G
+        xd = G[n_pre - 1]
+        out = G.copy()
+        out[rise] = xd[None] + np.array([0.0, 0.0, 1.0]) * (
+            heights[rise] - float(xd[:, 2].mean())
+        )[:, None, None]
+        return out
 
     def _check_agreement(self, x: FloatArray) -> None:
         # trust-region style ratio: realised over predicted improvement of the last
@@ -1709,7 +1744,7 @@ def run_bagging(
         emit(header)
         t0 = time.perf_counter()
         probe = np.tile(np.r_[[cfg.probe_translation] * 3, [cfg.probe_rotation] * 3], 2)
-        J0 = probe_jacobian(arm, observe_now, step=probe)
+        J0 = probe_jacobian(arm, observe_now, step=probe, limits=bc.limits)
         bc.set_jacobian(J0)
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -1736,7 +1771,7 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe))
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue
