@@ -91,8 +91,11 @@ def _gate_plan(zb: float) -> SOIPlan:
     # x†: a wide circle under the bottom (what the SOI asks); x*: above it
     xd = ellipse(0.13, 0.13, z=zb - 0.05)
     up = np.array([0.0, 0.0, 0.05])
-    pre = np.stack([xd - up, xd])
-    bag = np.stack([xd, xd + up, xd + 2 * up])
+    return _plan(np.stack([xd - up, xd]), np.stack([xd, xd + up, xd + 2 * up]))
+
+
+def _plan(pre: np.ndarray, bag: np.ndarray) -> SOIPlan:
+    """A successful plan of the two stages (``bag[0]`` is ``pre[-1]``, x†)."""
     return SOIPlan(
         pre_bagging=pre,
         bagging=bag,
@@ -170,14 +173,7 @@ def _diagonal_plan(zb: float, centre: np.ndarray, n_pre: int = 16) -> SOIPlan:
     s = np.linspace(0.0, 1.0, n_pre)[:, None, None]
     pre = (1.0 - s) * x0[None] + s * xd[None]
     up = np.array([0.0, 0.0, 0.025])
-    bag = np.stack([xd + k * up for k in range(3)])
-    return SOIPlan(
-        pre_bagging=pre,
-        bagging=bag,
-        waypoints=np.concatenate([pre, bag[1:]]),
-        success=True,
-        time_s=0.0,
-    )
+    return _plan(pre, np.stack([xd + k * up for k in range(3)]))
 
 
 def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
