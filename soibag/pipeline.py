@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
-from soibag._validate import as_rng, check_int, check_positive
+from soibag._validate import as_rng, check_int, check_positive, check_vector
 from soibag.broyden import BroydenJacobian, probe_jacobian
 from soibag.control import ShapeController, make_controller
 from soibag.ellipse_fit import BaggingSOI, bagging_soi
@@ -71,6 +71,7 @@ __all__ = [
     "RunRecorder",
     "encircle_placement",
     "judge_bagging",
+    "keep_tools_clear",
     "points_in_polygon",
     "polygon_distance",
     "rim_penetration",
@@ -196,6 +197,12 @@ class LoopConfig:
     penetration_tol : float, optional
         A tracked keypoint deeper than this inside the object counts as the rim having
         entered it (tracking noise is a few mm).
+    tool_clearance : float, optional
+        Least distance, m, each arm's tool point keeps from the object and the scene's
+        obstacles (the gripper's own size about its tool point).  The part of a command
+        that would bring a tool point closer is taken out, its slide along the surface
+        kept; a tool point already closer may only move away (see
+        :meth:`BaggingController.step`).
     max_stretch : float, optional
         Largest rim stretch ``L/ω − 1`` of the tracked polygon allowed at any step
         (see :func:`rim_stretch` and :func:`judge_bagging`).
@@ -277,6 +284,7 @@ class LoopConfig:
     stall_steps: int = 15
     stall_improvement: float = 0.001
     penetration_tol: float = 0.005
+    tool_clearance: float = 0.01
     max_stretch: float = 0.10
     encircle_fraction: float | None = 0.1
     encircle_clearance: float = 0.01
@@ -310,6 +318,7 @@ class LoopConfig:
             "goal_tol",
             "stall_improvement",
             "penetration_tol",
+            "tool_clearance",
             "max_stretch",
             "min_agreement",
             "lift_step",
@@ -682,6 +691,77 @@ def _keep_grasp_distance(u: FloatArray, r: FloatArray, d_max: float) -> FloatArr
     return out
 
 
+def keep_tools_clear(
+    u: ArrayLike,
+    poses: ArrayLike,
+    surface: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
+    clearance: float,
+) -> FloatArray:
+    """Take out of ``u`` the motion that would bring a tool point within ``clearance``.
+
+    For each arm whose tool point would end closer than ``f = min(clearance, d0)`` to
+    the nearest obstacle (``d0`` its distance now), the inward part of its translation
+    along the outward normal ``n0`` at its current point is cut to ``d0 − f``; the slide
+    along the surface is kept.  For a convex obstacle (the catalogue's objects, boxes)
+    the supporting plane at the nearest point bounds the distance from below, so the
+    tool point ends at least ``f`` away; should a non-convex one still come closer, that
+    arm's translation is dropped (staying put keeps ``d0``).  Rotations are untouched:
+    they do not move the tool point.
+
+    Parameters
+    ----------
+    u : array_like, shape (12,)
+        Command ``[Δp_L, Δφ_L, Δp_R, Δφ_R]`` (eq4), m and rad.
+    poses : array_like, shape (12,)
+        Current pose ``r``; the tool points are ``r[0:3]`` and ``r[6:9]``, m.
+    surface : callable
+        ``surface(points (2, 3)) -> (distance (2,), outward unit normal (2, 3))`` to the
+        nearest obstacle, m (for example :meth:`BaggableObject.signed_distance_and_normal`).
+    clearance : float
+        Least distance to keep, m (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (12,)
+        The command with the offending inward motion removed (a new array).
+
+    Raises
+    ------
+    ValueError
+        ``u`` or ``poses`` not 12 finite numbers, a negative ``clearance``, or a
+        ``surface`` that returns the wrong shapes or NaN.
+    """
+    du = check_vector(u, "u", 12).copy()
+    r = check_vector(poses, "poses", 12)
+    clearance = check_positive(clearance, "clearance", allow_zero=True)
+    p0 = np.stack([r[0:3], r[6:9]])
+    step = np.stack([du[0:3], du[6:9]])
+
+    def query(pts: FloatArray) -> tuple[FloatArray, FloatArray]:
+        d, n = surface(pts)
+        d_arr, n_arr = np.asarray(d, dtype=np.float64), np.asarray(n, dtype=np.float64)
+        if d_arr.shape != (2,) or n_arr.shape != (2, 3):
+            raise ValueError(f"surface must return shapes (2,), (2, 3), got {d_arr.shape}")
+        if not (np.all(np.isfinite(d_arr)) and np.all(np.isfinite(n_arr))):
+            raise ValueError("surface returned a non-finite distance or normal")
+        return d_arr, n_arr
+
+    d_new, _ = query(p0 + step)
+    if bool(np.all(d_new >= clearance)):
+        return du
+    d0, n0 = query(p0)
+    floor = np.minimum(clearance, d0)
+    for g in np.nonzero(d_new < floor)[0]:
+        # the inward normal component may use only the room d0 − floor
+        inward = float(step[g] @ n0[g])
+        cut = min(0.0, inward + float(d0[g] - floor[g]))
+        step[g] = step[g] - cut * n0[g]
+    d_cut, _ = query(p0 + step)
+    step[d_cut < floor - 1e-12] = 0.0  # (non-convex) stand still instead
+    du[0:3], du[6:9] = step[0], step[1]
+    return du
+
+
 def _horizon(ctrl: object) -> int:
     for holder in (ctrl, getattr(ctrl, "config", None)):
         h = getattr(holder, "horizon", None)
@@ -790,6 +870,7 @@ class BaggingController:
         self.max_penetration = 0.0
         self.max_stretch = -math.inf
         self._bottom = task.obj.bottom_vertices()
+        self._boxes = tuple(task.scene.obstacles) if task.scene is not None else ()
         self._x_prev: FloatArray | None = None
         self._r_prev: FloatArray | None = None
         self._best = math.inf
@@ -1028,6 +1109,10 @@ class BaggingController:
     ) -> FloatArray:
         """One control period: track, update Ĵ, advance along ``G``, solve, saturate.
 
+        The command is saturated to :attr:`limits` and then kept from driving a tool
+        point within ``tool_clearance`` of the object or an obstacle
+        (:func:`keep_tools_clear`).
+
         Parameters
         ----------
         cloud_or_rim : array_like, shape (N, 3) or (n_x, 3)
@@ -1082,6 +1167,7 @@ class BaggingController:
         if u.shape != (12,) or not np.all(np.isfinite(u)):
             raise ControlFault(f"the controller returned a bad command (shape {u.shape})")
         u = saturate(_keep_grasp_distance(u, r, self.limits.max_grasp_distance), self.limits, r)
+        u = self._keep_tools_clear(u, r)
         self._quiet = self._quiet + 1 if float(np.abs(u).max()) < 1e-6 else 0
         t0_err = float(_mean_distance(x, targets[:1])[0])
         pred = x + (J @ u).reshape(-1, 3)
@@ -1091,6 +1177,31 @@ class BaggingController:
         t3 = time.perf_counter()
         self.last_timings = {"tracking": t1 - t0, "jacobian": t2 - t1, "control": t3 - t2}
         return u
+
+    def _tool_surface(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Distance (N,) and outward normal (N, 3) of ``pts`` to the nearest obstacle."""
+        d, n = self.task.obj.signed_distance_and_normal(pts)
+        for box in self._boxes:
+            db, nb = box.signed_distance(pts)
+            closer = db < d
+            d = np.where(closer, db, d)
+            n = np.where(closer[:, None], nb, n)
+        return d, n
+
+    def _keep_tools_clear(self, u: FloatArray, r: FloatArray) -> FloatArray:
+        """``u`` (already saturated) with no tool point driven within tool_clearance."""
+        clearance = self.config.tool_clearance
+        v = keep_tools_clear(u, r, self._tool_surface, clearance)
+        if np.array_equal(v, u):
+            return u
+        v = saturate(v, self.limits, r)  # (the cut may leave the workspace or grasp range)
+        tools0, tools = np.stack([r[0:3], r[6:9]]), np.stack([r[0:3] + v[0:3], r[6:9] + v[6:9]])
+        floor = np.minimum(clearance, self._tool_surface(tools0)[0])
+        if not bool(np.all(self._tool_surface(tools)[0] >= floor - 1e-12)):
+            v[0:3] = 0.0  # saturate's clip bent the cut back in: stand still instead
+            v[6:9] = 0.0
+        logger.debug("command cut to keep the tool points %.0f mm clear", clearance * 1e3)
+        return v
 
     def _targets(self, x: FloatArray) -> FloatArray:
         plan = self.plan_result

@@ -1,0 +1,158 @@
+"""The loop keeps the arms' tool points out of the object and the obstacles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from soibag.geometry import Box
+from soibag.objects import catalogue
+from soibag.pipeline import BaggingController, BaggingTask, LoopConfig, keep_tools_clear
+from soibag.scene import Scene
+
+RADIUS = 0.1
+
+
+def sphere(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact distance and outward normal to a sphere of RADIUS at the origin."""
+    rho = np.linalg.norm(pts, axis=1)
+    return rho - RADIUS, pts / rho[:, None]
+
+
+def two_spheres(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The union of the sphere and a second one at (0.3, 0, 0): not convex."""
+    d1, n1 = sphere(pts)
+    d2, n2 = sphere(pts - np.array([0.3, 0.0, 0.0]))
+    near = d2 < d1
+    return np.where(near, d2, d1), np.where(near[:, None], n2, n1)
+
+
+def pose(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    r = np.zeros(12)
+    r[0:3], r[6:9] = left, right
+    return r
+
+
+FAR = np.array([0.0, 0.0, 1.0])
+
+
+def test_a_radial_push_stops_at_the_clearance_by_hand() -> None:
+    # left tool 3 cm from the surface, pushed 2.5 cm straight in with a 1 cm tangential
+    # part; clearance 1 cm: the inward part is cut to the 2 cm of room, the slide kept
+    r = pose(np.array([RADIUS + 0.03, 0.0, 0.0]), FAR)
+    u = np.zeros(12)
+    u[0:3] = [-0.025, 0.01, 0.0]
+    u[3:6] = [0.01, 0.02, 0.03]  # rotations pass through
+    out = keep_tools_clear(u, r, sphere, 0.01)
+    np.testing.assert_allclose(out[0:3], [-0.02, 0.01, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(out[3:12], u[3:12])
+    d = sphere((r[0:3] + out[0:3])[None])[0][0]
+    assert d >= 0.01 - 1e-12  # the tangential slide on a convex body only adds distance
+
+
+def test_commands_that_keep_the_clearance_pass_unchanged() -> None:
+    r = pose(np.array([RADIUS + 0.03, 0.0, 0.0]), np.array([0.0, RADIUS + 0.005, 0.0]))
+    u = np.zeros(12)
+    u[0:3] = [-0.015, 0.0, 0.0]  # ends 1.5 cm away
+    u[6:9] = [0.0, 0.004, 0.0]  # inside the clearance, moving away: allowed
+    np.testing.assert_array_equal(keep_tools_clear(u, r, sphere, 0.01), u)
+
+
+def test_a_tool_inside_the_clearance_may_only_move_away() -> None:
+    r = pose(np.array([RADIUS + 0.004, 0.0, 0.0]), FAR)
+    u = np.zeros(12)
+    u[0:3] = [-0.003, 0.006, 0.0]
+    out = keep_tools_clear(u, r, sphere, 0.01)
+    np.testing.assert_allclose(out[0:3], [0.0, 0.006, 0.0], atol=1e-15)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_no_random_command_brings_a_tool_closer_than_allowed(seed: int) -> None:
+    # brute force over random poses and commands, against a sphere and a rotated box
+    rng = np.random.default_rng(seed)
+    rot = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    box = Box(center=(0.05, -0.02, 0.0), size=(0.12, 0.08, 0.2), rotation=rot)
+
+    def box_surface(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return box.signed_distance(pts)
+
+    for surface in (sphere, box_surface):
+        for _ in range(200):
+            dirs = rng.normal(size=(2, 3))
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            p0 = dirs * rng.uniform(RADIUS - 0.02, RADIUS + 0.04, size=(2, 1))
+            r = pose(p0[0], p0[1])
+            u = rng.normal(scale=0.01, size=12)
+            out = keep_tools_clear(u, r, surface, 0.01)
+            d0 = surface(p0)[0]
+            d1 = surface(np.stack([p0[0] + out[0:3], p0[1] + out[6:9]]))[0]
+            assert np.all(d1 >= np.minimum(0.01, d0) - 1e-12)
+            assert np.all(np.linalg.norm(out[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1)
+                          <= np.linalg.norm(u[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1)
+                          + 1e-15)
+
+
+def test_a_non_convex_surface_falls_back_to_standing_still() -> None:
+    # a tool in the gap between two spheres, 4.9 cm from the first (its nearest, normal
+    # +x) and 5.1 cm from the second, sent 4.5 cm along +x: outward for the first sphere,
+    # so nothing is cut, yet it would end 6 mm from the second; by hand: it stands still
+    r = pose(np.array([0.149, 0.0, 0.0]), FAR)
+    u = np.zeros(12)
+    u[0:3] = [0.045, 0.0, 0.0]
+    u[3:6] = [0.01, 0.0, 0.0]
+    out = keep_tools_clear(u, r, two_spheres, 0.01)
+    np.testing.assert_array_equal(out[0:3], 0.0)
+    np.testing.assert_array_equal(out[3:12], u[3:12])
+    # the same command with the second sphere's clearance met passes unchanged
+    u[0:3] = [0.03, 0.0, 0.0]
+    np.testing.assert_array_equal(keep_tools_clear(u, r, two_spheres, 0.01), u)
+
+
+def test_bad_input() -> None:
+    r = pose(np.array([0.3, 0.0, 0.0]), FAR)
+    u = np.zeros(12)
+    with pytest.raises(ValueError, match="u"):
+        keep_tools_clear(np.full(12, np.nan), r, sphere, 0.01)
+    with pytest.raises(ValueError, match="u"):
+        keep_tools_clear(np.zeros(11), r, sphere, 0.01)
+    with pytest.raises(ValueError, match="poses"):
+        keep_tools_clear(u, np.zeros((2, 6)), sphere, 0.01)
+    with pytest.raises(ValueError, match="clearance"):
+        keep_tools_clear(u, r, sphere, -0.01)
+
+    def bad_shape(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(3), np.zeros((3, 3))
+
+    def nan_surface(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.full(2, np.nan), np.zeros((2, 3))
+
+    with pytest.raises(ValueError, match="shapes"):
+        keep_tools_clear(u, r, bad_shape, 0.01)
+    with pytest.raises(ValueError, match="non-finite"):
+        keep_tools_clear(u, r, nan_surface, 0.01)
+    with pytest.raises(ValueError, match="tool_clearance"):
+        LoopConfig(tool_clearance=float("nan"))
+
+
+def test_the_controller_keeps_tools_off_the_object_and_the_obstacles() -> None:
+    # the regression (grapefruit, start seed 2002): the MPC widened the rim by driving
+    # the right tool point into the sphere, 2.4 mm deep, and the plant refused the command
+    obj = catalogue()["grapefruit"]
+    box = Box(center=(0.3, 0.0, 0.45), size=(0.1, 0.1, 0.1))
+    task = BaggingTask(obj, 0.68, scene=Scene(obj, obstacles=(box,)))
+    bc = BaggingController(task)
+    # a point 1.2 cm off the sphere's surface, along its outward normal
+    probe = obj.bottom_vertices().mean(axis=0) + np.array([0.2, 0.0, 0.05])
+    d, n = obj.signed_distance_and_normal(probe[None])
+    left = probe - (float(d[0]) - 0.012) * n[0]
+    right = np.array([0.3 - 0.05 - 0.012, 0.0, 0.45])  # 1.2 cm left of the box's face
+    r = pose(left, right)
+    u = np.zeros(12)
+    u[0:3] = -0.008 * n[0]  # into the sphere
+    u[6:9] = [0.008, 0.0, 0.0]  # into the box
+    out = bc._keep_tools_clear(u, r)
+    np.testing.assert_allclose(out[0:3], -0.002 * n[0], atol=1e-9)
+    np.testing.assert_allclose(out[6:9], [0.002, 0.0, 0.0], atol=1e-12)
+    ends = np.stack([left + out[0:3], right + out[6:9]])
+    assert np.all(bc._tool_surface(ends)[0] >= 0.01 - 1e-9)
