@@ -351,7 +351,12 @@ def test_benchmark_smoke_and_its_problems_have_bounds_active() -> None:
     J = realistic_jacobian(problems[0].x, (0, 6), rng=0)
     assert J.shape == (36, 12) and np.all(np.isfinite(J))
     text = run(quick=True)
-    assert "CPU time" in text and "max |du|" in text
+    # both sets: the linear plant's and the problems recorded from the simulated loop
+    assert text.count("CPU time") == 2 and text.count("max |du|") == 2
+    assert "recorded from the closed loop" in text
+    ratios = [float(line.split("x CPU time")[0].split()[-1]) for line in text.splitlines()
+              if line.startswith("ratio:")]
+    assert len(ratios) == 2 and min(ratios) > 1.0  # fast is faster on both
 
 
 def test_kronecker_quadratic_matches_the_dense_hessian() -> None:
@@ -508,7 +513,8 @@ def test_rank_deficient_jacobian() -> None:
     assert sol.success
     np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
     assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
-    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=1e-15)  # Λ2 alone acts
+    # Λ2 alone acts on the dead wrist: zero to rounding (1e-12 of the 5 mm bound)
+    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=5e-15)
 
 
 def test_config_is_read_only() -> None:

@@ -26,14 +26,20 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from soibag._validate import as_rng, check_int
 from soibag.benchmarks.report import format_table
-from soibag.control import target_window
+from soibag.control import MPCSolution, target_window
 from soibag.mpc import MPCConfig, ShapeMPC, mpc_cost
 
-__all__ = ["MPCProblem", "closed_loop_problems", "realistic_jacobian", "run"]
+__all__ = [
+    "MPCProblem",
+    "closed_loop_problems",
+    "realistic_jacobian",
+    "recorded_loop_problems",
+    "run",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -163,34 +169,110 @@ def closed_loop_problems(
     return problems
 
 
+class _RecordingMPC:
+    """A :class:`ShapeMPC` that keeps every problem it is asked to solve."""
+
+    follows_path = True
+
+    def __init__(self, n_x: int, config: MPCConfig) -> None:
+        self.mpc = ShapeMPC(n_x, config)
+        self.horizon = config.horizon
+        self.problems: list[MPCProblem] = []
+
+    def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> MPCSolution:
+        self.problems.append(
+            MPCProblem(np.array(x, dtype=np.float64), np.array(J), np.array(targets))
+        )
+        return self.mpc.solve(x, J, targets)
+
+
+def recorded_loop_problems(
+    objects: tuple[str, ...] = ("coffee_box", "grapefruit"), config: MPCConfig | None = None
+) -> list[MPCProblem]:
+    """The MPC problems the closed loop itself solves, recorded from simulator runs.
+
+    Parameters
+    ----------
+    objects : tuple of str, optional
+        Catalogue objects; each is bagged once from the ``closed_loop`` kernel's first
+        hard start (``bagging_start(obj, 1000)``, camera and loop seed 0).
+    config : MPCConfig, optional
+        The loop's MPC (default ``MPCConfig()``).
+
+    Returns
+    -------
+    list of MPCProblem
+        Every solve of every run, in order (``n_x = 32``, the task's default).
+    """
+    from soibag.objects import catalogue
+    from soibag.pipeline import BaggingTask, run_bagging
+    from soibag.scenarios import bagging_start
+    from soibag.sim import BagRimSim, SimDepthCamera
+
+    cfg = MPCConfig() if config is None else config
+    out: list[MPCProblem] = []
+    for name in objects:
+        obj = catalogue()[name]
+        task = BaggingTask(obj, PERIMETER)
+        rec = _RecordingMPC(task.n_x, cfg)
+        sim = BagRimSim(**bagging_start(obj, 1000))
+        run_bagging(sim, SimDepthCamera(sim, rng=0), task, controller=rec, rng=0)
+        out.extend(rec.problems)
+    return out
+
+
 def run(quick: bool = False) -> str:
     """Time the fast backend and the cvxpy reference on the same closed-loop problems.
 
     Parameters
     ----------
     quick : bool, optional
-        A short sequence, one round (smoke run).
+        Short sequences, one round (smoke run).
 
     Returns
     -------
     str
-        A Markdown table and a summary line.
+        For each problem set (the linear plant's sequence, and the problems recorded from
+        the closed loop on the simulator), a Markdown table and a summary line.
 
     Notes
     -----
-    The whole sequence runs ``rounds`` times through each backend, in alternating passes
+    Each sequence runs ``rounds`` times through each backend, in alternating passes
     (fast, reference, fast, …) so that both see the same drift of the machine's load; the
     fast backend is reset at the start of each pass, so its warm starts are the closed
     loop's.  Each problem's time is its median over the rounds.  Both the wall clock and
     the CPU time of the calling thread are reported: on a loaded machine the wall clock
     of a 20 ms solve includes other processes' time slices, which flatters the fast
-    backend; the CPU-time ratio is the fair one.
+    backend; the CPU-time ratio is the fair one.  The recorded set is the harder one:
+    the loop's targets run further ahead of the command bound, so more entries sit at a
+    bound and the active set needs more face solves.
     """
     n_x, h = 30, 10
-    n_problems = 8 if quick else 60
-    rounds = 1 if quick else 3
     cfg = MPCConfig(horizon=h)
-    problems = closed_loop_problems(n_x, h, n_problems, rng=0, config=cfg)
+    rounds = 1 if quick else 3
+    synthetic = closed_loop_problems(n_x, h, 8 if quick else 60, rng=0, config=cfg)
+    loop = recorded_loop_problems(("coffee_box",) if quick else ("coffee_box", "grapefruit"))
+    if quick:
+        loop = loop[:8]
+    parts = [
+        _compare(
+            synthetic, cfg, rounds, f"{len(synthetic)} closed-loop problems on a linear plant"
+        ),
+        _compare(
+            loop,
+            MPCConfig(),
+            rounds,
+            f"{len(loop)} problems recorded from the closed loop on the simulator",
+        ),
+    ]
+    return "\n\n".join(parts)
+
+
+def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str) -> str:
+    """Both backends on ``problems`` in order: the table and the summary line."""
+    n_x = problems[0].x.shape[0]
+    h = cfg.horizon
+    n_problems = len(problems)
     fast = ShapeMPC(n_x, cfg)
     ref = ShapeMPC(n_x, cfg, backend="cvxpy")
     ref.solve(problems[0].x, problems[0].J, problems[0].targets)  # compile once
@@ -246,7 +328,7 @@ def run(quick: bool = False) -> str:
         ],
     ]
     head = (
-        f"ShapeMPC.solve, n_x = {n_x}, h = {h}, {len(problems)} closed-loop problems "
+        f"ShapeMPC.solve, n_x = {n_x}, h = {h}, {what} "
         f"(12h = {12 * h} variables, {100 * statistics.mean(active):.0f} % of the command "
         "entries at a bound)"
     )
