@@ -99,12 +99,7 @@ logger = logging.getLogger(__name__)
 _BACKENDS = ("fast", "cvxpy")
 
 #: Primal–dual active-set iterations the fast MPC backend tries before projected Newton.
-_PDAS_ITERATIONS = 12
-#: Iterations that do not lower the count of KKT violations it tolerates: on the closed
-#: loop's own problems (30–60 % of the entries at a bound) PDAS often steps through one
-#: such iterate and converges on the next, where stopping at once left it to projected
-#: Newton (p95 of a solve 2.1 ms against 1.0 ms with two, the same solutions).
-_PDAS_PATIENCE = 2
+_PDAS_ITERATIONS = 4
 
 
 def _per_step(value: object, name: str, h: int, *, positive: bool) -> FloatArray:
@@ -1003,7 +998,6 @@ class ShapeMPC:
         z: FloatArray | None = None
         Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
         last = n + 1  # KKT violations of the previous iterate
-        stalls = 0
         converged = False
         iterations = 0
         for it in range(1, min(cfg.max_iterations, _PDAS_ITERATIONS) + 1):
@@ -1054,11 +1048,9 @@ class ShapeMPC:
             keep = lam * b < 0.0
             n_keep = int(np.count_nonzero(keep))
             violations = out.size + n_act - n_keep
-            if violations >= last:
-                stalls += 1
-            if violations == 0 or stalls > _PDAS_PATIENCE or time.perf_counter() > t_end:
+            if violations == 0 or violations >= last or time.perf_counter() > t_end:
                 break  # rounding, or not getting closer (PDAS can oscillate): stop here
-            last = min(last, violations)
+            last = violations
             # release the held bounds of the wrong sign (never flip them to the opposite
             # bound: that cycles), hold the free entries that left the box
             rows = None

@@ -513,8 +513,7 @@ def test_rank_deficient_jacobian() -> None:
     assert sol.success
     np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
     assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
-    # Λ2 alone acts on the dead wrist: zero to rounding (1e-12 of the 5 mm bound)
-    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=5e-15)
+    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=1e-15)  # Λ2 alone acts
 
 
 def test_config_is_read_only() -> None:

@@ -1,6 +1,9 @@
 """Benchmark of :meth:`soibag.mpc.ShapeMPC.solve`: the fast backend against the cvxpy reference.
 
-The problems are what the closed loop solves: a rim of ``n_x = 30`` keypoints (an ellipse
+Two problem sets.  The problems the closed loop itself solves, recorded from simulator
+runs (:func:`recorded_loop_problems`): the loop's targets run well ahead of the command
+bound, so about a third of the command entries sit at a bound.  And a sequence from a
+linear plant (:func:`closed_loop_problems`): a rim of ``n_x = 30`` keypoints (an ellipse
 of perimeter 0.68 m, the paper's ω, with a little sag) held at two opposite keypoints, a
 *realistic* Jacobian — each keypoint follows the nearer gripper with a weight that decays
 along the rim, translating with it and rotating about it (``δx_i = w_i (δp − (x_i − p) ×
