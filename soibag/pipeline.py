@@ -870,7 +870,10 @@ class BaggingController:
         self.max_penetration = 0.0
         self.max_stretch = -math.inf
         self._bottom = task.obj.bottom_vertices()
-        self._boxes = tuple(task.scene.obstacles) if task.scene is not None else ()
+        # what the tool points keep clear of: the task's object and the scene's boxes
+        self._tool_surface = Scene(
+            task.obj, obstacles=() if task.scene is None else task.scene.obstacles
+        ).signed_distance_and_normal
         self._x_prev: FloatArray | None = None
         self._r_prev: FloatArray | None = None
         self._best = math.inf
@@ -1178,16 +1181,6 @@ class BaggingController:
         self.last_timings = {"tracking": t1 - t0, "jacobian": t2 - t1, "control": t3 - t2}
         return u
 
-    def _tool_surface(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Distance (N,) and outward normal (N, 3) of ``pts`` to the nearest obstacle."""
-        d, n = self.task.obj.signed_distance_and_normal(pts)
-        for box in self._boxes:
-            db, nb = box.signed_distance(pts)
-            closer = db < d
-            d = np.where(closer, db, d)
-            n = np.where(closer[:, None], nb, n)
-        return d, n
-
     def _keep_tools_clear(self, u: FloatArray, r: FloatArray) -> FloatArray:
         """``u`` (already saturated) with no tool point driven within tool_clearance."""
         clearance = self.config.tool_clearance
@@ -1208,7 +1201,8 @@ class BaggingController:
         if plan is None:  # pragma: no cover - step() plans first
             raise ControlFault("no plan")
         cfg = self.config
-        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
+        ceiling = self._ceiling(x)
+        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
         K = G.shape[0]
         remaining = _mean_distance(x, G[self.index :])
         if float(remaining.min()) > cfg.replan_distance:
@@ -1220,7 +1214,7 @@ class BaggingController:
             self.n_replans += 1
             logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
             plan = self.plan(x)
-            G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, x)
+            G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
             K = G.shape[0]
             remaining = _mean_distance(x, G)
         near = int(np.argmin(remaining[: cfg.lookahead + 1]))
@@ -1236,7 +1230,6 @@ class BaggingController:
         low_goal: FloatArray | None = None
         cap = K - 1
         if cfg.encircle_fraction is not None and not self.encircles:
-            ceiling = self._ceiling(x)
             xd = G[plan.pre_bagging.shape[0] - 1]
             low_goal = xd + np.array([0.0, 0.0, min(0.0, ceiling - float(xd[:, 2].mean()))])
             above = np.nonzero(G[:, :, 2].mean(axis=1) > ceiling)[0]
@@ -1303,7 +1296,7 @@ class BaggingController:
         zb = float(self._bottom[:, 2].min())
         return zb - float(x[:, 2].max() - x[:, 2].mean()) - self.config.encircle_clearance
 
-    def _vertical_rise(self, G: FloatArray, x: FloatArray) -> FloatArray:
+    def _vertical_rise(self, G: FloatArray, ceiling: float) -> FloatArray:
         """``G`` with its pre-bagging waypoints above the gate's ceiling replaced by ``x†``.
 
         The planned pre-bagging stage interpolates shape, position and height together,
@@ -1320,7 +1313,7 @@ class BaggingController:
             return G  # a static-goal controller is never sent these waypoints
         n_pre = plan.pre_bagging.shape[0]
         heights = G[: n_pre - 1, :, 2].mean(axis=1)
-        rise = np.nonzero(heights > self._ceiling(x))[0]
+        rise = np.nonzero(heights > ceiling)[0]
         if rise.size == 0:
             return G
         xd = G[n_pre - 1]

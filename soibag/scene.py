@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from soibag._validate import (
     check_array,
     check_direction,
+    check_points,
     check_positive,
     check_ring,
 )
@@ -338,6 +339,38 @@ class Scene:
         pts[:n] = r
         np.subtract(r, self.bag_depth * np.asarray(self.up), out=pts[n:])
         return pts, seg_idx, tri_idx
+
+    # -- distances -----------------------------------------------------------------------------
+
+    def signed_distance_and_normal(self, points: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Signed distance of each point to the nearest of the object and the obstacles.
+
+        Parameters
+        ----------
+        points : array_like, shape (N, 3)
+            Query points, metres.
+
+        Returns
+        -------
+        distance : ndarray, shape (N,)
+            Metres to the nearest surface; negative inside the object or a box, ``inf``
+            in a scene with neither.
+        normal : ndarray, shape (N, 3)
+            The outward unit normal of that nearest surface (zero in an empty scene).
+        """
+        p = check_points(points, "points", min_points=0)
+        if p.shape[0] == 0:
+            return np.zeros(0), np.zeros((0, 3))
+        if self.obj is not None:
+            d, n = self.obj.signed_distance_and_normal(p)
+        else:
+            d, n = np.full(p.shape[0], np.inf), np.zeros_like(p)
+        for box in self.obstacles:
+            db, nb = box.signed_distance(p)
+            closer = db < d
+            d = np.where(closer, db, d)
+            n = np.where(closer[:, None], nb, n)
+        return d, n
 
     # -- the test ------------------------------------------------------------------------------
 

@@ -233,8 +233,8 @@ def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
     # a static-goal baseline is never sent those waypoints: its path is left as planned
     ibvs = BaggingController(BaggingTask(BOX, 0.68), controller="ibvs", config=cfg)
     ibvs.plan_result = plan
-    np.testing.assert_array_equal(ibvs._vertical_rise(W, x), W)
-    np.testing.assert_allclose(bc._vertical_rise(W, x)[rise], np.stack(
+    np.testing.assert_array_equal(ibvs._vertical_rise(W, ibvs._ceiling(x)), W)
+    np.testing.assert_allclose(bc._vertical_rise(W, bc._ceiling(x))[rise], np.stack(
         [xd + np.array([0.0, 0.0, float(W[i, :, 2].mean()) - zb]) for i in rise]
     ), atol=1e-12)
 

@@ -242,3 +242,27 @@ def test_primitives_bad_input() -> None:
         Scene().band(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="x"):
         Scene().collision(np.zeros((4, 4)))
+
+
+def test_signed_distance_and_normal_is_the_nearest_of_object_and_boxes() -> None:
+    # against the pieces' own distances, by brute force over random points
+    obj = catalogue()["grapefruit"]
+    boxes = (Box(center=(0.25, 0.0, 0.45), size=(0.1, 0.1, 0.1)),
+             Box(center=(-0.2, 0.1, 0.5), size=(0.05, 0.2, 0.1)))
+    scene = Scene(obj, obstacles=boxes)
+    pts = np.random.default_rng(4).uniform((-0.35, -0.25, 0.3), (0.35, 0.25, 0.6), (300, 3))
+    d, n = scene.signed_distance_and_normal(pts)
+    parts = [obj.signed_distance_and_normal(pts), *(b.signed_distance(pts) for b in boxes)]
+    ds = np.stack([p[0] for p in parts])
+    near = np.argmin(ds, axis=0)
+    np.testing.assert_array_equal(d, ds.min(axis=0))
+    np.testing.assert_array_equal(n, np.stack([p[1] for p in parts])[near, np.arange(300)])
+    assert len(set(near.tolist())) == 3  # every piece is the nearest somewhere
+    # an empty scene is infinitely far; no points, no distances
+    d0, n0 = Scene().signed_distance_and_normal(pts[:2])
+    assert np.all(np.isinf(d0)) and np.all(n0 == 0.0)
+    assert scene.signed_distance_and_normal(np.zeros((0, 3)))[0].shape == (0,)
+    with pytest.raises(ValueError, match="points"):
+        scene.signed_distance_and_normal(np.full((2, 3), np.nan))
+    with pytest.raises(ValueError, match="points"):
+        scene.signed_distance_and_normal(np.zeros((2, 2)))
