@@ -98,6 +98,22 @@ def resolve_engine(engine: str, name: str = "engine") -> str:
     return "numpy"
 
 
+@functools.cache
+def _let_kernels_call_kernels() -> None:
+    """Teach numba to type a :class:`Kernel` global as its dispatcher (once per process).
+
+    A kernel's loops can then call another kernel, which numba compiles (and caches)
+    with it.
+    """
+    types = importlib.import_module("numba.core.types")
+    extending = importlib.import_module("numba.extending")
+
+    def _typeof_kernel(val: Kernel, c: Any) -> Any:
+        return types.Dispatcher(val.compiled)
+
+    extending.typeof_impl.register(Kernel)(_typeof_kernel)
+
+
 class Kernel:
     """A plain-Python loop function, compiled by numba on its first call.
 
@@ -116,7 +132,9 @@ class Kernel:
     nogil=True)`` once (thread-safe) and then calls the compiled function.  It raises
     :class:`ModuleNotFoundError` when numba is absent: callers choose the engine with
     :func:`resolve_engine` first.  Kernels are meant to be module-level constants; the
-    compiled function is the only state they hold.
+    compiled function is the only state they hold.  A kernel may call other kernels (numba
+    types a :class:`Kernel` as its compiled dispatcher); its :attr:`py_func` then calls
+    their compiled versions.
     """
 
     def __init__(self, func: Callable[..., Any], *, cache: bool = True) -> None:
@@ -142,6 +160,7 @@ class Kernel:
                             name="numba",
                         )
                     numba = importlib.import_module("numba")
+                    _let_kernels_call_kernels()
                     fn = numba.njit(cache=self._cache, nogil=True)(self.py_func)
                     self._compiled = fn
         return fn

@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.special import ellipe, ellipeinc
 
+from soibag.accel import Kernel, resolve_engine
 from soibag._validate import (
     check_array,
     check_finite_scalar,
@@ -51,6 +52,7 @@ __all__ = [
     "cross_rows",
     "dot_rows",
     "ellipse_perimeter",
+    "elliptic_ke",
     "nearest_both",
     "points_in_polygon",
     "ring_length",
@@ -341,6 +343,188 @@ def _arc_from_theta(a: float, m: float, t: FloatArray) -> FloatArray:
     return out
 
 
+# -- compiled twins (engine="numba", soibag.accel) ----------------------------------------------
+# Plain loops over floats that numba compiles on first use.  The elliptic integrals are
+# Carlson's symmetric forms by duplication (scipy.special is not callable from compiled code);
+# they agree with scipy.special to a few units of 1e-16.
+
+# Carlson's duplication stops when the relative spread of the arguments is below this: the
+# truncation error of the fifth-order series is then about its sixth power (~1e-18).
+_CARLSON_TOL = 1e-3
+
+
+def _carlson_rf_loops(x: float, y: float, z: float) -> float:
+    """Carlson's ``R_F(x, y, z)`` (non-negative arguments, at most one zero)."""
+    dx = dy = dz = ave = 1.0
+    for _ in range(60):
+        sx, sy, sz = math.sqrt(x), math.sqrt(y), math.sqrt(z)
+        lam = sx * (sy + sz) + sy * sz
+        x, y, z = 0.25 * (x + lam), 0.25 * (y + lam), 0.25 * (z + lam)
+        ave = (x + y + z) / 3.0
+        dx, dy, dz = (ave - x) / ave, (ave - y) / ave, (ave - z) / ave
+        if max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
+            break
+    e2 = dx * dy - dz * dz
+    e3 = dx * dy * dz
+    return (1.0 + (e2 / 24.0 - 0.1 - 3.0 / 44.0 * e3) * e2 + e3 / 14.0) / math.sqrt(ave)
+
+
+def _carlson_rd_loops(x: float, y: float, z: float) -> float:
+    """Carlson's ``R_D(x, y, z)`` (non-negative ``x, y``, at most one zero; ``z > 0``)."""
+    total, fac = 0.0, 1.0
+    dx = dy = dz = ave = 1.0
+    for _ in range(60):
+        sx, sy, sz = math.sqrt(x), math.sqrt(y), math.sqrt(z)
+        lam = sx * (sy + sz) + sy * sz
+        total += fac / (sz * (z + lam))
+        fac *= 0.25
+        x, y, z = 0.25 * (x + lam), 0.25 * (y + lam), 0.25 * (z + lam)
+        ave = 0.2 * (x + y + 3.0 * z)
+        dx, dy, dz = (ave - x) / ave, (ave - y) / ave, (ave - z) / ave
+        if max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
+            break
+    ea = dx * dy
+    eb = dz * dz
+    ec = ea - eb
+    ed = ea - 6.0 * eb
+    ee = ed + ec + ec
+    series = 1.0 + ed * (-3.0 / 14.0 + 9.0 / 88.0 * ed - 4.5 / 26.0 * dz * ee)
+    series += dz * (ee / 6.0 + dz * (-9.0 / 22.0 * ec + dz * 3.0 / 26.0 * ea))
+    return 3.0 * total + fac * series / (ave * math.sqrt(ave))
+
+
+_carlson_rf = Kernel(_carlson_rf_loops)
+_carlson_rd = Kernel(_carlson_rd_loops)
+
+
+def _elliptic_ke_loops(m: float) -> tuple[float, float]:
+    """Complete elliptic integrals ``(K(m), E(m))``, parameter ``m < 1`` (compiled).
+
+    The compiled twin of ``scipy.special.ellipk`` and ``ellipe`` (same convention):
+    ``K = R_F(0, 1 − m, 1)`` and ``E = K − (m/3)·R_D(0, 1 − m, 1)`` (Carlson).
+
+    Parameters
+    ----------
+    m : float
+        The parameter, below 1.
+
+    Returns
+    -------
+    tuple of float
+        ``(K(m), E(m))``.
+    """
+    y = 1.0 - m
+    k = _carlson_rf(0.0, y, 1.0)
+    if m == 0.0:
+        return k, k
+    return k, k - (m / 3.0) * _carlson_rd(0.0, y, 1.0)
+
+
+#: :func:`_elliptic_ke_loops` compiled by numba on first call (a :class:`soibag.accel.Kernel`):
+#: ``elliptic_ke(m) -> (K(m), E(m))``, what the compiled engines use for
+#: ``scipy.special.ellipk`` and ``ellipe``.
+elliptic_ke = Kernel(_elliptic_ke_loops)
+
+
+def _elliptic_e_inc_loops(phi: float, m: float, e_m: float) -> float:
+    """Incomplete elliptic integral of the second kind ``E(φ | m)``, any real ``φ``.
+
+    The compiled twin of ``scipy.special.ellipeinc``: ``φ = jπ + ψ`` with ``|ψ| ≤ π/2``,
+    ``E(φ) = 2j·E(m) + sin ψ·R_F(c², Δ, 1) − (m/3)·sin³ψ·R_D(c², Δ, 1)``,
+    ``c = cos ψ``, ``Δ = 1 − m·sin²ψ``; ``e_m`` is the complete ``E(m)``.
+    """
+    j = math.floor(phi / math.pi + 0.5)
+    psi = phi - j * math.pi
+    s = math.sin(psi)
+    c = math.cos(psi)
+    s2 = s * s
+    delta = 1.0 - m * s2
+    out = s * _carlson_rf(c * c, delta, 1.0)
+    if m != 0.0:
+        out -= (m / 3.0) * s * s2 * _carlson_rd(c * c, delta, 1.0)
+    return 2.0 * j * e_m + out
+
+
+_elliptic_e_inc = Kernel(_elliptic_e_inc_loops)
+
+
+def _equal_arc_keypoints_loops(
+    center: FloatArray, u: FloatArray, v: FloatArray, a: float, b: float,
+    theta: FloatArray, out: FloatArray,
+) -> None:
+    """:meth:`Ellipse3D.equal_arc_keypoints` as loops, written into ``out`` (n, 3).
+
+    The same steps as the numpy method and :meth:`Ellipse3D._sample_arc` (direction,
+    circular-mean phase, table inversion of the arc length, one Newton step).
+    """
+    n = theta.shape[0]
+    swap = b > a
+    if swap:  # the same curve with the axes swapped: u' = v, v' = -u, θ' = θ - π/2
+        a, b = b, a
+    two_pi = 2.0 * math.pi
+    m = 1.0 - (b / a) ** 2
+    e_m = elliptic_ke(m)[1]
+    quarter = a * e_m
+    length = 4.0 * quarter
+    shift = 0.5 * math.pi if swap else 0.0
+    # direction: the sign of the summed wrapped differences (each in [-π, π))
+    turn = 0.0
+    for i in range(n - 1):
+        turn += (theta[i + 1] - theta[i] + math.pi) % two_pi
+    turn += -math.pi * (n - 1) + ((theta[0] - theta[n - 1] + math.pi) % two_pi)
+    step = length / n if turn - math.pi >= 0.0 else -length / n
+    ssum = 0.0
+    csum = 0.0
+    for i in range(n):
+        phase = _elliptic_e_inc(0.5 * math.pi - (theta[i] - shift), m, e_m) * a
+        phase = (phase + i * step) * (-two_pi / length)
+        ssum += math.sin(phase)
+        csum += math.cos(phase)
+    s0 = math.atan2(ssum, csum) * (length / two_pi) + quarter
+    # the arc-length table: speed at the midpoints of 128 angles, accumulated
+    a2, b2 = a * a, b * b
+    d2 = a2 - b2
+    nt = _TABLE_T.shape[0]
+    cum = np.empty(nt)
+    cum[0] = 0.0
+    for k in range(nt - 1):
+        cum[k + 1] = cum[k] + math.sqrt(_TABLE_MID_SIN2[k] * d2 + b2)
+    to_table = cum[nt - 1] / length
+    if swap:
+        ax, ay, az = v[0] * a, v[1] * a, v[2] * a
+        bx, by, bz = -u[0] * b, -u[1] * b, -u[2] * b
+    else:
+        ax, ay, az = u[0] * a, u[1] * a, u[2] * a
+        bx, by, bz = v[0] * b, v[1] * b, v[2] * b
+    for i in range(n):
+        s = (i * step + s0) % length
+        # θ from the table (linear interpolation, as np.interp), then one Newton step
+        x = s * to_table
+        lo, hi = 0, nt - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if cum[mid] <= x:
+                lo = mid
+            else:
+                hi = mid
+        if x >= cum[nt - 1]:
+            th = _TABLE_T[nt - 1]
+        else:
+            slope = (_TABLE_T[lo + 1] - _TABLE_T[lo]) / (cum[lo + 1] - cum[lo])
+            th = slope * (x - cum[lo]) + _TABLE_T[lo]
+        sin_t = math.sin(th)
+        speed = math.sqrt(sin_t * sin_t * d2 + b2)
+        resid = (-a * _elliptic_e_inc(0.5 * math.pi - th, m, e_m) + a * e_m - s) / speed
+        th -= resid
+        ct, st = math.cos(th), math.sin(th)
+        out[i, 0] = ct * ax + st * bx + center[0]
+        out[i, 1] = ct * ay + st * by + center[1]
+        out[i, 2] = ct * az + st * bz + center[2]
+
+
+_equal_arc_keypoints_kernel = Kernel(_equal_arc_keypoints_loops)
+
+
 @dataclass(frozen=True, eq=False)
 class Ellipse3D:
     """A planar ellipse in 3-D space, the parametric curve of eq34.
@@ -580,7 +764,9 @@ class Ellipse3D:
         step = -length / n if reverse else length / n
         return self._sample_arc(np.mod(start + np.arange(n) * step, length), length)
 
-    def equal_arc_keypoints(self, theta: ArrayLike, *, check: bool = True) -> FloatArray:
+    def equal_arc_keypoints(
+        self, theta: ArrayLike, *, check: bool = True, engine: str = "auto"
+    ) -> FloatArray:
         """Equal-arc points matched to keypoints at parametric angles ``theta``.
 
         ``n = len(theta)`` points of :meth:`equal_arc_points`, running in the direction
@@ -594,6 +780,10 @@ class Ellipse3D:
             Parametric angles of the keypoints' foot points, radians, in ring order.
         check : bool, optional
             Validate ``theta`` (``False``: a finite 1-D float array, for hot paths).
+        engine : {"auto", "numpy", "numba"}, optional
+            ``"numba"``: the same steps as compiled loops (:mod:`soibag.accel`; elliptic
+            integrals by Carlson's method instead of ``scipy.special``), same points to
+            ~1e-15 m; ``"auto"`` (default) uses it when numba is installed.
 
         Returns
         -------
@@ -606,6 +796,10 @@ class Ellipse3D:
                 raise ValueError("theta must be a finite, non-empty 1-D array of angles")
         else:
             t_foot = theta  # type: ignore[assignment]
+        if resolve_engine(engine) == "numba":
+            pts = np.empty((t_foot.shape[0], 3))
+            _equal_arc_keypoints_kernel(self.center, self.u, self.v, self.a, self.b, t_foot, pts)
+            return pts
         if self.b > self.a:
             swapped = Ellipse3D(self.center, self.b, self.a, self.v, -self.u, check=False)
             return swapped.equal_arc_keypoints(t_foot - 0.5 * np.pi, check=False)

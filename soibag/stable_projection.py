@@ -95,6 +95,7 @@ from scipy.linalg.lapack import dsyevd as _dsyevd
 from scipy.special import ellipe, ellipk
 
 from soibag._format import summary_repr
+from soibag.accel import Kernel, resolve_engine
 from soibag._validate import (
     BAG_LENGTH_RANGE,
     check_int,
@@ -107,6 +108,7 @@ from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
     ellipse_perimeter,
+    elliptic_ke,
     nearest_both,
 )
 
@@ -511,11 +513,14 @@ class StableProjection:
     __repr__ = summary_repr
 
 
-def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
+def _rotvec_rows(
+    x: float, y: float, z: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
     """Rows of the rotation matrix ``exp([w]×)``, ``w = (x, y, z)`` (Rodrigues' formula).
 
     Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
     calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
+    The compiled engine calls the same function compiled (:data:`_rotvec_rows_k`).
     """
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
@@ -524,11 +529,14 @@ def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
         th = math.sqrt(th2)
         s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
-    return [
-        [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
-        [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
-        [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
-    ]
+    return (
+        (1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y),
+        (c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x),
+        (c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)),
+    )
+
+
+_rotvec_rows_k = Kernel(_rotvec_rows)
 
 
 def _rotvec_matrix(w: FloatArray) -> FloatArray:
@@ -870,6 +878,406 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
     return np.asarray(step, dtype=np.float64)
 
 
+# -- the compiled engine (engine="numba") -------------------------------------------------------
+# The same solver as _Problem and the loop of project_stable, as loops over floats that numba
+# compiles (soibag.accel.Kernel).  Arrays shared by the kernels (layouts):
+#   pts (n, 3)        keypoints about their centroid (_Plane.centred)
+#   tab (M, 2)        (cos θ_j, sin θ_j) of the ellipse samples
+#   evs (2, M + n, 6) two evaluations (the iterate and a trial): per column (l_x, l_y, p_x,
+#                     p_y, p_z, ‖r‖) — samples first, then keypoints (as _Eval.buf)
+#   feet (2, n, 3)    their foot parameters (t, cos t, sin t)
+#   sc (2, 4)         their (CD, a, b, κ)
+#   st (18,)          the iterate: c (3), R row-major (9), η, ζ, μ, last decrease, residual,
+#                     the slot of evs holding its evaluation
+#   prm (11,)         ω, ζ_lo, ζ_hi, C5 radius, distance floor, tol, 1 − β, √(1 − β), x̄ (3)
+_ST_ETA, _ST_ZETA, _ST_MU, _ST_LAST, _ST_RESIDUAL, _ST_SLOT = 12, 13, 14, 15, 16, 17
+_ST_SIZE = 18
+# why the compiled iteration stopped (0: go on), in the order of the messages below
+_MESSAGES = (
+    "",
+    "converged (no decrease along the damped step)",
+    "converged (predicted decrease below tol)",
+    "converged (step below tol)",
+    "converged",
+    "converged (remaining decrease below tol)",
+)
+
+
+def _shape_scale_loops(eta: float, perimeter: float) -> tuple[float, float]:
+    """:func:`_shape_scale` with the compiled elliptic integrals."""
+    h = abs(eta)
+    big = math.exp(h)
+    m = -math.expm1(-4.0 * h)
+    k_m, e_m = elliptic_ke(m)
+    if m > 1e-6:
+        e_minus_k_over_m = (e_m - k_m) / m
+    else:  # series of (E − K)/m about m = 0
+        e_minus_k_over_m = -0.25 * math.pi - (3.0 * math.pi / 32.0) * m
+    dlogp = 1.0 + 2.0 * (1.0 - m) * e_minus_k_over_m / e_m
+    return perimeter / (4.0 * big * e_m), -math.copysign(dlogp, eta)
+
+
+_shape_scale_k = Kernel(_shape_scale_loops)
+
+
+def _evaluate_loops(
+    slot: int, prev: int, c: FloatArray, rot: FloatArray, eta: float, zeta: float,
+    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
+    prm: FloatArray,
+) -> float:
+    """:meth:`_Problem.evaluate` into slot ``slot``; foot parameters from slot ``prev``
+    (``-1``: the radial guess), then one Newton step.  Returns the CD."""
+    m, n = tab.shape[0], pts.shape[0]
+    k, kappa = _shape_scale_k(eta, prm[0])
+    k *= math.exp(zeta)
+    a = k * math.exp(eta)
+    b = k * math.exp(-eta)
+    cx, cy, cz = c[0] - prm[8], c[1] - prm[9], c[2] - prm[10]
+    ev = evs[slot]
+    ft = feet[slot]
+    # keypoints in the ellipse frame p = Rᵀ(x − c), and the score rows (a·p_x, b·p_y, −½|p|²)
+    score = np.empty((n, 3))
+    for i in range(n):
+        dx, dy, dz = pts[i, 0] - cx, pts[i, 1] - cy, pts[i, 2] - cz
+        px = rot[0] * dx + rot[3] * dy + rot[6] * dz
+        py = rot[1] * dx + rot[4] * dy + rot[7] * dz
+        pz = rot[2] * dx + rot[5] * dy + rot[8] * dz
+        col = m + i
+        ev[col, 2], ev[col, 3], ev[col, 4] = px, py, pz
+        score[i, 0], score[i, 1] = a * px, b * py
+        score[i, 2] = -0.5 * (dx * dx + dy * dy + dz * dz)
+    # the nearest keypoint of each sample (largest score; the first of equal ones)
+    total_s = 0.0
+    for j in range(m):
+        ct, st = tab[j, 0], tab[j, 1]
+        best = 0
+        best_s = -math.inf
+        for i in range(n):
+            s = ct * score[i, 0] + st * score[i, 1] + score[i, 2]
+            if s > best_s:
+                best, best_s = i, s
+        lx, ly = a * ct, b * st
+        px, py, pz = ev[m + best, 2], ev[m + best, 3], ev[m + best, 4]
+        ev[j, 0], ev[j, 1], ev[j, 2], ev[j, 3], ev[j, 4] = lx, ly, px, py, pz
+        d = math.sqrt((lx - px) ** 2 + (ly - py) ** 2 + pz * pz)
+        ev[j, 5] = d
+        total_s += d
+    # the foot points (exact term): one Newton step on ½‖q − e(t)‖², curvature floored
+    total_k = 0.0
+    for i in range(n):
+        col = m + i
+        qx, qy, pz = ev[col, 2], ev[col, 3], ev[col, 4]
+        if prev < 0:
+            t = math.atan2(qy * a, qx * b)
+            ct, st = math.cos(t), math.sin(t)
+        else:
+            t, ct, st = feet[prev, i, 0], feet[prev, i, 1], feet[prev, i, 2]
+        ex, ey = ct * a, st * b
+        dx, dy = qx - ex, qy - ey
+        tx, ty = -st * a, ct * b
+        sp2 = tx * tx + ty * ty
+        curv = max(ex * dx + ey * dy + sp2, 0.1 * sp2)
+        t = t + (dx * tx + dy * ty) / curv
+        ct, st = math.cos(t), math.sin(t)
+        ft[i, 0], ft[i, 1], ft[i, 2] = t, ct, st
+        lx, ly = ct * a, st * b
+        ev[col, 0], ev[col, 1] = lx, ly
+        d = math.sqrt((lx - qx) ** 2 + (ly - qy) ** 2 + pz * pz)
+        ev[col, 5] = d
+        total_k += d
+    cd = total_s / m + total_k / n
+    sc[slot, 0], sc[slot, 1], sc[slot, 2], sc[slot, 3] = cd, a, b, kappa
+    return cd
+
+
+_evaluate_k = Kernel(_evaluate_loops)
+
+
+def _start_loops(
+    starts: FloatArray, pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray,
+    sc: FloatArray, prm: FloatArray, st: FloatArray,
+) -> None:
+    """The start of the solver (the ``_start`` of :func:`project_stable`) into ``st``.
+
+    ``starts`` (k, 14): centre, rotation rows and ``a, b`` of each candidate (the fit
+    first); the one with the lowest cost wins (the first of equal ones).  Fills ``tab``
+    first.
+    """
+    m = tab.shape[0]
+    for j in range(m):
+        th = j * (2.0 * math.pi / m)
+        tab[j, 0], tab[j, 1] = math.cos(th), math.sin(th)
+    omega, zeta_lo, zeta_hi, radius = prm[0], prm[1], prm[2], prm[3]
+    best_cd = math.inf
+    c = np.empty(3)
+    for s in range(starts.shape[0]):
+        a0, b0 = starts[s, 12], starts[s, 13]
+        eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
+        major, minor = (a0, b0) if a0 >= b0 else (b0, a0)
+        chi = 4.0 * major * elliptic_ke(1.0 - (minor / major) ** 2)[1]
+        zeta0 = min(max(math.log(chi / omega), zeta_lo), zeta_hi)
+        _clip_center_k(starts[s, 0], starts[s, 1], starts[s, 2], prm, radius, c)
+        slot = 0 if s == 0 else 1 - int(st[_ST_SLOT])
+        cd = _evaluate_k(slot, -1, c, starts[s, 3:12], eta0, zeta0, pts, tab, evs, feet, sc, prm)
+        if s == 0 or cd < best_cd:
+            best_cd = cd
+            st[0:3] = c
+            st[3:12] = starts[s, 3:12]
+            st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta0, zeta0, slot
+    st[_ST_MU] = 1e-4  # Marquardt damping, relative to diag(H)
+    st[_ST_LAST] = math.inf
+    st[_ST_RESIDUAL] = 0.0
+
+
+def _clip_center_loops(
+    x: float, y: float, z: float, prm: FloatArray, radius: float, out: FloatArray
+) -> None:
+    """:func:`_clip_center_rows` of ``(x, y, z)`` about the centroid ``prm[8:11]``."""
+    dx, dy, dz = x - prm[8], y - prm[9], z - prm[10]
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if r > radius:
+        f = radius / r
+        out[0], out[1], out[2] = prm[8] + dx * f, prm[9] + dy * f, prm[10] + dz * f
+    else:
+        out[0], out[1], out[2] = x, y, z
+
+
+_clip_center_k = Kernel(_clip_center_loops)
+_start_k = Kernel(_start_loops)
+
+
+def _system_loops(
+    slot: int, evs: FloatArray, feet: FloatArray, sc: FloatArray, prm: FloatArray,
+    hess: FloatArray, grad: FloatArray,
+) -> None:
+    """:meth:`_Problem.system` of the evaluation in ``slot``, into ``hess`` and ``grad``."""
+    m, n = evs.shape[1] - feet.shape[1], feet.shape[1]
+    a, b, kappa = sc[slot, 1], sc[slot, 2], sc[slot, 3]
+    floor, keep, sqrt_keep = prm[4], prm[6], prm[7]
+    kp, km = kappa + 1.0, kappa - 1.0
+    ev = evs[slot]
+    g = np.empty(8)
+    gg = np.zeros((8, 8))  # Σ w·g gᵀ over the distance and the tangent columns
+    grad[:] = 0.0
+    # weighted moments of (l_x, l_y, 1, p_x, p_y, p_z) over the distance columns
+    sw = slx = sly = spx = spy = spz = 0.0
+    sxx = sxy = sxz = syy = syz = szz = sll_x = sll_y = zx = zy = xy_ = yx_ = 0.0
+    for j in range(m + n + n):
+        tangent = j >= m + n
+        col = j - n if tangent else j
+        wgrad = 1.0 / m if col < m else 1.0 / n
+        lx, ly, px, py, pz = ev[col, 0], ev[col, 1], ev[col, 2], ev[col, 3], ev[col, 4]
+        if tangent:  # the foot point's tangent τ = (−a sin t, b cos t, 0)
+            rx, ry, rz = -a * feet[slot, col - m, 2], b * feet[slot, col - m, 1], 0.0
+            sd = math.hypot(rx, ry) * sqrt_keep
+        else:
+            rx, ry, rz = lx - px, ly - py, -pz
+            sd = max(ev[col, 5], floor)
+        w = wgrad / max(ev[col, 5], floor)
+        lr0, lr1 = lx * rx, ly * ry
+        g[0], g[1], g[2] = rx / sd, ry / sd, rz / sd
+        g[3] = (py * rz - pz * ry) / sd
+        g[4] = (pz * rx - px * rz) / sd
+        g[5] = (px * ry - py * rx) / sd
+        g[7] = lr0 + lr1
+        g[6] = (lr0 - lr1 + kappa * g[7]) / sd
+        g[7] /= sd
+        for r in range(8):
+            wr = w * g[r]
+            for q in range(r, 8):
+                gg[r, q] += wr * g[q]
+        if tangent:
+            continue
+        for r in range(8):
+            grad[r] += wgrad * g[r]
+        sw += w
+        slx += w * lx
+        sly += w * ly
+        spx += w * px
+        spy += w * py
+        spz += w * pz
+        sxx += w * px * px
+        sxy += w * px * py
+        sxz += w * px * pz
+        syy += w * py * py
+        syz += w * py * pz
+        szz += w * pz * pz
+        sll_x += w * lx * lx
+        sll_y += w * ly * ly
+        zx += w * pz * lx
+        zy += w * pz * ly
+        xy_ += w * px * ly
+        yx_ += w * py * lx
+    # Σ w JᵀJ assembled from the moments (as _Problem.system)
+    pxl0, pxl1, pxl2 = -zy, zx, xy_ - yx_
+    pxm0, pxm1, pxm2 = -km * zy, kp * zx, km * xy_ - kp * yx_
+    smx, smy = kp * slx, km * sly
+    smm = kp * kp * sll_x + km * km * sll_y
+    sml = kp * sll_x + km * sll_y
+    sll = sll_x + sll_y
+    tr = sxx + syy + szz
+    hess[:, :] = 0.0
+    hess[0, 0] = hess[1, 1] = hess[2, 2] = sw
+    hess[0, 4], hess[0, 5], hess[0, 6], hess[0, 7] = spz, -spy, smx, slx
+    hess[1, 3], hess[1, 5], hess[1, 6], hess[1, 7] = -spz, spx, smy, sly
+    hess[2, 3], hess[2, 4] = spy, -spx
+    hess[3, 3], hess[3, 4], hess[3, 5], hess[3, 6], hess[3, 7] = tr - sxx, -sxy, -sxz, pxm0, pxl0
+    hess[4, 4], hess[4, 5], hess[4, 6], hess[4, 7] = tr - syy, -syz, pxm1, pxl1
+    hess[5, 5], hess[5, 6], hess[5, 7] = tr - szz, pxm2, pxl2
+    hess[6, 6], hess[6, 7] = smm, sml
+    hess[7, 7] = sll
+    for r in range(8):
+        for q in range(r, 8):
+            v = hess[r, q] - keep * gg[r, q]
+            hess[r, q] = v
+            hess[q, r] = v
+
+
+_system_k = Kernel(_system_loops)
+
+
+def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
+    """``out = mat⁻¹·rhs`` by Gaussian elimination with partial pivoting (as LAPACK
+    ``gesv``), least squares when a pivot is exactly zero (as :func:`_solve`).  ``mat`` is
+    overwritten."""
+    nn = rhs.shape[0]
+    lu = mat
+    orig = mat.copy()
+    out[:] = rhs
+    singular = False
+    for k in range(nn):
+        p = k
+        big = abs(lu[k, k])
+        for r in range(k + 1, nn):
+            if abs(lu[r, k]) > big:
+                p, big = r, abs(lu[r, k])
+        if big == 0.0:
+            singular = True
+            break
+        if p != k:
+            for q in range(nn):
+                lu[k, q], lu[p, q] = lu[p, q], lu[k, q]
+            out[k], out[p] = out[p], out[k]
+        inv = 1.0 / lu[k, k]
+        for r in range(k + 1, nn):
+            f = lu[r, k] * inv
+            if f != 0.0:
+                for q in range(k + 1, nn):
+                    lu[r, q] -= f * lu[k, q]
+                out[r] -= f * out[k]
+    if singular:
+        out[:] = np.linalg.lstsq(orig, rhs, rcond=nn * 2.220446049250313e-16)[0]
+        return
+    for k in range(nn - 1, -1, -1):
+        s = out[k]
+        for q in range(k + 1, nn):
+            s -= lu[k, q] * out[q]
+        out[k] = s / lu[k, k]
+
+
+_solve8_k = Kernel(_solve8_loops)
+
+
+def _iterate_loops(
+    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
+    prm: FloatArray, st: FloatArray,
+) -> int:
+    """One iteration of :func:`project_stable`'s loop on ``st``; returns why it stopped
+    (an index of ``_MESSAGES``; 0: not converged)."""
+    omega, zeta_lo, zeta_hi, radius, tol = prm[0], prm[1], prm[2], prm[3], prm[5]
+    cur = int(st[_ST_SLOT])
+    trial_slot = 1 - cur
+    hess, damped = np.empty((8, 8)), np.empty((8, 8))
+    grad, step, rhs = np.empty(8), np.empty(8), np.empty(8)
+    rot_new, c_new = np.empty(9), np.empty(3)
+    _system_k(cur, evs, feet, sc, prm, hess, grad)
+    zeta, eta, mu = st[_ST_ZETA], st[_ST_ETA], st[_ST_MU]
+    if (zeta >= zeta_hi and grad[7] <= 0.0) or (zeta <= zeta_lo and grad[7] >= 0.0):
+        # C4 active: hold the perimeter at its bound (active set)
+        hess[7, :] = 0.0
+        hess[:, 7] = 0.0
+        hess[7, 7] = 1.0
+        grad[7] = 0.0
+    cd, a, b, kappa = sc[cur, 0], sc[cur, 1], sc[cur, 2], sc[cur, 3]
+    scale_len = max(a, b)
+    accepted = False
+    stop = 1
+    move = 0.0
+    eta_new = zeta_new = cd_new = 0.0
+    for trial in range(_MAX_REJECT):
+        # Marquardt: diag(H) scaled by 1 + μ (plus a floor of μ·1e-12)
+        damped[:, :] = hess
+        for r in range(8):
+            damped[r, r] = damped[r, r] * (1.0 + mu) + mu * 1e-12
+            rhs[r] = -grad[r]
+        _solve8_k(damped, rhs, step)
+        if trial == 0:
+            # the quadratic model's predicted decrease; below the tolerance, stop
+            pred = 0.0
+            for r in range(8):
+                hs = 0.0
+                for q in range(8):
+                    hs += hess[r, q] * step[q]
+                pred -= grad[r] * step[r] + 0.5 * step[r] * hs
+            if pred <= tol * cd:
+                stop = 2
+                break
+        s0, s1, s2, s3, s4, s5, deta, dzeta = (
+            step[0], step[1], step[2], step[3], step[4], step[5], step[6], step[7]
+        )
+        # how far the step moves the curve (an in-plane turn moves a circle nowhere)
+        move = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        move += (abs(deta) * (1.0 + abs(kappa)) + abs(dzeta)) * scale_len
+        move += math.hypot(s3, s4) * scale_len + abs(s5) * abs(a - b)
+        # c ← c + R·δc (C5 by the radial clip), R ← R·exp([δψ]×)
+        _clip_center_k(
+            st[0] + st[3] * s0 + st[4] * s1 + st[5] * s2,
+            st[1] + st[6] * s0 + st[7] * s1 + st[8] * s2,
+            st[2] + st[9] * s0 + st[10] * s1 + st[11] * s2,
+            prm, radius, c_new,
+        )
+        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows_k(s3, s4, s5)
+        for i in range(3):
+            ri0, ri1, ri2 = st[3 + 3 * i], st[4 + 3 * i], st[5 + 3 * i]
+            rot_new[3 * i] = ri0 * e00 + ri1 * e10 + ri2 * e20
+            rot_new[3 * i + 1] = ri0 * e01 + ri1 * e11 + ri2 * e21
+            rot_new[3 * i + 2] = ri0 * e02 + ri1 * e12 + ri2 * e22
+        eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
+        zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
+        cd_new = _evaluate_k(
+            trial_slot, cur, c_new, rot_new, eta_new, zeta_new, pts, tab, evs, feet, sc, prm
+        )
+        if cd_new <= cd:
+            accepted = True
+            break
+        mu = max(4.0 * mu, 0.25)
+        if move < 0.1 * tol * omega:
+            stop = 3
+            break
+    st[_ST_MU] = mu
+    if not accepted:
+        return stop
+    decrease = cd - cd_new
+    st[0:3] = c_new
+    st[3:12] = rot_new
+    st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta_new, zeta_new, trial_slot
+    st[_ST_RESIDUAL] = move
+    st[_ST_MU] = max(mu / 4.0, 1e-6)
+    if decrease <= tol * cd_new or move <= 0.1 * tol * omega:
+        return 4
+    last = st[_ST_LAST]
+    if 0.0 < decrease < last < math.inf:
+        # linear convergence at the rate r = d_k / d_{k-1}: what is left to gain
+        rate = decrease / last
+        if decrease * rate <= 0.25 * (1.0 - rate) * tol * cd_new:
+            return 5
+    st[_ST_LAST] = decrease
+    return 0
+
+
+_iterate_k = Kernel(_iterate_loops)
+
+
 def _canonical(
     c: list[float], rot: list[list[float]], a: float, b: float, t: FloatArray
 ) -> tuple[Ellipse3D, FloatArray]:
@@ -891,148 +1299,24 @@ def _equal_arc_keypoints(e: Ellipse3D, t_foot: FloatArray) -> FloatArray:
     return e.equal_arc_keypoints(t_foot, check=False)
 
 
-def project_stable(
-    x: ArrayLike,
-    perimeter: float,
-    *,
-    lambda4: float = 1e-3,
-    lambda5: float = 0.01,
-    init: Ellipse3D | None = None,
-    spacing: str = "arc",
-    n_samples: int | None = None,
-    max_iter: int = 40,
-    tol: float = 1e-4,
-    time_limit: float = 0.05,
-    check: bool = True,
-) -> StableProjection:
-    """Project a rim onto the stable manifold: ``ProjectStableConfig`` of eq40.
+def _solve_numpy(
+    plane: _Plane,
+    starts: list[_Raw],
+    omega: float,
+    n_samples: int,
+    bounds: tuple[float, float, float, float],
+    tol: float,
+    max_iter: int,
+    deadline: float,
+) -> _Solved:
+    """The solver of :func:`project_stable` (numpy engine): the start, then damped
+    Gauss–Newton iterations until a stopping rule or a budget.
 
-    Finds the ellipse of eq34 minimising ``J2 = CD(ellipse, x)²`` (eq35) subject to C4
-    (eq39, perimeter ``χ`` within ``ω·(1 ± λ4)``) and C5 (``‖c − x̄‖ < λ5``), and samples
-    it at the keypoints.  See the module notes for the parameterisation (C4 and C5 hold by
-    construction at every iterate) and the solver.
-
-    Output keypoints (``spacing="arc"``, the default): the ellipse sampled at ``n_x``
-    points equally spaced in arc length (the uniform keypoint spacing of eq48), running in
-    the same direction as ``x``, with the common arc offset chosen so that keypoint ``i``
-    sits where input keypoint ``i``'s foot point is on average (circular mean of the
-    offsets).  This is smooth in ``x``, keeps every keypoint's identity, and returns a rim
-    already on the manifold and evenly spaced unchanged (idempotence), so point-to-point
-    errors between projected rims are meaningful to the controller.  With
-    ``spacing="foot"`` keypoint ``i`` is instead the point of the ellipse nearest to
-    ``x[i]`` (its foot point): the least displacement of each keypoint, uneven spacing.
-
-    Parameters
-    ----------
-    x : array_like, shape (n_x, 3)
-        Rim keypoints in ring order, metres; at least 3, not collinear.
-    perimeter : float
-        The rim's perimeter ``ω``, metres, positive.
-    lambda4 : float, optional
-        C4 tolerance ``λ4`` (eq39), non-negative: the ellipse's perimeter stays within
-        ``ω·(1 ± λ4)`` by construction (``0`` holds it at ``ω`` exactly); checked on
-        exit.
-    lambda5 : float, optional
-        C5 radius ``λ5``, metres, positive.
-    init : Ellipse3D, optional
-        Warm start (e.g. the projection of the nearest tree node).  The solver starts
-        from whichever of ``init`` and the closed-form :func:`fit_ellipse3d` of ``x`` (a
-        principal-axes ellipse when fewer than five keypoints or no ellipse fits) has
-        the lower cost: a neighbour's ellipse is often a worse start than the fit of
-        the new keypoints, never a better answer than their optimum.  Each start has
-        its perimeter clipped into the C4 band and its centre moved into the C5 ball.
-    spacing : {"arc", "foot"}, optional
-        How the output keypoints are placed on the ellipse (see above).
-    n_samples : int, optional
-        Points of the ellipse, equally spaced in ``θ``, on which the ellipse→keypoint term
-        is evaluated (eq36 uses 2000); at least 16.  Default ``max(128, 4·n_x)``.
-    max_iter : int, optional
-        Iteration budget (Gauss–Newton iterations).
-    tol : float, optional
-        Convergence tolerance: stop when the relative decrease of the Chamfer distance
-        predicted by the Gauss–Newton model, or achieved by the last step, is below
-        ``tol`` (the default, 1e-4, is ~1 µm for a rim whose Chamfer distance to its
-        ellipse is ~1 cm), or when a step moves the ellipse by less than ``0.1·tol·ω``.
-    time_limit : float, optional
-        Wall-clock budget, seconds.
-    check : bool, optional
-        Validate the arguments (default) and warn (``logging``, WARNING) when the
-        perimeter or the rim's size does not look like metres.  ``check=False`` is for hot
-        paths whose arguments are already known to be good — a finite ``(n_x, 3)`` float
-        array, positive ``perimeter`` and ``lambda5``, ``lambda4 >= 0``, ``spacing`` one
-        of the two names, an :class:`Ellipse3D` or None as ``init``, valid budgets —
-        and skips those checks (a few µs); collinear points still raise.
-
-    Returns
-    -------
-    StableProjection
-        ``success`` is False when a budget ran out first; the result then still
-        satisfies C4 and C5 and ``residual`` says how far from converged it is.
-        ``success`` is also False, with a ``message`` naming units, when the rim's size
-        is more than a factor 10 away from what a rim of that perimeter spans (``2π`` ×
-        its RMS radius against ``perimeter``; within ~10 % of each other for any
-        ellipse): an ellipse of perimeter ``ω`` then cannot stand for the rim, as when
-        millimetres are mixed with metres.
-
-    Raises
-    ------
-    ValueError
-        ``x`` with NaN/inf, wrong shape, fewer than 3 points, or collinear/coincident
-        points; non-positive ``perimeter`` or ``lambda5``; negative ``lambda4``; bad
-        budgets.
-    TypeError
-        ``init`` is not an :class:`Ellipse3D`.
+    ``bounds`` is ``(ζ_lo, ζ_hi, C5 radius, distance floor)``; ``deadline`` a
+    ``time.perf_counter()`` value.
     """
-    t_start = time.perf_counter()
-    if check:
-        xa = check_ring(x, "x", min_points=3)
-        omega = check_positive(perimeter, "perimeter")
-        lam4 = check_positive(lambda4, "lambda4", allow_zero=True)
-        lam5 = check_positive(lambda5, "lambda5")
-        if spacing not in ("arc", "foot"):
-            raise ValueError(f"spacing must be 'arc' or 'foot', got {spacing!r}")
-        n_samples = (
-            max(128, 4 * xa.shape[0])
-            if n_samples is None
-            else check_int(n_samples, "n_samples", minimum=16)
-        )
-        max_iter = check_int(max_iter, "max_iter", minimum=0)
-        tol = check_positive(tol, "tol")
-        time_limit = check_positive(time_limit, "time_limit")
-        if init is not None and not isinstance(init, Ellipse3D):
-            raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
-        if not _LENGTH_LO <= omega <= _LENGTH_HI:  # (the call costs ~10 µs; skip it in range)
-            warn_length_scale(omega, "perimeter")
-    else:
-        xa = np.asarray(x, dtype=np.float64)
-        omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
-        n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
-    n = xa.shape[0]
-    plane = _plane(xa, "x")
-    centroid = plane.centroid
-    # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
-    size_ratio = 2.0 * math.pi * plane.rms / omega
-    if check and not _LENGTH_LO <= 2.0 * plane.rms <= _LENGTH_HI:
-        warn_length_scale(2.0 * plane.rms, "the diameter of x")
-    # keep C5's strict inequality with a margin well above rounding
-    radius = lam5 * (1.0 - 1e-9)
-
-    # candidate starts: the closed-form fit (principal axes when it fails) and the warm
-    # start; the solver starts from the one with the lower cost
-    starts: list[_Raw] = []
-    fit = _fit_raw(plane) if n >= 5 else None
-    starts.append(fit if fit is not None else _pca_raw(plane))
-    if init is not None:
-        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
-        starts.append(
-            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
-        )
-    # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
-    # perimeter (shorter by a relative 4e-7) also satisfies it
-    lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
-    zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
+    zeta_lo, zeta_hi, radius, floor = bounds
     prob = _Problem(plane.centred, plane.centroid_list, omega, n_samples, _BETA)
-    floor = 1e-9 * omega
 
     centroid_l = plane.centroid_list
     # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
@@ -1134,16 +1418,242 @@ def project_stable(
                 message = "converged (remaining decrease below tol)"
                 break
         last_decrease = decrease
-        if time.perf_counter() - t_start > time_limit:
+        if time.perf_counter() > deadline:
             message = "time budget exhausted"
             break
+    return _Solved(c, rot, ev.a, ev.b, ev.t, ev.cd, iterations, residual, success, message)
+
+
+@dataclass(frozen=True, slots=True)
+class _Solved:
+    """What a solver engine hands back to :func:`project_stable`."""
+
+    c: list[float]  # centre
+    rot: list[list[float]]  # rows of R = [u, v, n]
+    a: float
+    b: float
+    t: FloatArray  # (n,) foot parameters of the keypoints
+    cd: float  # Chamfer distance at the answer
+    iterations: int
+    residual: float
+    success: bool
+    message: str
+
+
+def _solve_numba(
+    plane: _Plane,
+    starts: list[_Raw],
+    omega: float,
+    n_samples: int,
+    bounds: tuple[float, float, float, float],
+    tol: float,
+    max_iter: int,
+    deadline: float,
+) -> _Solved:
+    """:func:`_solve_numpy` run by the compiled kernels (engine ``"numba"``): the same
+    start selection and iterations; the time budget is checked here between iterations."""
+    n = plane.centred.shape[0]
+    zeta_lo, zeta_hi, radius, floor = bounds
+    ox, oy, oz = plane.centroid_list
+    prm = np.array(
+        (omega, zeta_lo, zeta_hi, radius, floor, tol, 1.0 - _BETA, math.sqrt(1.0 - _BETA), ox, oy, oz)
+    )
+    cand = np.array([[*c0, *rot0[0], *rot0[1], *rot0[2], a0, b0] for c0, rot0, a0, b0 in starts])
+    tab = np.empty((n_samples, 2))
+    evs = np.empty((2, n_samples + n, 6))
+    feet = np.empty((2, n, 3))
+    sc = np.empty((2, 4))
+    st = np.empty(_ST_SIZE)
+    pts = plane.centred
+    _start_k(cand, pts, tab, evs, feet, sc, prm, st)
+    iterations = 0
+    success = False
+    message = "iteration budget exhausted"
+    for iterations in range(1, max_iter + 1):  # noqa: B007
+        code = _iterate_k(pts, tab, evs, feet, sc, prm, st)
+        if code:
+            success = True
+            message = _MESSAGES[code]
+            break
+        if time.perf_counter() > deadline:
+            message = "time budget exhausted"
+            break
+    slot = int(st[_ST_SLOT])
+    r = st[3:12].tolist()
+    return _Solved(
+        st[0:3].tolist(), [r[0:3], r[3:6], r[6:9]], float(sc[slot, 1]), float(sc[slot, 2]),
+        feet[slot, :, 0].copy(), float(sc[slot, 0]), iterations, float(st[_ST_RESIDUAL]),
+        success, message,
+    )
+
+
+def project_stable(
+    x: ArrayLike,
+    perimeter: float,
+    *,
+    lambda4: float = 1e-3,
+    lambda5: float = 0.01,
+    init: Ellipse3D | None = None,
+    spacing: str = "arc",
+    n_samples: int | None = None,
+    max_iter: int = 40,
+    tol: float = 1e-4,
+    time_limit: float = 0.05,
+    check: bool = True,
+    engine: str = "auto",
+) -> StableProjection:
+    """Project a rim onto the stable manifold: ``ProjectStableConfig`` of eq40.
+
+    Finds the ellipse of eq34 minimising ``J2 = CD(ellipse, x)²`` (eq35) subject to C4
+    (eq39, perimeter ``χ`` within ``ω·(1 ± λ4)``) and C5 (``‖c − x̄‖ < λ5``), and samples
+    it at the keypoints.  See the module notes for the parameterisation (C4 and C5 hold by
+    construction at every iterate) and the solver.
+
+    Output keypoints (``spacing="arc"``, the default): the ellipse sampled at ``n_x``
+    points equally spaced in arc length (the uniform keypoint spacing of eq48), running in
+    the same direction as ``x``, with the common arc offset chosen so that keypoint ``i``
+    sits where input keypoint ``i``'s foot point is on average (circular mean of the
+    offsets).  This is smooth in ``x``, keeps every keypoint's identity, and returns a rim
+    already on the manifold and evenly spaced unchanged (idempotence), so point-to-point
+    errors between projected rims are meaningful to the controller.  With
+    ``spacing="foot"`` keypoint ``i`` is instead the point of the ellipse nearest to
+    ``x[i]`` (its foot point): the least displacement of each keypoint, uneven spacing.
+
+    Parameters
+    ----------
+    x : array_like, shape (n_x, 3)
+        Rim keypoints in ring order, metres; at least 3, not collinear.
+    perimeter : float
+        The rim's perimeter ``ω``, metres, positive.
+    lambda4 : float, optional
+        C4 tolerance ``λ4`` (eq39), non-negative: the ellipse's perimeter stays within
+        ``ω·(1 ± λ4)`` by construction (``0`` holds it at ``ω`` exactly); checked on
+        exit.
+    lambda5 : float, optional
+        C5 radius ``λ5``, metres, positive.
+    init : Ellipse3D, optional
+        Warm start (e.g. the projection of the nearest tree node).  The solver starts
+        from whichever of ``init`` and the closed-form :func:`fit_ellipse3d` of ``x`` (a
+        principal-axes ellipse when fewer than five keypoints or no ellipse fits) has
+        the lower cost: a neighbour's ellipse is often a worse start than the fit of
+        the new keypoints, never a better answer than their optimum.  Each start has
+        its perimeter clipped into the C4 band and its centre moved into the C5 ball.
+    spacing : {"arc", "foot"}, optional
+        How the output keypoints are placed on the ellipse (see above).
+    n_samples : int, optional
+        Points of the ellipse, equally spaced in ``θ``, on which the ellipse→keypoint term
+        is evaluated (eq36 uses 2000); at least 16.  Default ``max(128, 4·n_x)``.
+    max_iter : int, optional
+        Iteration budget (Gauss–Newton iterations).
+    tol : float, optional
+        Convergence tolerance: stop when the relative decrease of the Chamfer distance
+        predicted by the Gauss–Newton model, or achieved by the last step, is below
+        ``tol`` (the default, 1e-4, is ~1 µm for a rim whose Chamfer distance to its
+        ellipse is ~1 cm), or when a step moves the ellipse by less than ``0.1·tol·ω``.
+    time_limit : float, optional
+        Wall-clock budget, seconds.
+    check : bool, optional
+        Validate the arguments (default) and warn (``logging``, WARNING) when the
+        perimeter or the rim's size does not look like metres.  ``check=False`` is for hot
+        paths whose arguments are already known to be good — a finite ``(n_x, 3)`` float
+        array, positive ``perimeter`` and ``lambda5``, ``lambda4 >= 0``, ``spacing`` one
+        of the two names, an :class:`Ellipse3D` or None as ``init``, valid budgets —
+        and skips those checks (a few µs); collinear points still raise.
+    engine : {"auto", "numpy", "numba"}, optional
+        Who runs the solver (:mod:`soibag.accel`).  ``"numpy"``: the vectorised
+        implementation; ``"numba"``: the same algorithm — start selection, iterations,
+        damping, stopping rules, output sampling — as loops compiled by numba (the
+        ``fast`` extra), the same iterations and answers to rounding and several times
+        faster (module notes); ``"auto"`` (default): ``"numba"`` when numba is installed.
+        Validated whatever ``check`` is.
+
+    Returns
+    -------
+    StableProjection
+        ``success`` is False when a budget ran out first; the result then still
+        satisfies C4 and C5 and ``residual`` says how far from converged it is.
+        ``success`` is also False, with a ``message`` naming units, when the rim's size
+        is more than a factor 10 away from what a rim of that perimeter spans (``2π`` ×
+        its RMS radius against ``perimeter``; within ~10 % of each other for any
+        ellipse): an ellipse of perimeter ``ω`` then cannot stand for the rim, as when
+        millimetres are mixed with metres.
+
+    Raises
+    ------
+    ValueError
+        ``x`` with NaN/inf, wrong shape, fewer than 3 points, or collinear/coincident
+        points; non-positive ``perimeter`` or ``lambda5``; negative ``lambda4``; bad
+        budgets; an unknown ``engine``.
+    TypeError
+        ``init`` is not an :class:`Ellipse3D`.
+    ModuleNotFoundError
+        ``engine="numba"`` without numba installed.
+    """
+    t_start = time.perf_counter()
+    eng = resolve_engine(engine)
+    if check:
+        xa = check_ring(x, "x", min_points=3)
+        omega = check_positive(perimeter, "perimeter")
+        lam4 = check_positive(lambda4, "lambda4", allow_zero=True)
+        lam5 = check_positive(lambda5, "lambda5")
+        if spacing not in ("arc", "foot"):
+            raise ValueError(f"spacing must be 'arc' or 'foot', got {spacing!r}")
+        n_samples = (
+            max(128, 4 * xa.shape[0])
+            if n_samples is None
+            else check_int(n_samples, "n_samples", minimum=16)
+        )
+        max_iter = check_int(max_iter, "max_iter", minimum=0)
+        tol = check_positive(tol, "tol")
+        time_limit = check_positive(time_limit, "time_limit")
+        if init is not None and not isinstance(init, Ellipse3D):
+            raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
+        if not _LENGTH_LO <= omega <= _LENGTH_HI:  # (the call costs ~10 µs; skip it in range)
+            warn_length_scale(omega, "perimeter")
+    else:
+        xa = np.asarray(x, dtype=np.float64)
+        omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
+        n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
+    n = xa.shape[0]
+    plane = _plane(xa, "x")
+    centroid = plane.centroid
+    # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
+    size_ratio = 2.0 * math.pi * plane.rms / omega
+    if check and not _LENGTH_LO <= 2.0 * plane.rms <= _LENGTH_HI:
+        warn_length_scale(2.0 * plane.rms, "the diameter of x")
+    # keep C5's strict inequality with a margin well above rounding
+    radius = lam5 * (1.0 - 1e-9)
+
+    # candidate starts: the closed-form fit (principal axes when it fails) and the warm
+    # start; the solver starts from the one with the lower cost
+    starts: list[_Raw] = []
+    fit = _fit_raw(plane) if n >= 5 else None
+    starts.append(fit if fit is not None else _pca_raw(plane))
+    if init is not None:
+        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
+        starts.append(
+            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
+        )
+    # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
+    # perimeter (shorter by a relative 4e-7) also satisfies it
+    lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
+    zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
+    floor = 1e-9 * omega
+    bounds = (zeta_lo, zeta_hi, radius, floor)
+    solve = _solve_numba if eng == "numba" else _solve_numpy
+    sol = solve(plane, starts, omega, n_samples, bounds, tol, max_iter, t_start + time_limit)
+    success, message = sol.success, sol.message
     # (Ellipse3D re-orthonormalises u, v: the accumulated rotation drifts by rounding only)
-    ellipse, t_fin = _canonical(c, rot, ev.a, ev.b, ev.t)
-    x_out = _equal_arc_keypoints(ellipse, t_fin) if spacing == "arc" else ellipse.point_at(t_fin)
+    ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
+    x_out = (
+        ellipse.equal_arc_keypoints(t_fin, check=False, engine=eng)
+        if spacing == "arc"
+        else ellipse.point_at(t_fin)
+    )
     ratio = ellipse.perimeter / omega
     dx, dy, dz = (ellipse.center - centroid).tolist()
     offset = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if not (abs(ratio - 1.0) <= lam4 + 1e-12 and offset < lam5 and math.isfinite(ev.cd)):
+    if not (abs(ratio - 1.0) <= lam4 + 1e-12 and offset < lam5 and math.isfinite(sol.cd)):
         # cannot happen by construction; reported rather than hidden (NaN fails too)
         success = False
         message = f"constraint check failed (ratio {ratio}, offset {offset})"
@@ -1158,11 +1668,11 @@ def project_stable(
     return StableProjection(
         x=x_out,
         ellipse=ellipse,
-        cost=ev.cd * ev.cd,
+        cost=sol.cd * sol.cd,
         success=success,
-        iterations=iterations,
+        iterations=sol.iterations,
         time_s=time.perf_counter() - t_start,
-        residual=residual,
+        residual=sol.residual,
         perimeter_ratio=ratio,
         center_offset=offset,
         message=message,
