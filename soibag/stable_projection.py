@@ -83,10 +83,12 @@ reach it.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -250,60 +252,151 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
     )
 
 
-def _eig3_real(mat: list[list[float]]) -> list[tuple[float, list[float]]]:
-    """Real eigenpairs of a 3×3 matrix whose eigenvalues are real (closed form).
+def _conic_from_scatter(
+    sc: Any, scale: float
+) -> tuple[bool, float, float, float, float, float, float]:
+    """The 3×3 algebra of the Halir–Flusser fit, from the design's 6×6 scatter matrix.
 
-    The roots of the characteristic cubic by the trigonometric method, each eigenvector
-    the largest cross product of two rows of ``M − λI``.  Used for the 3×3 eigenproblem
-    of the direct ellipse fit, whose eigenvalues are real; ~10× cheaper than LAPACK here.
+    ``sc`` is indexed ``sc[i][j]`` (a nested list or an array); ``scale`` the RMS radius
+    the design was scaled by.  Returns ``(ok, x0, y0, a, b, dx, dy)`` — the centre, the
+    semi-axes with ``a >= b`` and the major axis direction, ``ok`` False (and zeros)
+    when the fit degenerates.  Plain floats, written so that numba compiles it as is:
+    the numpy engine calls this function, the numba engine :data:`_conic_from_scatter_k`.
+
+    ``S3⁻¹`` is the adjugate inverse; the 3×3 eigenproblem of the constraint-reduced
+    matrix, whose eigenvalues are real, is solved in closed form (the roots of the
+    characteristic cubic by the trigonometric method, each eigenvector the largest cross
+    product of two rows of ``M − λI``; ~10× cheaper than LAPACK here).
     """
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = mat
-    tr = m00 + m11 + m22
-    minors = (m00 * m11 - m01 * m10) + (m00 * m22 - m02 * m20) + (m11 * m22 - m12 * m21)
-    det = (
-        m00 * (m11 * m22 - m12 * m21)
-        - m01 * (m10 * m22 - m12 * m20)
-        + m02 * (m10 * m21 - m11 * m20)
+    fail = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    # S3⁻¹ (symmetric positive definite 3×3, adjugate)
+    sa, sb, sc_, sd, se, sf = sc[3][3], sc[3][4], sc[3][5], sc[4][4], sc[4][5], sc[5][5]
+    c00, c01, c02 = sd * sf - se * se, sc_ * se - sb * sf, sb * se - sc_ * sd
+    det3 = sa * c00 + sb * c01 + sc_ * c02
+    if not det3 > 0.0 or not math.isfinite(det3):
+        return fail
+    rd = 1.0 / det3
+    c11, c12, c22 = sa * sf - sc_ * sc_, sb * sc_ - sa * se, sa * sd - sb * sb
+    p0, p1, p2 = c00 * rd, c01 * rd, c02 * rd
+    q0, q1, q2 = c01 * rd, c11 * rd, c12 * rd
+    r0, r1, r2 = c02 * rd, c12 * rd, c22 * rd
+    # T = −S3⁻¹ S2ᵀ (row j of S2 is the quadratic monomial j against x, y, 1)
+    u00, u01, u02 = sc[0][3], sc[0][4], sc[0][5]
+    u10, u11, u12 = sc[1][3], sc[1][4], sc[1][5]
+    u20, u21, u22 = sc[2][3], sc[2][4], sc[2][5]
+    t00 = -(p0 * u00 + p1 * u01 + p2 * u02)
+    t01 = -(p0 * u10 + p1 * u11 + p2 * u12)
+    t02 = -(p0 * u20 + p1 * u21 + p2 * u22)
+    t10 = -(q0 * u00 + q1 * u01 + q2 * u02)
+    t11 = -(q0 * u10 + q1 * u11 + q2 * u12)
+    t12 = -(q0 * u20 + q1 * u21 + q2 * u22)
+    t20 = -(r0 * u00 + r1 * u01 + r2 * u02)
+    t21 = -(r0 * u10 + r1 * u11 + r2 * u12)
+    t22 = -(r0 * u20 + r1 * u21 + r2 * u22)
+    # M = S1 + S2 T (row i against monomial i), then the reduced matrix [M₂/2; −M₁; M₀/2]
+    m0 = (
+        sc[0][0] + u00 * t00 + u01 * t10 + u02 * t20,
+        sc[0][1] + u00 * t01 + u01 * t11 + u02 * t21,
+        sc[0][2] + u00 * t02 + u01 * t12 + u02 * t22,
     )
-    # λ³ + bλ² + cλ + d = 0 with b = -tr, c = minors, d = -det; λ = s - b/3
+    m1 = (
+        sc[1][0] + u10 * t00 + u11 * t10 + u12 * t20,
+        sc[1][1] + u10 * t01 + u11 * t11 + u12 * t21,
+        sc[1][2] + u10 * t02 + u11 * t12 + u12 * t22,
+    )
+    m2 = (
+        sc[2][0] + u20 * t00 + u21 * t10 + u22 * t20,
+        sc[2][1] + u20 * t01 + u21 * t11 + u22 * t21,
+        sc[2][2] + u20 * t02 + u21 * t12 + u22 * t22,
+    )
+    e00, e01, e02 = 0.5 * m2[0], 0.5 * m2[1], 0.5 * m2[2]
+    e10, e11, e12 = -m1[0], -m1[1], -m1[2]
+    e20, e21, e22 = 0.5 * m0[0], 0.5 * m0[1], 0.5 * m0[2]
+    for v in (e00, e01, e02, e10, e11, e12, e20, e21, e22):
+        if not math.isfinite(v):
+            return fail
+    # the eigenvalues: λ³ + bλ² + cλ + d = 0 with b = -tr, c = minors, d = -det
+    tr = e00 + e11 + e22
+    minors = (e00 * e11 - e01 * e10) + (e00 * e22 - e02 * e20) + (e11 * e22 - e12 * e21)
+    det = (
+        e00 * (e11 * e22 - e12 * e21)
+        - e01 * (e10 * e22 - e12 * e20)
+        + e02 * (e10 * e21 - e11 * e20)
+    )
     b, c, d = -tr, minors, -det
     p = c - b * b / 3.0
     q = 2.0 * b**3 / 27.0 - b * c / 3.0 + d
     if p >= 0.0:  # a triple root (or rounding): p ≈ 0
-        roots = [-b / 3.0 + math.copysign(abs(q) ** (1.0 / 3.0), -q)] * 3
+        root = -b / 3.0 + math.copysign(abs(q) ** (1.0 / 3.0), -q)
+        roots = (root, root, root)
     else:
         r = 2.0 * math.sqrt(-p / 3.0)
         arg = 3.0 * q / (p * r)
         phi = math.acos(max(-1.0, min(1.0, arg))) / 3.0
-        roots = [r * math.cos(phi - 2.0 * math.pi * k / 3.0) - b / 3.0 for k in range(3)]
-    out: list[tuple[float, list[float]]] = []
+        roots = (
+            r * math.cos(phi) - b / 3.0,
+            r * math.cos(phi - 2.0 * math.pi / 3.0) - b / 3.0,
+            r * math.cos(phi - 2.0 * math.pi * 2.0 / 3.0) - b / 3.0,
+        )
+    # the elliptic eigenvector (4AC − B² > 0) of the smallest |λ|
+    found = False
+    ca = cb = cc = 0.0
+    pick_lam = math.inf
     for lam in roots:
-        r0 = [m00 - lam, m01, m02]
-        r1 = [m10, m11 - lam, m12]
-        r2 = [m20, m21, m22 - lam]
-        best = [0.0, 0.0, 0.0]
+        a0, a1, a2 = e00 - lam, e01, e02
+        b0, b1, b2 = e10, e11 - lam, e12
+        g0, g1, g2 = e20, e21, e22 - lam
+        best0 = best1 = best2 = 0.0
         best_n = -1.0
-        for u, v in ((r0, r1), (r0, r2), (r1, r2)):
-            w = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
-            nw = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        for k in range(3):
+            if k == 0:
+                x0, x1, x2, y0, y1, y2 = a0, a1, a2, b0, b1, b2
+            elif k == 1:
+                x0, x1, x2, y0, y1, y2 = a0, a1, a2, g0, g1, g2
+            else:
+                x0, x1, x2, y0, y1, y2 = b0, b1, b2, g0, g1, g2
+            w0, w1, w2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+            nw = w0 * w0 + w1 * w1 + w2 * w2
             if nw > best_n:
-                best, best_n = w, nw
+                best0, best1, best2, best_n = w0, w1, w2, nw
         if best_n > 0.0:
-            s = 1.0 / math.sqrt(best_n)
-            out.append((lam, [best[0] * s, best[1] * s, best[2] * s]))
-    return out
+            sn = 1.0 / math.sqrt(best_n)
+            v0, v1, v2 = best0 * sn, best1 * sn, best2 * sn
+            if 4.0 * v0 * v2 - v1**2 > 0.0 and abs(lam) < pick_lam:
+                ca, cb, cc, pick_lam, found = v0, v1, v2, abs(lam), True
+    if not found:
+        return fail
+    cd = t00 * ca + t01 * cb + t02 * cc
+    ce = t10 * ca + t11 * cb + t12 * cc
+    cf = t20 * ca + t21 * cb + t22 * cc
+    if ca + cc < 0.0:  # make the quadratic form positive definite
+        ca, cb, cc, cd, ce, cf = -ca, -cb, -cc, -cd, -ce, -cf
+    det2 = 4.0 * ca * cc - cb * cb
+    if det2 <= 0.0:
+        return fail
+    x0 = (cb * ce - 2.0 * cc * cd) / det2
+    y0 = (cb * cd - 2.0 * ca * ce) / det2
+    f_c = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 + cf
+    # eigenvalues of [[A, B/2], [B/2, C]]
+    half = 0.5 * (ca + cc)
+    rad = math.hypot(0.5 * (ca - cc), 0.5 * cb)
+    lam_small, lam_big = half - rad, half + rad
+    if lam_small <= 0.0 or f_c >= 0.0:
+        return fail
+    a = math.sqrt(-f_c / lam_small)
+    b = math.sqrt(-f_c / lam_big)
+    # eigenvector of the smaller eigenvalue: the major axis direction (the longer of the
+    # two null vectors of Q - λI; any direction for a circle)
+    v1x, v1y = 0.5 * cb, lam_small - ca
+    v2x, v2y = lam_small - cc, 0.5 * cb
+    vx, vy = (v1x, v1y) if math.hypot(v1x, v1y) >= math.hypot(v2x, v2y) else (v2x, v2y)
+    if vx == 0.0 and vy == 0.0:
+        vx, vy = 1.0, 0.0
+    nv = math.hypot(vx, vy)
+    return True, scale * x0, scale * y0, scale * a, scale * b, vx / nv, vy / nv
 
 
-def _inv3_sym(m: list[list[float]]) -> list[list[float]] | None:
-    """Inverse of a symmetric positive definite 3×3 matrix (adjugate), None if singular."""
-    (a, b, c), (_, d, e), (_, _, f) = m
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    det = a * c00 + b * c01 + c * c02
-    if not det > 0.0 or not math.isfinite(det):
-        return None
-    r = 1.0 / det
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    return [[c00 * r, c01 * r, c02 * r], [c01 * r, c11 * r, c12 * r], [c02 * r, c12 * r, c22 * r]]
+_conic_from_scatter_k = Kernel(_conic_from_scatter)
 
 
 def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, float] | None:
@@ -311,12 +404,11 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
 
     Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with ``a >= b`` and
     the major axis direction — or ``None`` when the fit degenerates (no real ellipse).
-    After one scatter matrix of the design, everything is 3×3 algebra on floats.  ``xy``
-    must be centred (as :func:`_plane` gives them): the fit works on ``xy`` scaled to
-    unit RMS radius about the origin.
+    After one scatter matrix of the design, everything is 3×3 algebra on floats
+    (:func:`_conic_from_scatter`).  ``xy`` must be centred (as :func:`_plane` gives
+    them): the fit works on ``xy`` scaled to unit RMS radius about the origin.
     """
     npts = xy.shape[0]
-    mx = my = 0.0
     ms = float(np.vdot(xy, xy)) / npts  # mean square radius (about the centroid)
     if not ms > 0.0:
         return None
@@ -327,67 +419,37 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
     design[:, 5] = 1.0
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
-    sc = (design.T @ design).tolist()
-    s3inv = _inv3_sym([sc[3][3:], sc[4][3:], sc[5][3:]])
-    if s3inv is None:
-        return None
-    (p0, p1, p2), (q0, q1, q2), (r0, r1, r2) = s3inv
-    # T = −S3⁻¹ S2ᵀ (row j of S2 is the quadratic monomial j against x, y, 1)
-    s2 = [sc[0][3:], sc[1][3:], sc[2][3:]]
-    tmat = [
-        [-(p0 * u0 + p1 * u1 + p2 * u2) for u0, u1, u2 in s2],
-        [-(q0 * u0 + q1 * u1 + q2 * u2) for u0, u1, u2 in s2],
-        [-(r0 * u0 + r1 * u1 + r2 * u2) for u0, u1, u2 in s2],
-    ]
-    (t00, t01, t02), (t10, t11, t12), (t20, t21, t22) = tmat
-    # M = S1 + S2 T, then the constraint-reduced matrix [M₂/2; −M₁; M₀/2]
-    mm = [
-        [
-            sc[i][0] + u0 * t00 + u1 * t10 + u2 * t20,
-            sc[i][1] + u0 * t01 + u1 * t11 + u2 * t21,
-            sc[i][2] + u0 * t02 + u1 * t12 + u2 * t22,
-        ]
-        for i, (u0, u1, u2) in enumerate(s2)
-    ]
-    red = [[0.5 * v for v in mm[2]], [-v for v in mm[1]], [0.5 * v for v in mm[0]]]
-    if not all(math.isfinite(v) for row in red for v in row):
-        return None
-    pick: list[float] | None = None
-    pick_lam = math.inf
-    for lam, vec in _eig3_real(red):
-        if 4.0 * vec[0] * vec[2] - vec[1] ** 2 > 0.0 and abs(lam) < pick_lam:
-            pick, pick_lam = vec, abs(lam)
-    if pick is None:
-        return None
-    ca, cb, cc = pick
-    cd = t00 * ca + t01 * cb + t02 * cc
-    ce = t10 * ca + t11 * cb + t12 * cc
-    cf = t20 * ca + t21 * cb + t22 * cc
-    if ca + cc < 0.0:  # make the quadratic form positive definite
-        ca, cb, cc, cd, ce, cf = -ca, -cb, -cc, -cd, -ce, -cf
-    det2 = 4.0 * ca * cc - cb * cb
-    if det2 <= 0.0:
-        return None
-    x0 = (cb * ce - 2.0 * cc * cd) / det2
-    y0 = (cb * cd - 2.0 * ca * ce) / det2
-    f_c = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 + cf
-    # eigenvalues of [[A, B/2], [B/2, C]]
-    half = 0.5 * (ca + cc)
-    rad = math.hypot(0.5 * (ca - cc), 0.5 * cb)
-    lam_small, lam_big = half - rad, half + rad
-    if lam_small <= 0.0 or f_c >= 0.0:
-        return None
-    a = math.sqrt(-f_c / lam_small)
-    b = math.sqrt(-f_c / lam_big)
-    # eigenvector of the smaller eigenvalue: the major axis direction (the longer of the
-    # two null vectors of Q - λI; any direction for a circle)
-    v1 = (0.5 * cb, lam_small - ca)
-    v2 = (lam_small - cc, 0.5 * cb)
-    vx, vy = v1 if math.hypot(*v1) >= math.hypot(*v2) else v2
-    if vx == 0.0 and vy == 0.0:
-        vx, vy = 1.0, 0.0
-    nv = math.hypot(vx, vy)
-    return mx + scale * x0, my + scale * y0, scale * a, scale * b, vx / nv, vy / nv
+    scatter = (design.T @ design).tolist()
+    ok, x0, y0, a, b, dx, dy = _conic_from_scatter(scatter, scale)
+    return (x0, y0, a, b, dx, dy) if ok else None
+
+
+def _fit_conic_loops(xy: FloatArray) -> tuple[bool, float, float, float, float, float, float]:
+    """:func:`_fit_conic_2d` as loops (the numba engine): ``(ok, x0, y0, a, b, dx, dy)``."""
+    npts = xy.shape[0]
+    ms = 0.0
+    for i in range(npts):
+        ms += xy[i, 0] * xy[i, 0] + xy[i, 1] * xy[i, 1]
+    ms /= npts
+    if not ms > 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    scale = math.sqrt(ms)
+    inv = 1.0 / scale
+    row = np.empty(6)
+    sc = np.zeros((6, 6))
+    for i in range(npts):
+        x, y = xy[i, 0] * inv, xy[i, 1] * inv
+        row[0], row[1], row[2], row[3], row[4], row[5] = x * x, x * y, y * y, x, y, 1.0
+        for r in range(6):
+            for q in range(r, 6):
+                sc[r, q] += row[r] * row[q]
+    for r in range(6):
+        for q in range(r):
+            sc[r, q] = sc[q, r]
+    return _conic_from_scatter_k(sc, scale)
+
+
+_fit_conic_k = Kernel(_fit_conic_loops)
 
 
 def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
@@ -448,12 +510,19 @@ def _start_from_axes(
     return center, [[ux, vx, nx], [uy, vy, ny], [uz, vz, nz]]
 
 
-def _fit_raw(plane: _Plane) -> _Raw | None:
-    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits."""
-    fit = _fit_conic_2d(plane.xy)
-    if fit is None:
-        return None
-    cx, cy, a, b, dx, dy = fit
+def _fit_raw(plane: _Plane, engine: str = "numpy") -> _Raw | None:
+    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits.
+
+    ``engine="numba"``: the fit's loops compiled (:func:`_fit_conic_loops`)."""
+    if engine == "numba":
+        ok, cx, cy, a, b, dx, dy = _fit_conic_k(plane.xy)
+        if not ok:
+            return None
+    else:
+        fit = _fit_conic_2d(plane.xy)
+        if fit is None:
+            return None
+        cx, cy, a, b, dx, dy = fit
     center, rot = _start_from_axes(plane, cx, cy, dx, dy)
     return center, rot, a, b
 
@@ -1440,6 +1509,25 @@ class _Solved:
     message: str
 
 
+@functools.cache
+def _compile_numba_engine() -> None:
+    """Compile the numba engine's kernels (or load them from numba's disk cache) once.
+
+    Run by the first :func:`project_stable` call with ``engine="numba"`` before its clock
+    starts, so that compiling (tens of seconds; well under a second from the cache) does
+    not count against ``time_limit``: a small ellipse projected with the argument types of
+    a real call.
+    """
+    th = np.arange(8) * (math.pi / 4.0)
+    pts = np.column_stack((0.1 * np.cos(th), 0.05 * np.sin(th), np.zeros(8)))
+    plane = _plane(pts, "x")
+    fit = _fit_raw(plane, "numba")
+    starts = [fit if fit is not None else _pca_raw(plane)]
+    sol = _solve_numba(plane, starts, 0.5, 32, (-1e-3, 1e-3, 0.01, 1e-9), 1e-4, 2, math.inf)
+    ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
+    ellipse.equal_arc_keypoints(t_fin, check=False, engine="numba")
+
+
 def _solve_numba(
     plane: _Plane,
     starts: list[_Raw],
@@ -1589,8 +1677,10 @@ def project_stable(
     ModuleNotFoundError
         ``engine="numba"`` without numba installed.
     """
-    t_start = time.perf_counter()
     eng = resolve_engine(engine)
+    if eng == "numba":
+        _compile_numba_engine()  # once per process, before the clock starts
+    t_start = time.perf_counter()
     if check:
         xa = check_ring(x, "x", min_points=3)
         omega = check_positive(perimeter, "perimeter")
@@ -1627,7 +1717,7 @@ def project_stable(
     # candidate starts: the closed-form fit (principal axes when it fails) and the warm
     # start; the solver starts from the one with the lower cost
     starts: list[_Raw] = []
-    fit = _fit_raw(plane) if n >= 5 else None
+    fit = _fit_raw(plane, eng) if n >= 5 else None
     starts.append(fit if fit is not None else _pca_raw(plane))
     if init is not None:
         u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
