@@ -28,7 +28,6 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 from scipy.special import ellipe, ellipeinc
 
-from soibag.accel import Kernel, resolve_engine
 from soibag._validate import (
     check_array,
     check_finite_scalar,
@@ -39,6 +38,7 @@ from soibag._validate import (
     check_rotation,
     check_vector,
 )
+from soibag.accel import Kernel, resolve_engine
 
 __all__ = [
     "BOX_EDGES",
@@ -439,7 +439,7 @@ def _elliptic_e_inc_loops(phi: float, m: float, e_m: float) -> float:
     c = math.cos(psi)
     s2 = s * s
     delta = 1.0 - m * s2
-    out = s * _carlson_rf(c * c, delta, 1.0)
+    out: float = s * _carlson_rf(c * c, delta, 1.0)
     if m != 0.0:
         out -= (m / 3.0) * s * s2 * _carlson_rd(c * c, delta, 1.0)
     return 2.0 * j * e_m + out

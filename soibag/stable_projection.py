@@ -97,7 +97,6 @@ from scipy.linalg.lapack import dsyevd as _dsyevd
 from scipy.special import ellipe, ellipk
 
 from soibag._format import summary_repr
-from soibag.accel import Kernel, resolve_engine
 from soibag._validate import (
     BAG_LENGTH_RANGE,
     check_int,
@@ -106,6 +105,7 @@ from soibag._validate import (
     check_ring,
     warn_length_scale,
 )
+from soibag.accel import Kernel, resolve_engine
 from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
@@ -446,7 +446,8 @@ def _fit_conic_loops(xy: FloatArray) -> tuple[bool, float, float, float, float, 
     for r in range(6):
         for q in range(r):
             sc[r, q] = sc[q, r]
-    return _conic_from_scatter_k(sc, scale)
+    out: tuple[bool, float, float, float, float, float, float] = _conic_from_scatter_k(sc, scale)
+    return out
 
 
 _fit_conic_k = Kernel(_fit_conic_loops)
@@ -978,10 +979,10 @@ def _shape_scale_loops(eta: float, perimeter: float) -> tuple[float, float]:
     big = math.exp(h)
     m = -math.expm1(-4.0 * h)
     k_m, e_m = elliptic_ke(m)
-    if m > 1e-6:
-        e_minus_k_over_m = (e_m - k_m) / m
-    else:  # series of (E − K)/m about m = 0
-        e_minus_k_over_m = -0.25 * math.pi - (3.0 * math.pi / 32.0) * m
+    # (E − K)/m, by its series about m = 0 for a near-circle
+    e_minus_k_over_m = (
+        (e_m - k_m) / m if m > 1e-6 else -0.25 * math.pi - (3.0 * math.pi / 32.0) * m
+    )
     dlogp = 1.0 + 2.0 * (1.0 - m) * e_minus_k_over_m / e_m
     return perimeter / (4.0 * big * e_m), -math.copysign(dlogp, eta)
 
@@ -1054,7 +1055,7 @@ def _evaluate_loops(
         d = math.sqrt((lx - qx) ** 2 + (ly - qy) ** 2 + pz * pz)
         ev[col, 5] = d
         total_k += d
-    cd = total_s / m + total_k / n
+    cd: float = total_s / m + total_k / n
     sc[slot, 0], sc[slot, 1], sc[slot, 2], sc[slot, 3] = cd, a, b, kappa
     return cd
 
@@ -1542,9 +1543,9 @@ def _solve_numba(
     start selection and iterations; the time budget is checked here between iterations."""
     n = plane.centred.shape[0]
     zeta_lo, zeta_hi, radius, floor = bounds
-    ox, oy, oz = plane.centroid_list
+    keep = 1.0 - _BETA
     prm = np.array(
-        (omega, zeta_lo, zeta_hi, radius, floor, tol, 1.0 - _BETA, math.sqrt(1.0 - _BETA), ox, oy, oz)
+        (omega, zeta_lo, zeta_hi, radius, floor, tol, keep, math.sqrt(keep), *plane.centroid_list)
     )
     cand = np.array([[*c0, *rot0[0], *rot0[1], *rot0[2], a0, b0] for c0, rot0, a0, b0 in starts])
     tab = np.empty((n_samples, 2))

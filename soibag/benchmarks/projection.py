@@ -32,7 +32,9 @@ exact perimeter and on the paper's 2000-point polygon) and C5.  Rims:
 
 ``project_stable`` runs with each of its engines (:mod:`soibag.accel`): ``numpy`` (columns
 "np") and, when numba is installed, the compiled ``numba`` engine (columns "nb"), timed in
-the same process against the same reference runs.  A last line times the planner's use: a rim one 1 cm step from a projected node,
+the same process against the same reference runs.
+
+A last line times the planner's use: a rim one 1 cm step from a projected node,
 warm-started from that node's ellipse, next to the cold projection of the same rim.
 :func:`measure` returns the figures as a :class:`ProjectionBenchmark`; :func:`run` formats
 them.
