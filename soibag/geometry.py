@@ -797,6 +797,8 @@ class Ellipse3D:
         else:
             t_foot = theta  # type: ignore[assignment]
         if resolve_engine(engine) == "numba":
+            if not (t_foot.flags.c_contiguous and t_foot.flags.writeable):
+                t_foot = np.array(t_foot, dtype=np.float64)  # (one compiled signature)
             pts = np.empty((t_foot.shape[0], 3))
             _equal_arc_keypoints_kernel(self.center, self.u, self.v, self.a, self.b, t_foot, pts)
             return pts

@@ -119,6 +119,7 @@ __all__ = [
     "StableProjection",
     "chamfer_distance",
     "fit_ellipse3d",
+    "prepare_engine",
     "project_stable",
     "projection_cost",
 ]
@@ -1088,7 +1089,9 @@ def _start_loops(
         zeta0 = min(max(math.log(chi / omega), zeta_lo), zeta_hi)
         _clip_center_k(starts[s, 0], starts[s, 1], starts[s, 2], prm, radius, c)
         slot = 0 if s == 0 else 1 - int(st[_ST_SLOT])
-        cd = _evaluate_k(slot, -1, c, starts[s, 3:12], eta0, zeta0, pts, tab, evs, feet, sc, prm)
+        no_prev = 0 * slot - 1  # (an int, not a literal -1: one compiled signature)
+        rot0 = starts[s, 3:12]
+        cd = _evaluate_k(slot, no_prev, c, rot0, eta0, zeta0, pts, tab, evs, feet, sc, prm)
         if s == 0 or cd < best_cd:
             best_cd = cd
             st[0:3] = c
@@ -1208,8 +1211,9 @@ _system_k = Kernel(_system_loops)
 
 def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
     """``out = mat⁻¹·rhs`` by Gaussian elimination with partial pivoting (as LAPACK
-    ``gesv``), least squares when a pivot is exactly zero (as :func:`_solve`).  ``mat`` is
-    overwritten."""
+    ``gesv``); when a pivot is exactly zero, the least-squares minimum-norm solution, as
+    :func:`_solve` (``mat`` is symmetric: by its eigendecomposition, :func:`_pinv_solve_loops`).
+    ``mat`` is overwritten."""
     nn = rhs.shape[0]
     lu = mat
     orig = mat.copy()
@@ -1236,7 +1240,7 @@ def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
                     lu[r, q] -= f * lu[k, q]
                 out[r] -= f * out[k]
     if singular:
-        out[:] = np.linalg.lstsq(orig, rhs, rcond=nn * 2.220446049250313e-16)[0]
+        _pinv_solve_k(orig, rhs, out)
         return
     for k in range(nn - 1, -1, -1):
         s = out[k]
@@ -1245,6 +1249,54 @@ def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
         out[k] = s / lu[k, k]
 
 
+def _pinv_solve_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
+    """Minimum-norm least-squares ``out`` of ``mat·out = rhs``, ``mat`` symmetric.
+
+    Cyclic Jacobi eigendecomposition; eigenvalues below ``n·ε·max|λ|`` count as zero (the
+    ``rcond`` of ``np.linalg.lstsq``).  ``mat`` is overwritten.
+    """
+    nn = rhs.shape[0]
+    vec = np.eye(nn)
+    for _ in range(50):
+        off = 0.0
+        for p in range(nn):
+            for q in range(p + 1, nn):
+                off += mat[p, q] * mat[p, q]
+        if off == 0.0:
+            break
+        for p in range(nn):
+            for q in range(p + 1, nn):
+                if mat[p, q] == 0.0:
+                    continue
+                theta = 0.5 * (mat[q, q] - mat[p, p]) / mat[p, q]
+                t = math.copysign(1.0, theta) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(nn):  # columns p, q
+                    akp, akq = mat[k, p], mat[k, q]
+                    mat[k, p], mat[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(nn):  # rows p, q
+                    apk, aqk = mat[p, k], mat[q, k]
+                    mat[p, k], mat[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(nn):
+                    vkp, vkq = vec[k, p], vec[k, q]
+                    vec[k, p], vec[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    big = 0.0
+    for k in range(nn):
+        big = max(big, abs(mat[k, k]))
+    cut = nn * 2.220446049250313e-16 * big
+    out[:] = 0.0
+    for k in range(nn):
+        lam = mat[k, k]
+        if abs(lam) > cut:
+            proj = 0.0
+            for r in range(nn):
+                proj += vec[r, k] * rhs[r]
+            for r in range(nn):
+                out[r] += vec[r, k] * proj / lam
+
+
+_pinv_solve_k = Kernel(_pinv_solve_loops)
 _solve8_k = Kernel(_solve8_loops)
 
 
@@ -1510,6 +1562,38 @@ class _Solved:
     message: str
 
 
+def prepare_engine(engine: str = "auto") -> str:
+    """Resolve :func:`project_stable`'s engine and get the numba engine's kernels ready.
+
+    The first use of ``engine="numba"`` in a process compiles its kernels (a few tens of
+    seconds) or loads them from numba's disk cache (under a second); every later call
+    returns at once.  :func:`project_stable` calls this before its clock starts, and so
+    does the planner (:func:`soibag.planning.plan_soi_path`) before its own, so that the
+    compilation counts against no time budget.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}, optional
+        The requested engine (see :mod:`soibag.accel`).
+
+    Returns
+    -------
+    str
+        The engine that runs: ``"numpy"`` or ``"numba"``.
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of the names.
+    ModuleNotFoundError
+        ``engine="numba"`` without numba installed.
+    """
+    eng = resolve_engine(engine)
+    if eng == "numba":
+        _compile_numba_engine()
+    return eng
+
+
 @functools.cache
 def _compile_numba_engine() -> None:
     """Compile the numba engine's kernels (or load them from numba's disk cache) once.
@@ -1678,9 +1762,7 @@ def project_stable(
     ModuleNotFoundError
         ``engine="numba"`` without numba installed.
     """
-    eng = resolve_engine(engine)
-    if eng == "numba":
-        _compile_numba_engine()  # once per process, before the clock starts
+    eng = prepare_engine(engine)  # (compiles once per process, before the clock starts)
     t_start = time.perf_counter()
     if check:
         xa = check_ring(x, "x", min_points=3)
