@@ -48,6 +48,7 @@ from soibag.objects import catalogue
 from soibag.pipeline import BaggingTask, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
+from soibag.stable_projection import prepare_engine
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -192,6 +193,10 @@ def bagging_on_fakes(args: argparse.Namespace) -> int:
     limits = SafetyLimits(max_translation_step=0.011, max_rotation_step=0.055,
                           workspace_min=(-0.6, -0.7, 0.05), workspace_max=(0.6, 0.7, 0.9),
                           max_grasp_distance=0.4)
+    # the planner's compiled projection engine (numba, when installed) is made ready before
+    # the arms stream feedback: the first compilation in a process holds the interpreter
+    # for up to ~0.1 s at a time, long enough to trip the drivers' feedback watchdog
+    prepare_engine()
     with contextlib.ExitStack() as stack:
         servers = [stack.enter_context(FakeCR5Server(dialect=args.dialect, initial_pose=f))
                    for f in starts]

@@ -353,36 +353,32 @@ def _arc_from_theta(a: float, m: float, t: FloatArray) -> FloatArray:
 _CARLSON_TOL = 1e-3
 
 
-def _carlson_rf_loops(x: float, y: float, z: float) -> float:
-    """Carlson's ``R_F(x, y, z)`` (non-negative arguments, at most one zero)."""
-    dx = dy = dz = ave = 1.0
-    for _ in range(60):
-        sx, sy, sz = math.sqrt(x), math.sqrt(y), math.sqrt(z)
-        lam = sx * (sy + sz) + sy * sz
-        x, y, z = 0.25 * (x + lam), 0.25 * (y + lam), 0.25 * (z + lam)
-        ave = (x + y + z) / 3.0
-        dx, dy, dz = (ave - x) / ave, (ave - y) / ave, (ave - z) / ave
-        if max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
-            break
-    e2 = dx * dy - dz * dz
-    e3 = dx * dy * dz
-    return (1.0 + (e2 / 24.0 - 0.1 - 3.0 / 44.0 * e3) * e2 + e3 / 14.0) / math.sqrt(ave)
+def _carlson_rf_rd_loops(x: float, y: float, z: float) -> tuple[float, float]:
+    """Carlson's ``(R_F(x, y, z), R_D(x, y, z))`` by one shared duplication.
 
-
-def _carlson_rd_loops(x: float, y: float, z: float) -> float:
-    """Carlson's ``R_D(x, y, z)`` (non-negative ``x, y``, at most one zero; ``z > 0``)."""
+    Non-negative ``x, y`` (at most one zero), ``z > 0``.  The two integrals duplicate the
+    same arguments; the loop runs until both series are accurate.
+    """
     total, fac = 0.0, 1.0
-    dx = dy = dz = ave = 1.0
+    fx = fy = fz = fave = dx = dy = dz = dave = 1.0
+    rf_done = False
     for _ in range(60):
         sx, sy, sz = math.sqrt(x), math.sqrt(y), math.sqrt(z)
         lam = sx * (sy + sz) + sy * sz
         total += fac / (sz * (z + lam))
         fac *= 0.25
         x, y, z = 0.25 * (x + lam), 0.25 * (y + lam), 0.25 * (z + lam)
-        ave = 0.2 * (x + y + 3.0 * z)
-        dx, dy, dz = (ave - x) / ave, (ave - y) / ave, (ave - z) / ave
-        if max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
+        if not rf_done:
+            fave = (x + y + z) / 3.0
+            fx, fy, fz = (fave - x) / fave, (fave - y) / fave, (fave - z) / fave
+            rf_done = max(abs(fx), abs(fy), abs(fz)) <= _CARLSON_TOL
+        dave = 0.2 * (x + y + 3.0 * z)
+        dx, dy, dz = (dave - x) / dave, (dave - y) / dave, (dave - z) / dave
+        if rf_done and max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
             break
+    e2 = fx * fy - fz * fz
+    e3 = fx * fy * fz
+    rf = (1.0 + (e2 / 24.0 - 0.1 - 3.0 / 44.0 * e3) * e2 + e3 / 14.0) / math.sqrt(fave)
     ea = dx * dy
     eb = dz * dz
     ec = ea - eb
@@ -390,11 +386,11 @@ def _carlson_rd_loops(x: float, y: float, z: float) -> float:
     ee = ed + ec + ec
     series = 1.0 + ed * (-3.0 / 14.0 + 9.0 / 88.0 * ed - 4.5 / 26.0 * dz * ee)
     series += dz * (ee / 6.0 + dz * (-9.0 / 22.0 * ec + dz * 3.0 / 26.0 * ea))
-    return 3.0 * total + fac * series / (ave * math.sqrt(ave))
+    rd = 3.0 * total + fac * series / (dave * math.sqrt(dave))
+    return rf, rd
 
 
-_carlson_rf = Kernel(_carlson_rf_loops)
-_carlson_rd = Kernel(_carlson_rd_loops)
+_carlson_rf_rd = Kernel(_carlson_rf_rd_loops)
 
 
 def _elliptic_ke_loops(m: float) -> tuple[float, float]:
@@ -413,11 +409,8 @@ def _elliptic_ke_loops(m: float) -> tuple[float, float]:
     tuple of float
         ``(K(m), E(m))``.
     """
-    y = 1.0 - m
-    k = _carlson_rf(0.0, y, 1.0)
-    if m == 0.0:
-        return k, k
-    return k, k - (m / 3.0) * _carlson_rd(0.0, y, 1.0)
+    k, rd = _carlson_rf_rd(0.0, 1.0 - m, 1.0)
+    return k, k - (m / 3.0) * rd
 
 
 #: :func:`_elliptic_ke_loops` compiled by numba on first call (a :class:`soibag.accel.Kernel`):
@@ -439,9 +432,8 @@ def _elliptic_e_inc_loops(phi: float, m: float, e_m: float) -> float:
     c = math.cos(psi)
     s2 = s * s
     delta = 1.0 - m * s2
-    out: float = s * _carlson_rf(c * c, delta, 1.0)
-    if m != 0.0:
-        out -= (m / 3.0) * s * s2 * _carlson_rd(c * c, delta, 1.0)
+    rf, rd = _carlson_rf_rd(c * c, delta, 1.0)
+    out: float = s * rf - (m / 3.0) * s * s2 * rd
     return 2.0 * j * e_m + out
 
 

@@ -1569,7 +1569,9 @@ def prepare_engine(engine: str = "auto") -> str:
     seconds) or loads them from numba's disk cache (under a second); every later call
     returns at once.  :func:`project_stable` calls this before its clock starts, and so
     does the planner (:func:`soibag.planning.plan_soi_path`) before its own, so that the
-    compilation counts against no time budget.
+    compilation counts against no time budget.  An application with real-time threads
+    (robot feedback) calls it before they start: numba's first compilation in a process
+    holds the interpreter for up to ~0.1 s at a time.
 
     Parameters
     ----------

@@ -751,3 +751,21 @@ def test_importing_soibag_does_not_import_numba() -> None:
         "sys.exit(1 if 'numba' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+@needs_numba
+def test_compiled_solve_singular_is_least_squares() -> None:
+    from soibag.stable_projection import _solve8_k
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(8, 8))
+    mat = a @ a.T
+    mat[7, :] = 0.0
+    mat[:, 7] = 0.0  # an exactly zero pivot: the minimum-norm least-squares step
+    rhs = rng.normal(size=8)
+    out = np.empty(8)
+    _solve8_k(mat.copy(), rhs, out)
+    np.testing.assert_allclose(out, np.linalg.lstsq(mat, rhs, rcond=None)[0], atol=1e-10)
+    mat[7, 7] = 2.0
+    _solve8_k(mat.copy(), rhs, out)
+    np.testing.assert_allclose(out, np.linalg.solve(mat, rhs), atol=1e-10)
