@@ -79,6 +79,35 @@ by less than 3 %: what sets it is the number of numpy calls, about 55 µs per ev
 and 65 µs per Gauss–Newton system.  So 500× the reference (about 0.31 ms) costs less than
 the start plus a single iteration in this design, and changing the cost alone cannot
 reach it.
+
+The compiled engine (``engine="numba"``)
+-----------------------------------------
+What does reach it is removing the numpy calls: with the ``fast`` extra (numba,
+:mod:`soibag.accel`), ``engine="auto"`` (the default) runs the same solver as loops
+compiled by numba — the conic start fit after the plane (:func:`_fit_conic_loops`), the
+evaluation and choice of the starts (:func:`_start_loops`), each damped Gauss–Newton
+iteration with its Marquardt/rejection logic and stopping rules
+(:func:`_iterate_loops`: the cost, the gradient and the Gauss–Newton matrix summed per
+point instead of as one weighted product, the 8×8 step by Gaussian elimination with
+partial pivoting as LAPACK ``gesv`` does), and the equal-arc output
+(:meth:`Ellipse3D.equal_arc_keypoints`, whose compiled twin lives in
+:mod:`soibag.geometry` with Carlson's elliptic integrals,
+:data:`soibag.geometry.elliptic_ke`).  The 3×3 algebra of the start fit
+(:func:`_conic_from_scatter`) and Rodrigues' formula (:func:`_rotvec_rows`) are one
+function each, run as Python by the numpy engine and compiled by the numba one.  What
+stays in Python: the validation, the least-squares plane (its 3×3 eigenproblem is
+LAPACK's, so both engines start from the same axes), the time budget (checked between
+iterations, one kernel call each) and the result objects.  The two engines take the same
+iterations and stop for the same reason; their answers differ by rounding (~1e-16 m
+here; the tests hold them to 1e-9 m on 48 rims and settings).  The first use in a process
+compiles the kernels (~30 s on the 2-core development machine under load; numba caches
+them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s plus
+~0.3 s to import numba); :func:`project_stable` and the planner do this before their
+clocks start.
+
+Measured by the benchmark in one process (same SLSQP reference runs, ten saddled rims
+at ``n_x = 30``; a shared, loaded machine, where the numpy engine took ~1.3× its quiet
+0.80 ms): MEASURED_FIGURES
 """
 
 from __future__ import annotations
@@ -215,20 +244,31 @@ class _Plane:
     rms: float  # RMS distance of the points from their centroid, metres
 
 
-def _plane(pts: FloatArray, name: str) -> _Plane:
+def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
     """Least-squares plane of ``pts``; ValueError when they are collinear or coincident.
 
     The principal axes come from the 3×3 scatter matrix (a fraction of the cost of an SVD
     of the points); when its second eigenvalue is within 1e-10 of the first, rounding in
     the squared singular values could decide, and the SVD of the centred points does.
+    ``engine="numba"``: the centring, the scatter matrix and the in-plane coordinates as
+    compiled loops (:func:`_centre_scatter_loops`, :func:`_plane_xy_loops`); the
+    eigenproblem is LAPACK's in both engines.
     """
-    centroid = np.add.reduce(pts, axis=0)
-    centroid *= 1.0 / pts.shape[0]
-    centred = pts - centroid
+    npts = pts.shape[0]
+    if engine == "numba":
+        if not (pts.flags.c_contiguous and pts.flags.writeable):
+            pts = np.array(pts, dtype=np.float64)  # (one compiled signature)
+        centroid, centred, scatter = np.empty(3), np.empty((npts, 3)), np.empty((3, 3))
+        _centre_scatter_k(pts, centroid, centred, scatter)
+    else:
+        centroid = np.add.reduce(pts, axis=0)
+        centroid *= 1.0 / npts
+        centred = pts - centroid
+        scatter = centred.T @ centred
     # LAPACK syevd straight (ascending eigenvalues), without np.linalg's ~6 µs wrapper
-    lam, vec, info = _dsyevd(centred.T @ centred)
+    lam, vec, info = _dsyevd(scatter)
     if info != 0:
-        lam, vec = np.linalg.eigh(centred.T @ centred)
+        lam, vec = np.linalg.eigh(scatter)
     l0, l1, l2 = lam.tolist()
     if l2 > 0.0 and l1 > 1e-10 * l2:
         basis = vec[:, 2:0:-1]  # (3, 2): e1, e2
@@ -238,12 +278,16 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
             raise ValueError(f"{name} is degenerate: the points are collinear or coincident")
         basis = vt[0:2].T
         l0, l1, l2 = 0.0, float(s[1]) ** 2, float(s[0]) ** 2
-    rms = math.sqrt(max(l0 + l1 + l2, 0.0) / pts.shape[0])
-    xy = centred @ basis
-    x_, y_ = xy[:, 0], xy[:, 1]
-    # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
-    area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
+    rms = math.sqrt(max(l0 + l1 + l2, 0.0) / npts)
     (e1x, e2x), (e1y, e2y), (e1z, e2z) = basis.tolist()
+    if engine == "numba":
+        xy = np.empty((npts, 2))
+        area = float(_plane_xy_k(centred, e1x, e1y, e1z, e2x, e2y, e2z, xy))
+    else:
+        xy = centred @ basis
+        x_, y_ = xy[:, 0], xy[:, 1]
+        # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
+        area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
     if area < 0.0:
         e2x, e2y, e2z = -e2x, -e2y, -e2z
         xy[:, 1] *= -1.0
@@ -251,6 +295,49 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
     return _Plane(
         centroid, centroid.tolist(), centred, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms
     )
+
+
+def _centre_scatter_loops(
+    pts: FloatArray, centroid: FloatArray, centred: FloatArray, scatter: FloatArray
+) -> None:
+    """:func:`_plane`'s centroid, centred points and 3×3 scatter matrix, as loops."""
+    npts = pts.shape[0]
+    for k in range(3):
+        acc = 0.0
+        for i in range(npts):
+            acc += pts[i, k]
+        centroid[k] = acc * (1.0 / npts)
+    scatter[:, :] = 0.0
+    for i in range(npts):
+        for k in range(3):
+            centred[i, k] = pts[i, k] - centroid[k]
+        for k in range(3):
+            for j in range(k, 3):
+                scatter[k, j] += centred[i, k] * centred[i, j]
+    for k in range(3):
+        for j in range(k):
+            scatter[k, j] = scatter[j, k]
+
+
+def _plane_xy_loops(
+    centred: FloatArray, e1x: float, e1y: float, e1z: float, e2x: float, e2y: float,
+    e2z: float, xy: FloatArray,
+) -> float:
+    """:func:`_plane`'s in-plane coordinates into ``xy``; returns twice the signed area."""
+    npts = centred.shape[0]
+    for i in range(npts):
+        x, y, z = centred[i, 0], centred[i, 1], centred[i, 2]
+        xy[i, 0] = x * e1x + y * e1y + z * e1z
+        xy[i, 1] = x * e2x + y * e2y + z * e2z
+    area = 0.0
+    for i in range(npts):
+        j = i + 1 if i + 1 < npts else 0
+        area += xy[i, 0] * xy[j, 1] - xy[i, 1] * xy[j, 0]
+    return area
+
+
+_centre_scatter_k = Kernel(_centre_scatter_loops)
+_plane_xy_k = Kernel(_plane_xy_loops)
 
 
 def _conic_from_scatter(
@@ -1607,7 +1694,7 @@ def _compile_numba_engine() -> None:
     """
     th = np.arange(8) * (math.pi / 4.0)
     pts = np.column_stack((0.1 * np.cos(th), 0.05 * np.sin(th), np.zeros(8)))
-    plane = _plane(pts, "x")
+    plane = _plane(pts, "x", "numba")
     fit = _fit_raw(plane, "numba")
     starts = [fit if fit is not None else _pca_raw(plane)]
     sol = _solve_numba(plane, starts, 0.5, 32, (-1e-3, 1e-3, 0.01, 1e-9), 1e-4, 2, math.inf)
@@ -1790,7 +1877,7 @@ def project_stable(
         omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
         n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
     n = xa.shape[0]
-    plane = _plane(xa, "x")
+    plane = _plane(xa, "x", eng)
     centroid = plane.centroid
     # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
     size_ratio = 2.0 * math.pi * plane.rms / omega

@@ -664,6 +664,10 @@ def _engine_cases() -> list[tuple[str, np.ndarray, dict[str, object]]]:
     cases.append(("three", pts, {}))
     cases.append(("four", np.vstack([pts, [[0.02, -0.1, 0.0]]])[[0, 1, 2, 3]], {}))
     cases.append(("budget", saddled_rim(30, rng=800), {"max_iter": 1, "tol": 1e-15}))
+    frozen = saddled_rim(30, rng=900)
+    frozen.setflags(write=False)
+    cases.append(("readonly", frozen, {}))
+    cases.append(("fortran", np.asfortranarray(saddled_rim(30, rng=901)), {"check": False}))
     return cases
 
 
