@@ -7,6 +7,9 @@ The one public home of the geometry that several modules use:
   :meth:`Ellipse3D.equal_arc_keypoints`) that both the projection onto the stable manifold
   and the planner's on-manifold interpolation use;
 * :func:`ellipse_perimeter` — ``4·a·E(1 − b²/a²)``;
+* :data:`elliptic_ke` — the complete elliptic integrals ``(K(m), E(m))`` as a compiled
+  kernel (:class:`soibag.accel.Kernel`), for the compiled engines; the equal-arc sampler
+  has a compiled twin too (``engine=`` of :meth:`Ellipse3D.equal_arc_keypoints`);
 * ring and point-set helpers: :func:`ring_length`, :func:`winding_normal`,
   :func:`spacing_cv`, :func:`nearest_both` (the Chamfer pairings), :func:`cross3`,
   :func:`cross_rows`, :func:`dot_rows`, :data:`COLLINEAR_RTOL`;
@@ -790,7 +793,7 @@ class Ellipse3D:
             t_foot = theta  # type: ignore[assignment]
         if resolve_engine(engine) == "numba":
             if not (t_foot.flags.c_contiguous and t_foot.flags.writeable):
-                t_foot = np.array(t_foot, dtype=np.float64)  # (one compiled signature)
+                t_foot = np.array(t_foot, dtype=np.float64, order="C")  # (one signature)
             pts = np.empty((t_foot.shape[0], 3))
             _equal_arc_keypoints_kernel(self.center, self.u, self.v, self.a, self.b, t_foot, pts)
             return pts

@@ -11,7 +11,9 @@ of ``x_t``).  This module provides
 * :func:`chamfer_distance` — the (unsquared) Chamfer distance used in eq35;
 * :func:`projection_cost` — ``J2`` of eq35 exactly as the paper evaluates it (eq36);
 * :func:`fit_ellipse3d` — a closed-form ellipse fit used as the start of the projection;
-* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5.
+* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5,
+  with a numpy and a compiled (numba) engine;
+* :func:`prepare_engine` — resolves the engine and compiles the numba one ahead of use.
 
 How :func:`project_stable` differs from the paper's formulation
 --------------------------------------------------------------
@@ -257,7 +259,7 @@ def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
     npts = pts.shape[0]
     if engine == "numba":
         if not (pts.flags.c_contiguous and pts.flags.writeable):
-            pts = np.array(pts, dtype=np.float64)  # (one compiled signature)
+            pts = np.array(pts, dtype=np.float64, order="C")  # (one compiled signature)
         centroid, centred, scatter = np.empty(3), np.empty((npts, 3)), np.empty((3, 3))
         _centre_scatter_k(pts, centroid, centred, scatter)
     else:
@@ -1501,11 +1503,6 @@ def _canonical(
         u_new, v_new = np.array([vx, vy, vz]), np.array([-ux, -uy, -uz])
         return Ellipse3D(center, b, a, u_new, v_new, check=False), t - 0.5 * np.pi
     return Ellipse3D(center, a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]), check=False), t
-
-
-def _equal_arc_keypoints(e: Ellipse3D, t_foot: FloatArray) -> FloatArray:
-    """The output keypoints of ``spacing="arc"``: :meth:`Ellipse3D.equal_arc_keypoints`."""
-    return e.equal_arc_keypoints(t_foot, check=False)
 
 
 def _solve_numpy(
