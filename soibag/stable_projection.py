@@ -107,9 +107,17 @@ them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s
 ~0.3 s to import numba); :func:`project_stable` and the planner do this before their
 clocks start.
 
-Measured by the benchmark in one process (same SLSQP reference runs, ten saddled rims
-at ``n_x = 30``; a shared, loaded machine, where the numpy engine took ~1.3× its quiet
-0.80 ms): MEASURED_FIGURES
+Measured by the benchmark, both engines in one process against the same SLSQP runs, on
+a shared machine under load (load average ~3.5 on 2 cores: the default-``ftol`` SLSQP
+took 223 ms median instead of its quiet 155–170 ms, the numpy engine 1.60 ms instead of
+0.80 ms): on the ten saddled rims at ``n_x = 30`` the numba engine took 0.271 ms median
+(823× the default SLSQP; the numpy engine 140×), with the same iterations and the same
+``J2`` (at most 1.0021× the better reference's, median 1.0007×) and no C4/C5 failure;
+0.287 ms on the realistic rims of 32 keypoints (398×: that reference stops early, at
+114 ms) and 0.413 ms at 64 (771×); 0.26 ms warm-started, 0.21 ms cold on the planner's
+1 cm steps.  What is left is Python around the kernels (validation, the eigenproblem,
+about five kernel calls, the ``Ellipse3D`` and the result object) and the kernels' own
+work (~10 µs for the start, ~15 µs per iteration under that load).
 """
 
 from __future__ import annotations
