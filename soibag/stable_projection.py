@@ -102,7 +102,7 @@ LAPACK's, so both engines start from the same axes), the time budget (checked be
 iterations, one kernel call each) and the result objects.  The two engines take the same
 iterations and stop for the same reason; their answers differ by rounding (~1e-16 m
 here; the tests hold them to 1e-9 m on 48 rims and settings).  The first use in a process
-compiles the kernels (~30 s on the 2-core development machine under load; numba caches
+compiles the kernels (30–45 s on the 2-core development machine under load; numba caches
 them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s plus
 ~0.3 s to import numba); :func:`project_stable` and the planner do this before their
 clocks start.
