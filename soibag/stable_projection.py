@@ -96,9 +96,10 @@ partial pivoting as LAPACK ``gesv`` does), and the equal-arc output
 :mod:`soibag.geometry` with Carlson's elliptic integrals,
 :data:`soibag.geometry.elliptic_ke`).  The 3×3 algebra of the start fit
 (:func:`_conic_from_scatter`) and Rodrigues' formula (:func:`_rotvec_rows`) are one
-function each, run as Python by the numpy engine and compiled by the numba one.  What
-stays in Python: the validation, the least-squares plane (its 3×3 eigenproblem is
-LAPACK's, so both engines start from the same axes), the time budget (checked between
+function each, run as Python by the numpy engine and compiled by the numba one; the
+least-squares plane's centring, scatter matrix and in-plane coordinates are loops too.
+What stays in Python: the validation, the plane's 3×3 eigenproblem (LAPACK's in both
+engines, so both start from the same axes), the time budget (checked between
 iterations, one kernel call each) and the result objects.  The two engines take the same
 iterations and stop for the same reason; their answers differ by rounding (~1e-16 m
 here; the tests hold them to 1e-9 m on 48 rims and settings).  The first use in a process
