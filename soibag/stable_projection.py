@@ -109,13 +109,14 @@ them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s
 clocks start.
 
 Measured by the benchmark, both engines in one process against the same SLSQP runs, on
-a shared machine under load (load average ~3.5 on 2 cores: the default-``ftol`` SLSQP
-took 223 ms median instead of its quiet 155–170 ms, the numpy engine 1.60 ms instead of
-0.80 ms): on the ten saddled rims at ``n_x = 30`` the numba engine took 0.271 ms median
-(823× the default SLSQP; the numpy engine 140×), with the same iterations and the same
-``J2`` (at most 1.0021× the better reference's, median 1.0007×) and no C4/C5 failure;
-0.287 ms on the realistic rims of 32 keypoints (398×: that reference stops early, at
-114 ms) and 0.413 ms at 64 (771×); 0.26 ms warm-started, 0.21 ms cold on the planner's
+a shared 2-core machine under load (load average 1–3.5; the numpy engine took 1.29–1.60
+ms median instead of its quiet 0.80 ms), three runs: on the ten saddled rims at
+``n_x = 30`` the numba engine took 0.240–0.293 ms median, 4.6–5.9× less than the numpy
+engine in the same run, which is 495–823× the default-``ftol`` SLSQP (whose own median
+moved between 119 and 223 ms with the load; the numpy engine 92–140×), with the same
+iterations and the same ``J2`` (at most 1.0021× the better reference's, median 1.0007×)
+and no C4/C5 failure.  In the run at 0.271 ms (823×): 0.287 ms on the realistic rims of
+32 keypoints and 0.413 ms at 64; 0.26 ms warm-started and 0.21 ms cold on the planner's
 1 cm steps.  What is left is Python around the kernels (validation, the eigenproblem,
 about five kernel calls, the ``Ellipse3D`` and the result object) and the kernels' own
 work (~10 µs for the start, ~15 µs per iteration under that load).
