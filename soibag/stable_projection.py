@@ -1052,7 +1052,7 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
 # The same solver as _Problem and the loop of project_stable, as loops over floats that numba
 # compiles (soibag.accel.Kernel).  Arrays shared by the kernels (layouts):
 #   pts (n, 3)        keypoints about their centroid (_Plane.centred)
-#   tab (M, 2)        (cos θ_j, sin θ_j) of the ellipse samples
+#   tab (M, 3)        (cos θ_j, sin θ_j, 1) of the ellipse samples (_sample_tables, read-only)
 #   evs (2, M + n, 6) two evaluations (the iterate and a trial): per column (l_x, l_y, p_x,
 #                     p_y, p_z, ‖r‖) — samples first, then keypoints (as _Eval.buf)
 #   feet (2, n, 3)    their foot parameters (t, cos t, sin t)
@@ -1170,13 +1170,8 @@ def _start_loops(
     """The start of the solver (the ``_start`` of :func:`project_stable`) into ``st``.
 
     ``starts`` (k, 14): centre, rotation rows and ``a, b`` of each candidate (the fit
-    first); the one with the lowest cost wins (the first of equal ones).  Fills ``tab``
-    first.
+    first); the one with the lowest cost wins (the first of equal ones).
     """
-    m = tab.shape[0]
-    for j in range(m):
-        th = j * (2.0 * math.pi / m)
-        tab[j, 0], tab[j, 1] = math.cos(th), math.sin(th)
     omega, zeta_lo, zeta_hi, radius = prm[0], prm[1], prm[2], prm[3]
     best_cd = math.inf
     c = np.empty(3)
@@ -1728,7 +1723,7 @@ def _solve_numba(
         (omega, zeta_lo, zeta_hi, radius, floor, tol, keep, math.sqrt(keep), *plane.centroid_list)
     )
     cand = np.array([[*c0, *rot0[0], *rot0[1], *rot0[2], a0, b0] for c0, rot0, a0, b0 in starts])
-    tab = np.empty((n_samples, 2))
+    tab = _sample_tables(n_samples)[0]  # the numpy engine's angles
     evs = np.empty((2, n_samples + n, 6))
     feet = np.empty((2, n, 3))
     sc = np.empty((2, 4))
