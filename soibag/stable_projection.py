@@ -11,7 +11,9 @@ of ``x_t``).  This module provides
 * :func:`chamfer_distance` — the (unsquared) Chamfer distance used in eq35;
 * :func:`projection_cost` — ``J2`` of eq35 exactly as the paper evaluates it (eq36);
 * :func:`fit_ellipse3d` — a closed-form ellipse fit used as the start of the projection;
-* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5.
+* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5,
+  with a numpy and a compiled (numba) engine;
+* :func:`prepare_engine` — resolves the engine and compiles the numba one ahead of use.
 
 How :func:`project_stable` differs from the paper's formulation
 --------------------------------------------------------------
@@ -79,14 +81,55 @@ by less than 3 %: what sets it is the number of numpy calls, about 55 µs per ev
 and 65 µs per Gauss–Newton system.  So 500× the reference (about 0.31 ms) costs less than
 the start plus a single iteration in this design, and changing the cost alone cannot
 reach it.
+
+The compiled engine (``engine="numba"``)
+-----------------------------------------
+What does reach it is removing the numpy calls: with the ``fast`` extra (numba,
+:mod:`soibag.accel`), ``engine="auto"`` (the default) runs the same solver as loops
+compiled by numba — the conic start fit after the plane (:func:`_fit_conic_loops`), the
+evaluation and choice of the starts (:func:`_start_loops`), each damped Gauss–Newton
+iteration with its Marquardt/rejection logic and stopping rules
+(:func:`_iterate_loops`: the cost, the gradient and the Gauss–Newton matrix summed per
+point instead of as one weighted product, the 8×8 step by Gaussian elimination with
+partial pivoting as LAPACK ``gesv`` does), and the equal-arc output
+(:meth:`Ellipse3D.equal_arc_keypoints`, whose compiled twin lives in
+:mod:`soibag.geometry` with Carlson's elliptic integrals,
+:data:`soibag.geometry.elliptic_ke`).  The 3×3 algebra of the start fit
+(:func:`_conic_from_scatter`) and Rodrigues' formula (:func:`_rotvec_rows`) are one
+function each, run as Python by the numpy engine and compiled by the numba one; the
+least-squares plane's centring, scatter matrix and in-plane coordinates are loops too.
+What stays in Python: the validation, the plane's 3×3 eigenproblem (LAPACK's in both
+engines, so both start from the same axes), the time budget (checked between
+iterations, one kernel call each) and the result objects.  The two engines take the same
+iterations and stop for the same reason; their answers differ by rounding (~1e-16 m
+here; the tests hold them to 1e-9 m on 48 rims and settings).  The first use in a process
+compiles the kernels (30–45 s on the 2-core development machine under load; numba caches
+them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s plus
+~0.3 s to import numba); :func:`project_stable` and the planner do this before their
+clocks start.
+
+Measured by the benchmark, both engines in one process against the same SLSQP runs, on
+a shared 2-core machine under load (load average 1–3.5; the numpy engine took 1.29–1.60
+ms median instead of its quiet 0.80 ms), three runs: on the ten saddled rims at
+``n_x = 30`` the numba engine took 0.240–0.293 ms median, 4.6–5.9× less than the numpy
+engine in the same run, which is 495–823× the default-``ftol`` SLSQP (whose own median
+moved between 119 and 223 ms with the load; the numpy engine 92–140×), with the same
+iterations and the same ``J2`` (at most 1.0021× the better reference's, median 1.0007×)
+and no C4/C5 failure.  In the run at 0.271 ms (823×): 0.287 ms on the realistic rims of
+32 keypoints and 0.413 ms at 64; 0.26 ms warm-started and 0.21 ms cold on the planner's
+1 cm steps.  What is left is Python around the kernels (validation, the eigenproblem,
+about five kernel calls, the ``Ellipse3D`` and the result object) and the kernels' own
+work (~10 µs for the start, ~15 µs per iteration under that load).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -103,10 +146,12 @@ from soibag._validate import (
     check_ring,
     warn_length_scale,
 )
+from soibag.accel import Kernel, resolve_engine
 from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
     ellipse_perimeter,
+    elliptic_ke,
     nearest_both,
 )
 
@@ -115,6 +160,7 @@ __all__ = [
     "StableProjection",
     "chamfer_distance",
     "fit_ellipse3d",
+    "prepare_engine",
     "project_stable",
     "projection_cost",
 ]
@@ -210,20 +256,31 @@ class _Plane:
     rms: float  # RMS distance of the points from their centroid, metres
 
 
-def _plane(pts: FloatArray, name: str) -> _Plane:
+def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
     """Least-squares plane of ``pts``; ValueError when they are collinear or coincident.
 
     The principal axes come from the 3×3 scatter matrix (a fraction of the cost of an SVD
     of the points); when its second eigenvalue is within 1e-10 of the first, rounding in
     the squared singular values could decide, and the SVD of the centred points does.
+    ``engine="numba"``: the centring, the scatter matrix and the in-plane coordinates as
+    compiled loops (:func:`_centre_scatter_loops`, :func:`_plane_xy_loops`); the
+    eigenproblem is LAPACK's in both engines.
     """
-    centroid = np.add.reduce(pts, axis=0)
-    centroid *= 1.0 / pts.shape[0]
-    centred = pts - centroid
+    npts = pts.shape[0]
+    if engine == "numba":
+        if not (pts.flags.c_contiguous and pts.flags.writeable):
+            pts = np.array(pts, dtype=np.float64, order="C")  # (one compiled signature)
+        centroid, centred, scatter = np.empty(3), np.empty((npts, 3)), np.empty((3, 3))
+        _centre_scatter_k(pts, centroid, centred, scatter)
+    else:
+        centroid = np.add.reduce(pts, axis=0)
+        centroid *= 1.0 / npts
+        centred = pts - centroid
+        scatter = centred.T @ centred
     # LAPACK syevd straight (ascending eigenvalues), without np.linalg's ~6 µs wrapper
-    lam, vec, info = _dsyevd(centred.T @ centred)
+    lam, vec, info = _dsyevd(scatter)
     if info != 0:
-        lam, vec = np.linalg.eigh(centred.T @ centred)
+        lam, vec = np.linalg.eigh(scatter)
     l0, l1, l2 = lam.tolist()
     if l2 > 0.0 and l1 > 1e-10 * l2:
         basis = vec[:, 2:0:-1]  # (3, 2): e1, e2
@@ -233,12 +290,16 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
             raise ValueError(f"{name} is degenerate: the points are collinear or coincident")
         basis = vt[0:2].T
         l0, l1, l2 = 0.0, float(s[1]) ** 2, float(s[0]) ** 2
-    rms = math.sqrt(max(l0 + l1 + l2, 0.0) / pts.shape[0])
-    xy = centred @ basis
-    x_, y_ = xy[:, 0], xy[:, 1]
-    # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
-    area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
+    rms = math.sqrt(max(l0 + l1 + l2, 0.0) / npts)
     (e1x, e2x), (e1y, e2y), (e1z, e2z) = basis.tolist()
+    if engine == "numba":
+        xy = np.empty((npts, 2))
+        area = float(_plane_xy_k(centred, e1x, e1y, e1z, e2x, e2y, e2z, xy))
+    else:
+        xy = centred @ basis
+        x_, y_ = xy[:, 0], xy[:, 1]
+        # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
+        area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
     if area < 0.0:
         e2x, e2y, e2z = -e2x, -e2y, -e2z
         xy[:, 1] *= -1.0
@@ -248,60 +309,194 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
     )
 
 
-def _eig3_real(mat: list[list[float]]) -> list[tuple[float, list[float]]]:
-    """Real eigenpairs of a 3×3 matrix whose eigenvalues are real (closed form).
+def _centre_scatter_loops(
+    pts: FloatArray, centroid: FloatArray, centred: FloatArray, scatter: FloatArray
+) -> None:
+    """:func:`_plane`'s centroid, centred points and 3×3 scatter matrix, as loops."""
+    npts = pts.shape[0]
+    for k in range(3):
+        acc = 0.0
+        for i in range(npts):
+            acc += pts[i, k]
+        centroid[k] = acc * (1.0 / npts)
+    scatter[:, :] = 0.0
+    for i in range(npts):
+        for k in range(3):
+            centred[i, k] = pts[i, k] - centroid[k]
+        for k in range(3):
+            for j in range(k, 3):
+                scatter[k, j] += centred[i, k] * centred[i, j]
+    for k in range(3):
+        for j in range(k):
+            scatter[k, j] = scatter[j, k]
 
-    The roots of the characteristic cubic by the trigonometric method, each eigenvector
-    the largest cross product of two rows of ``M − λI``.  Used for the 3×3 eigenproblem
-    of the direct ellipse fit, whose eigenvalues are real; ~10× cheaper than LAPACK here.
+
+def _plane_xy_loops(
+    centred: FloatArray, e1x: float, e1y: float, e1z: float, e2x: float, e2y: float,
+    e2z: float, xy: FloatArray,
+) -> float:
+    """:func:`_plane`'s in-plane coordinates into ``xy``; returns twice the signed area."""
+    npts = centred.shape[0]
+    for i in range(npts):
+        x, y, z = centred[i, 0], centred[i, 1], centred[i, 2]
+        xy[i, 0] = x * e1x + y * e1y + z * e1z
+        xy[i, 1] = x * e2x + y * e2y + z * e2z
+    area = 0.0
+    for i in range(npts):
+        j = i + 1 if i + 1 < npts else 0
+        area += xy[i, 0] * xy[j, 1] - xy[i, 1] * xy[j, 0]
+    return area
+
+
+_centre_scatter_k = Kernel(_centre_scatter_loops)
+_plane_xy_k = Kernel(_plane_xy_loops)
+
+
+def _conic_from_scatter(
+    sc: Any, scale: float
+) -> tuple[bool, float, float, float, float, float, float]:
+    """The 3×3 algebra of the Halir–Flusser fit, from the design's 6×6 scatter matrix.
+
+    ``sc`` is indexed ``sc[i][j]`` (a nested list or an array); ``scale`` the RMS radius
+    the design was scaled by.  Returns ``(ok, x0, y0, a, b, dx, dy)`` — the centre, the
+    semi-axes with ``a >= b`` and the major axis direction, ``ok`` False (and zeros)
+    when the fit degenerates.  Plain floats, written so that numba compiles it as is:
+    the numpy engine calls this function, the numba engine :data:`_conic_from_scatter_k`.
+
+    ``S3⁻¹`` is the adjugate inverse; the 3×3 eigenproblem of the constraint-reduced
+    matrix, whose eigenvalues are real, is solved in closed form (the roots of the
+    characteristic cubic by the trigonometric method, each eigenvector the largest cross
+    product of two rows of ``M − λI``; ~10× cheaper than LAPACK here).
     """
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = mat
-    tr = m00 + m11 + m22
-    minors = (m00 * m11 - m01 * m10) + (m00 * m22 - m02 * m20) + (m11 * m22 - m12 * m21)
-    det = (
-        m00 * (m11 * m22 - m12 * m21)
-        - m01 * (m10 * m22 - m12 * m20)
-        + m02 * (m10 * m21 - m11 * m20)
+    fail = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    # S3⁻¹ (symmetric positive definite 3×3, adjugate)
+    sa, sb, sc_, sd, se, sf = sc[3][3], sc[3][4], sc[3][5], sc[4][4], sc[4][5], sc[5][5]
+    c00, c01, c02 = sd * sf - se * se, sc_ * se - sb * sf, sb * se - sc_ * sd
+    det3 = sa * c00 + sb * c01 + sc_ * c02
+    if not det3 > 0.0 or not math.isfinite(det3):
+        return fail
+    rd = 1.0 / det3
+    c11, c12, c22 = sa * sf - sc_ * sc_, sb * sc_ - sa * se, sa * sd - sb * sb
+    p0, p1, p2 = c00 * rd, c01 * rd, c02 * rd
+    q0, q1, q2 = c01 * rd, c11 * rd, c12 * rd
+    r0, r1, r2 = c02 * rd, c12 * rd, c22 * rd
+    # T = −S3⁻¹ S2ᵀ (row j of S2 is the quadratic monomial j against x, y, 1)
+    u00, u01, u02 = sc[0][3], sc[0][4], sc[0][5]
+    u10, u11, u12 = sc[1][3], sc[1][4], sc[1][5]
+    u20, u21, u22 = sc[2][3], sc[2][4], sc[2][5]
+    t00 = -(p0 * u00 + p1 * u01 + p2 * u02)
+    t01 = -(p0 * u10 + p1 * u11 + p2 * u12)
+    t02 = -(p0 * u20 + p1 * u21 + p2 * u22)
+    t10 = -(q0 * u00 + q1 * u01 + q2 * u02)
+    t11 = -(q0 * u10 + q1 * u11 + q2 * u12)
+    t12 = -(q0 * u20 + q1 * u21 + q2 * u22)
+    t20 = -(r0 * u00 + r1 * u01 + r2 * u02)
+    t21 = -(r0 * u10 + r1 * u11 + r2 * u12)
+    t22 = -(r0 * u20 + r1 * u21 + r2 * u22)
+    # M = S1 + S2 T (row i against monomial i), then the reduced matrix [M₂/2; −M₁; M₀/2]
+    m0 = (
+        sc[0][0] + u00 * t00 + u01 * t10 + u02 * t20,
+        sc[0][1] + u00 * t01 + u01 * t11 + u02 * t21,
+        sc[0][2] + u00 * t02 + u01 * t12 + u02 * t22,
     )
-    # λ³ + bλ² + cλ + d = 0 with b = -tr, c = minors, d = -det; λ = s - b/3
+    m1 = (
+        sc[1][0] + u10 * t00 + u11 * t10 + u12 * t20,
+        sc[1][1] + u10 * t01 + u11 * t11 + u12 * t21,
+        sc[1][2] + u10 * t02 + u11 * t12 + u12 * t22,
+    )
+    m2 = (
+        sc[2][0] + u20 * t00 + u21 * t10 + u22 * t20,
+        sc[2][1] + u20 * t01 + u21 * t11 + u22 * t21,
+        sc[2][2] + u20 * t02 + u21 * t12 + u22 * t22,
+    )
+    e00, e01, e02 = 0.5 * m2[0], 0.5 * m2[1], 0.5 * m2[2]
+    e10, e11, e12 = -m1[0], -m1[1], -m1[2]
+    e20, e21, e22 = 0.5 * m0[0], 0.5 * m0[1], 0.5 * m0[2]
+    for v in (e00, e01, e02, e10, e11, e12, e20, e21, e22):
+        if not math.isfinite(v):
+            return fail
+    # the eigenvalues: λ³ + bλ² + cλ + d = 0 with b = -tr, c = minors, d = -det
+    tr = e00 + e11 + e22
+    minors = (e00 * e11 - e01 * e10) + (e00 * e22 - e02 * e20) + (e11 * e22 - e12 * e21)
+    det = (
+        e00 * (e11 * e22 - e12 * e21)
+        - e01 * (e10 * e22 - e12 * e20)
+        + e02 * (e10 * e21 - e11 * e20)
+    )
     b, c, d = -tr, minors, -det
     p = c - b * b / 3.0
     q = 2.0 * b**3 / 27.0 - b * c / 3.0 + d
     if p >= 0.0:  # a triple root (or rounding): p ≈ 0
-        roots = [-b / 3.0 + math.copysign(abs(q) ** (1.0 / 3.0), -q)] * 3
+        root = -b / 3.0 + math.copysign(abs(q) ** (1.0 / 3.0), -q)
+        roots = (root, root, root)
     else:
         r = 2.0 * math.sqrt(-p / 3.0)
         arg = 3.0 * q / (p * r)
         phi = math.acos(max(-1.0, min(1.0, arg))) / 3.0
-        roots = [r * math.cos(phi - 2.0 * math.pi * k / 3.0) - b / 3.0 for k in range(3)]
-    out: list[tuple[float, list[float]]] = []
+        roots = (
+            r * math.cos(phi) - b / 3.0,
+            r * math.cos(phi - 2.0 * math.pi / 3.0) - b / 3.0,
+            r * math.cos(phi - 2.0 * math.pi * 2.0 / 3.0) - b / 3.0,
+        )
+    # the elliptic eigenvector (4AC − B² > 0) of the smallest |λ|
+    found = False
+    ca = cb = cc = 0.0
+    pick_lam = math.inf
     for lam in roots:
-        r0 = [m00 - lam, m01, m02]
-        r1 = [m10, m11 - lam, m12]
-        r2 = [m20, m21, m22 - lam]
-        best = [0.0, 0.0, 0.0]
+        a0, a1, a2 = e00 - lam, e01, e02
+        b0, b1, b2 = e10, e11 - lam, e12
+        g0, g1, g2 = e20, e21, e22 - lam
+        best0 = best1 = best2 = 0.0
         best_n = -1.0
-        for u, v in ((r0, r1), (r0, r2), (r1, r2)):
-            w = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
-            nw = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+        for k in range(3):
+            if k == 0:
+                x0, x1, x2, y0, y1, y2 = a0, a1, a2, b0, b1, b2
+            elif k == 1:
+                x0, x1, x2, y0, y1, y2 = a0, a1, a2, g0, g1, g2
+            else:
+                x0, x1, x2, y0, y1, y2 = b0, b1, b2, g0, g1, g2
+            w0, w1, w2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+            nw = w0 * w0 + w1 * w1 + w2 * w2
             if nw > best_n:
-                best, best_n = w, nw
+                best0, best1, best2, best_n = w0, w1, w2, nw
         if best_n > 0.0:
-            s = 1.0 / math.sqrt(best_n)
-            out.append((lam, [best[0] * s, best[1] * s, best[2] * s]))
-    return out
+            sn = 1.0 / math.sqrt(best_n)
+            v0, v1, v2 = best0 * sn, best1 * sn, best2 * sn
+            if 4.0 * v0 * v2 - v1**2 > 0.0 and abs(lam) < pick_lam:
+                ca, cb, cc, pick_lam, found = v0, v1, v2, abs(lam), True
+    if not found:
+        return fail
+    cd = t00 * ca + t01 * cb + t02 * cc
+    ce = t10 * ca + t11 * cb + t12 * cc
+    cf = t20 * ca + t21 * cb + t22 * cc
+    if ca + cc < 0.0:  # make the quadratic form positive definite
+        ca, cb, cc, cd, ce, cf = -ca, -cb, -cc, -cd, -ce, -cf
+    det2 = 4.0 * ca * cc - cb * cb
+    if det2 <= 0.0:
+        return fail
+    x0 = (cb * ce - 2.0 * cc * cd) / det2
+    y0 = (cb * cd - 2.0 * ca * ce) / det2
+    f_c = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 + cf
+    # eigenvalues of [[A, B/2], [B/2, C]]
+    half = 0.5 * (ca + cc)
+    rad = math.hypot(0.5 * (ca - cc), 0.5 * cb)
+    lam_small, lam_big = half - rad, half + rad
+    if lam_small <= 0.0 or f_c >= 0.0:
+        return fail
+    a = math.sqrt(-f_c / lam_small)
+    b = math.sqrt(-f_c / lam_big)
+    # eigenvector of the smaller eigenvalue: the major axis direction (the longer of the
+    # two null vectors of Q - λI; any direction for a circle)
+    v1x, v1y = 0.5 * cb, lam_small - ca
+    v2x, v2y = lam_small - cc, 0.5 * cb
+    vx, vy = (v1x, v1y) if math.hypot(v1x, v1y) >= math.hypot(v2x, v2y) else (v2x, v2y)
+    if vx == 0.0 and vy == 0.0:
+        vx, vy = 1.0, 0.0
+    nv = math.hypot(vx, vy)
+    return True, scale * x0, scale * y0, scale * a, scale * b, vx / nv, vy / nv
 
 
-def _inv3_sym(m: list[list[float]]) -> list[list[float]] | None:
-    """Inverse of a symmetric positive definite 3×3 matrix (adjugate), None if singular."""
-    (a, b, c), (_, d, e), (_, _, f) = m
-    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
-    det = a * c00 + b * c01 + c * c02
-    if not det > 0.0 or not math.isfinite(det):
-        return None
-    r = 1.0 / det
-    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    return [[c00 * r, c01 * r, c02 * r], [c01 * r, c11 * r, c12 * r], [c02 * r, c12 * r, c22 * r]]
+_conic_from_scatter_k = Kernel(_conic_from_scatter)
 
 
 def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, float] | None:
@@ -309,12 +504,11 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
 
     Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with ``a >= b`` and
     the major axis direction — or ``None`` when the fit degenerates (no real ellipse).
-    After one scatter matrix of the design, everything is 3×3 algebra on floats.  ``xy``
-    must be centred (as :func:`_plane` gives them): the fit works on ``xy`` scaled to
-    unit RMS radius about the origin.
+    After one scatter matrix of the design, everything is 3×3 algebra on floats
+    (:func:`_conic_from_scatter`).  ``xy`` must be centred (as :func:`_plane` gives
+    them): the fit works on ``xy`` scaled to unit RMS radius about the origin.
     """
     npts = xy.shape[0]
-    mx = my = 0.0
     ms = float(np.vdot(xy, xy)) / npts  # mean square radius (about the centroid)
     if not ms > 0.0:
         return None
@@ -325,67 +519,38 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
     design[:, 5] = 1.0
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
-    sc = (design.T @ design).tolist()
-    s3inv = _inv3_sym([sc[3][3:], sc[4][3:], sc[5][3:]])
-    if s3inv is None:
-        return None
-    (p0, p1, p2), (q0, q1, q2), (r0, r1, r2) = s3inv
-    # T = −S3⁻¹ S2ᵀ (row j of S2 is the quadratic monomial j against x, y, 1)
-    s2 = [sc[0][3:], sc[1][3:], sc[2][3:]]
-    tmat = [
-        [-(p0 * u0 + p1 * u1 + p2 * u2) for u0, u1, u2 in s2],
-        [-(q0 * u0 + q1 * u1 + q2 * u2) for u0, u1, u2 in s2],
-        [-(r0 * u0 + r1 * u1 + r2 * u2) for u0, u1, u2 in s2],
-    ]
-    (t00, t01, t02), (t10, t11, t12), (t20, t21, t22) = tmat
-    # M = S1 + S2 T, then the constraint-reduced matrix [M₂/2; −M₁; M₀/2]
-    mm = [
-        [
-            sc[i][0] + u0 * t00 + u1 * t10 + u2 * t20,
-            sc[i][1] + u0 * t01 + u1 * t11 + u2 * t21,
-            sc[i][2] + u0 * t02 + u1 * t12 + u2 * t22,
-        ]
-        for i, (u0, u1, u2) in enumerate(s2)
-    ]
-    red = [[0.5 * v for v in mm[2]], [-v for v in mm[1]], [0.5 * v for v in mm[0]]]
-    if not all(math.isfinite(v) for row in red for v in row):
-        return None
-    pick: list[float] | None = None
-    pick_lam = math.inf
-    for lam, vec in _eig3_real(red):
-        if 4.0 * vec[0] * vec[2] - vec[1] ** 2 > 0.0 and abs(lam) < pick_lam:
-            pick, pick_lam = vec, abs(lam)
-    if pick is None:
-        return None
-    ca, cb, cc = pick
-    cd = t00 * ca + t01 * cb + t02 * cc
-    ce = t10 * ca + t11 * cb + t12 * cc
-    cf = t20 * ca + t21 * cb + t22 * cc
-    if ca + cc < 0.0:  # make the quadratic form positive definite
-        ca, cb, cc, cd, ce, cf = -ca, -cb, -cc, -cd, -ce, -cf
-    det2 = 4.0 * ca * cc - cb * cb
-    if det2 <= 0.0:
-        return None
-    x0 = (cb * ce - 2.0 * cc * cd) / det2
-    y0 = (cb * cd - 2.0 * ca * ce) / det2
-    f_c = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 + cf
-    # eigenvalues of [[A, B/2], [B/2, C]]
-    half = 0.5 * (ca + cc)
-    rad = math.hypot(0.5 * (ca - cc), 0.5 * cb)
-    lam_small, lam_big = half - rad, half + rad
-    if lam_small <= 0.0 or f_c >= 0.0:
-        return None
-    a = math.sqrt(-f_c / lam_small)
-    b = math.sqrt(-f_c / lam_big)
-    # eigenvector of the smaller eigenvalue: the major axis direction (the longer of the
-    # two null vectors of Q - λI; any direction for a circle)
-    v1 = (0.5 * cb, lam_small - ca)
-    v2 = (lam_small - cc, 0.5 * cb)
-    vx, vy = v1 if math.hypot(*v1) >= math.hypot(*v2) else v2
-    if vx == 0.0 and vy == 0.0:
-        vx, vy = 1.0, 0.0
-    nv = math.hypot(vx, vy)
-    return mx + scale * x0, my + scale * y0, scale * a, scale * b, vx / nv, vy / nv
+    scatter = (design.T @ design).tolist()
+    ok, x0, y0, a, b, dx, dy = _conic_from_scatter(scatter, scale)
+    return (x0, y0, a, b, dx, dy) if ok else None
+
+
+def _fit_conic_loops(xy: FloatArray) -> tuple[bool, float, float, float, float, float, float]:
+    """:func:`_fit_conic_2d` as loops (the numba engine): ``(ok, x0, y0, a, b, dx, dy)``."""
+    npts = xy.shape[0]
+    ms = 0.0
+    for i in range(npts):
+        ms += xy[i, 0] * xy[i, 0] + xy[i, 1] * xy[i, 1]
+    ms /= npts
+    if not ms > 0.0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    scale = math.sqrt(ms)
+    inv = 1.0 / scale
+    row = np.empty(6)
+    sc = np.zeros((6, 6))
+    for i in range(npts):
+        x, y = xy[i, 0] * inv, xy[i, 1] * inv
+        row[0], row[1], row[2], row[3], row[4], row[5] = x * x, x * y, y * y, x, y, 1.0
+        for r in range(6):
+            for q in range(r, 6):
+                sc[r, q] += row[r] * row[q]
+    for r in range(6):
+        for q in range(r):
+            sc[r, q] = sc[q, r]
+    out: tuple[bool, float, float, float, float, float, float] = _conic_from_scatter_k(sc, scale)
+    return out
+
+
+_fit_conic_k = Kernel(_fit_conic_loops)
 
 
 def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
@@ -446,12 +611,19 @@ def _start_from_axes(
     return center, [[ux, vx, nx], [uy, vy, ny], [uz, vz, nz]]
 
 
-def _fit_raw(plane: _Plane) -> _Raw | None:
-    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits."""
-    fit = _fit_conic_2d(plane.xy)
-    if fit is None:
-        return None
-    cx, cy, a, b, dx, dy = fit
+def _fit_raw(plane: _Plane, engine: str = "numpy") -> _Raw | None:
+    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits.
+
+    ``engine="numba"``: the fit's loops compiled (:func:`_fit_conic_loops`)."""
+    if engine == "numba":
+        ok, cx, cy, a, b, dx, dy = _fit_conic_k(plane.xy)
+        if not ok:
+            return None
+    else:
+        fit = _fit_conic_2d(plane.xy)
+        if fit is None:
+            return None
+        cx, cy, a, b, dx, dy = fit
     center, rot = _start_from_axes(plane, cx, cy, dx, dy)
     return center, rot, a, b
 
@@ -511,11 +683,14 @@ class StableProjection:
     __repr__ = summary_repr
 
 
-def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
+def _rotvec_rows(
+    x: float, y: float, z: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
     """Rows of the rotation matrix ``exp([w]×)``, ``w = (x, y, z)`` (Rodrigues' formula).
 
     Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
     calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
+    The compiled engine calls the same function compiled (:data:`_rotvec_rows_k`).
     """
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
@@ -524,11 +699,14 @@ def _rotvec_rows(x: float, y: float, z: float) -> list[list[float]]:
         th = math.sqrt(th2)
         s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
-    return [
-        [1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y],
-        [c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x],
-        [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)],
-    ]
+    return (
+        (1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y),
+        (c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x),
+        (c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)),
+    )
+
+
+_rotvec_rows_k = Kernel(_rotvec_rows)
 
 
 def _rotvec_matrix(w: FloatArray) -> FloatArray:
@@ -870,6 +1048,452 @@ def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
     return np.asarray(step, dtype=np.float64)
 
 
+# -- the compiled engine (engine="numba") -------------------------------------------------------
+# The same solver as _Problem and the loop of project_stable, as loops over floats that numba
+# compiles (soibag.accel.Kernel).  Arrays shared by the kernels (layouts):
+#   pts (n, 3)        keypoints about their centroid (_Plane.centred)
+#   tab (M, 3)        (cos θ_j, sin θ_j, 1) of the ellipse samples (_sample_tables, read-only)
+#   evs (2, M + n, 6) two evaluations (the iterate and a trial): per column (l_x, l_y, p_x,
+#                     p_y, p_z, ‖r‖) — samples first, then keypoints (as _Eval.buf)
+#   feet (2, n, 3)    their foot parameters (t, cos t, sin t)
+#   sc (2, 4)         their (CD, a, b, κ)
+#   st (18,)          the iterate: c (3), R row-major (9), η, ζ, μ, last decrease, residual,
+#                     the slot of evs holding its evaluation
+#   prm (11,)         ω, ζ_lo, ζ_hi, C5 radius, distance floor, tol, 1 − β, √(1 − β), x̄ (3)
+_ST_ETA, _ST_ZETA, _ST_MU, _ST_LAST, _ST_RESIDUAL, _ST_SLOT = 12, 13, 14, 15, 16, 17
+_ST_SIZE = 18
+# why the compiled iteration stopped (0: go on), in the order of the messages below
+_MESSAGES = (
+    "",
+    "converged (no decrease along the damped step)",
+    "converged (predicted decrease below tol)",
+    "converged (step below tol)",
+    "converged",
+    "converged (remaining decrease below tol)",
+)
+
+
+def _shape_scale_loops(eta: float, perimeter: float) -> tuple[float, float]:
+    """:func:`_shape_scale` with the compiled elliptic integrals."""
+    h = abs(eta)
+    big = math.exp(h)
+    m = -math.expm1(-4.0 * h)
+    k_m, e_m = elliptic_ke(m)
+    # (E − K)/m, by its series about m = 0 for a near-circle
+    e_minus_k_over_m = (
+        (e_m - k_m) / m if m > 1e-6 else -0.25 * math.pi - (3.0 * math.pi / 32.0) * m
+    )
+    dlogp = 1.0 + 2.0 * (1.0 - m) * e_minus_k_over_m / e_m
+    return perimeter / (4.0 * big * e_m), -math.copysign(dlogp, eta)
+
+
+_shape_scale_k = Kernel(_shape_scale_loops)
+
+
+def _evaluate_loops(
+    slot: int, prev: int, c: FloatArray, rot: FloatArray, eta: float, zeta: float,
+    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
+    prm: FloatArray,
+) -> float:
+    """:meth:`_Problem.evaluate` into slot ``slot``; foot parameters from slot ``prev``
+    (``-1``: the radial guess), then one Newton step.  Returns the CD."""
+    m, n = tab.shape[0], pts.shape[0]
+    k, kappa = _shape_scale_k(eta, prm[0])
+    k *= math.exp(zeta)
+    a = k * math.exp(eta)
+    b = k * math.exp(-eta)
+    cx, cy, cz = c[0] - prm[8], c[1] - prm[9], c[2] - prm[10]
+    ev = evs[slot]
+    ft = feet[slot]
+    # keypoints in the ellipse frame p = Rᵀ(x − c), and the score rows (a·p_x, b·p_y, −½|p|²)
+    score = np.empty((n, 3))
+    for i in range(n):
+        dx, dy, dz = pts[i, 0] - cx, pts[i, 1] - cy, pts[i, 2] - cz
+        px = rot[0] * dx + rot[3] * dy + rot[6] * dz
+        py = rot[1] * dx + rot[4] * dy + rot[7] * dz
+        pz = rot[2] * dx + rot[5] * dy + rot[8] * dz
+        col = m + i
+        ev[col, 2], ev[col, 3], ev[col, 4] = px, py, pz
+        score[i, 0], score[i, 1] = a * px, b * py
+        score[i, 2] = -0.5 * (dx * dx + dy * dy + dz * dz)
+    # the nearest keypoint of each sample (largest score; the first of equal ones)
+    total_s = 0.0
+    for j in range(m):
+        ct, st = tab[j, 0], tab[j, 1]
+        best = 0
+        best_s = -math.inf
+        for i in range(n):
+            s = ct * score[i, 0] + st * score[i, 1] + score[i, 2]
+            if s > best_s:
+                best, best_s = i, s
+        lx, ly = a * ct, b * st
+        px, py, pz = ev[m + best, 2], ev[m + best, 3], ev[m + best, 4]
+        ev[j, 0], ev[j, 1], ev[j, 2], ev[j, 3], ev[j, 4] = lx, ly, px, py, pz
+        d = math.sqrt((lx - px) ** 2 + (ly - py) ** 2 + pz * pz)
+        ev[j, 5] = d
+        total_s += d
+    # the foot points (exact term): one Newton step on ½‖q − e(t)‖², curvature floored
+    total_k = 0.0
+    for i in range(n):
+        col = m + i
+        qx, qy, pz = ev[col, 2], ev[col, 3], ev[col, 4]
+        if prev < 0:
+            t = math.atan2(qy * a, qx * b)
+            ct, st = math.cos(t), math.sin(t)
+        else:
+            t, ct, st = feet[prev, i, 0], feet[prev, i, 1], feet[prev, i, 2]
+        ex, ey = ct * a, st * b
+        dx, dy = qx - ex, qy - ey
+        tx, ty = -st * a, ct * b
+        sp2 = tx * tx + ty * ty
+        curv = max(ex * dx + ey * dy + sp2, 0.1 * sp2)
+        t = t + (dx * tx + dy * ty) / curv
+        ct, st = math.cos(t), math.sin(t)
+        ft[i, 0], ft[i, 1], ft[i, 2] = t, ct, st
+        lx, ly = ct * a, st * b
+        ev[col, 0], ev[col, 1] = lx, ly
+        d = math.sqrt((lx - qx) ** 2 + (ly - qy) ** 2 + pz * pz)
+        ev[col, 5] = d
+        total_k += d
+    cd: float = total_s / m + total_k / n
+    sc[slot, 0], sc[slot, 1], sc[slot, 2], sc[slot, 3] = cd, a, b, kappa
+    return cd
+
+
+_evaluate_k = Kernel(_evaluate_loops)
+
+
+def _start_loops(
+    starts: FloatArray, pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray,
+    sc: FloatArray, prm: FloatArray, st: FloatArray,
+) -> None:
+    """The start of the solver (the ``_start`` of :func:`project_stable`) into ``st``.
+
+    ``starts`` (k, 14): centre, rotation rows and ``a, b`` of each candidate (the fit
+    first); the one with the lowest cost wins (the first of equal ones).
+    """
+    omega, zeta_lo, zeta_hi, radius = prm[0], prm[1], prm[2], prm[3]
+    best_cd = math.inf
+    c = np.empty(3)
+    for s in range(starts.shape[0]):
+        a0, b0 = starts[s, 12], starts[s, 13]
+        eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
+        major, minor = (a0, b0) if a0 >= b0 else (b0, a0)
+        chi = 4.0 * major * elliptic_ke(1.0 - (minor / major) ** 2)[1]
+        zeta0 = min(max(math.log(chi / omega), zeta_lo), zeta_hi)
+        _clip_center_k(starts[s, 0], starts[s, 1], starts[s, 2], prm, radius, c)
+        slot = 0 if s == 0 else 1 - int(st[_ST_SLOT])
+        no_prev = 0 * slot - 1  # (an int, not a literal -1: one compiled signature)
+        rot0 = starts[s, 3:12]
+        cd = _evaluate_k(slot, no_prev, c, rot0, eta0, zeta0, pts, tab, evs, feet, sc, prm)
+        if s == 0 or cd < best_cd:
+            best_cd = cd
+            st[0:3] = c
+            st[3:12] = starts[s, 3:12]
+            st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta0, zeta0, slot
+    st[_ST_MU] = 1e-4  # Marquardt damping, relative to diag(H)
+    st[_ST_LAST] = math.inf
+    st[_ST_RESIDUAL] = 0.0
+
+
+def _clip_center_loops(
+    x: float, y: float, z: float, prm: FloatArray, radius: float, out: FloatArray
+) -> None:
+    """:func:`_clip_center_rows` of ``(x, y, z)`` about the centroid ``prm[8:11]``."""
+    dx, dy, dz = x - prm[8], y - prm[9], z - prm[10]
+    r = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if r > radius:
+        f = radius / r
+        out[0], out[1], out[2] = prm[8] + dx * f, prm[9] + dy * f, prm[10] + dz * f
+    else:
+        out[0], out[1], out[2] = x, y, z
+
+
+_clip_center_k = Kernel(_clip_center_loops)
+_start_k = Kernel(_start_loops)
+
+
+def _system_loops(
+    slot: int, evs: FloatArray, feet: FloatArray, sc: FloatArray, prm: FloatArray,
+    hess: FloatArray, grad: FloatArray,
+) -> None:
+    """:meth:`_Problem.system` of the evaluation in ``slot``, into ``hess`` and ``grad``."""
+    m, n = evs.shape[1] - feet.shape[1], feet.shape[1]
+    a, b, kappa = sc[slot, 1], sc[slot, 2], sc[slot, 3]
+    floor, keep, sqrt_keep = prm[4], prm[6], prm[7]
+    kp, km = kappa + 1.0, kappa - 1.0
+    ev = evs[slot]
+    g = np.empty(8)
+    gg = np.zeros((8, 8))  # Σ w·g gᵀ over the distance and the tangent columns
+    grad[:] = 0.0
+    # weighted moments of (l_x, l_y, 1, p_x, p_y, p_z) over the distance columns
+    sw = slx = sly = spx = spy = spz = 0.0
+    sxx = sxy = sxz = syy = syz = szz = sll_x = sll_y = zx = zy = xy_ = yx_ = 0.0
+    for j in range(m + n + n):
+        tangent = j >= m + n
+        col = j - n if tangent else j
+        wgrad = 1.0 / m if col < m else 1.0 / n
+        lx, ly, px, py, pz = ev[col, 0], ev[col, 1], ev[col, 2], ev[col, 3], ev[col, 4]
+        if tangent:  # the foot point's tangent τ = (−a sin t, b cos t, 0)
+            rx, ry, rz = -a * feet[slot, col - m, 2], b * feet[slot, col - m, 1], 0.0
+            sd = math.hypot(rx, ry) * sqrt_keep
+        else:
+            rx, ry, rz = lx - px, ly - py, -pz
+            sd = max(ev[col, 5], floor)
+        w = wgrad / max(ev[col, 5], floor)
+        lr0, lr1 = lx * rx, ly * ry
+        g[0], g[1], g[2] = rx / sd, ry / sd, rz / sd
+        g[3] = (py * rz - pz * ry) / sd
+        g[4] = (pz * rx - px * rz) / sd
+        g[5] = (px * ry - py * rx) / sd
+        g[7] = lr0 + lr1
+        g[6] = (lr0 - lr1 + kappa * g[7]) / sd
+        g[7] /= sd
+        for r in range(8):
+            wr = w * g[r]
+            for q in range(r, 8):
+                gg[r, q] += wr * g[q]
+        if tangent:
+            continue
+        for r in range(8):
+            grad[r] += wgrad * g[r]
+        sw += w
+        slx += w * lx
+        sly += w * ly
+        spx += w * px
+        spy += w * py
+        spz += w * pz
+        sxx += w * px * px
+        sxy += w * px * py
+        sxz += w * px * pz
+        syy += w * py * py
+        syz += w * py * pz
+        szz += w * pz * pz
+        sll_x += w * lx * lx
+        sll_y += w * ly * ly
+        zx += w * pz * lx
+        zy += w * pz * ly
+        xy_ += w * px * ly
+        yx_ += w * py * lx
+    # Σ w JᵀJ assembled from the moments (as _Problem.system)
+    pxl0, pxl1, pxl2 = -zy, zx, xy_ - yx_
+    pxm0, pxm1, pxm2 = -km * zy, kp * zx, km * xy_ - kp * yx_
+    smx, smy = kp * slx, km * sly
+    smm = kp * kp * sll_x + km * km * sll_y
+    sml = kp * sll_x + km * sll_y
+    sll = sll_x + sll_y
+    tr = sxx + syy + szz
+    hess[:, :] = 0.0
+    hess[0, 0] = hess[1, 1] = hess[2, 2] = sw
+    hess[0, 4], hess[0, 5], hess[0, 6], hess[0, 7] = spz, -spy, smx, slx
+    hess[1, 3], hess[1, 5], hess[1, 6], hess[1, 7] = -spz, spx, smy, sly
+    hess[2, 3], hess[2, 4] = spy, -spx
+    hess[3, 3], hess[3, 4], hess[3, 5], hess[3, 6], hess[3, 7] = tr - sxx, -sxy, -sxz, pxm0, pxl0
+    hess[4, 4], hess[4, 5], hess[4, 6], hess[4, 7] = tr - syy, -syz, pxm1, pxl1
+    hess[5, 5], hess[5, 6], hess[5, 7] = tr - szz, pxm2, pxl2
+    hess[6, 6], hess[6, 7] = smm, sml
+    hess[7, 7] = sll
+    for r in range(8):
+        for q in range(r, 8):
+            v = hess[r, q] - keep * gg[r, q]
+            hess[r, q] = v
+            hess[q, r] = v
+
+
+_system_k = Kernel(_system_loops)
+
+
+def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
+    """``out = mat⁻¹·rhs`` by Gaussian elimination with partial pivoting (as LAPACK
+    ``gesv``); when a pivot is exactly zero, the least-squares minimum-norm solution, as
+    :func:`_solve` (``mat`` is symmetric: by its eigendecomposition, :func:`_pinv_solve_loops`).
+    ``mat`` is overwritten."""
+    nn = rhs.shape[0]
+    lu = mat
+    orig = mat.copy()
+    out[:] = rhs
+    singular = False
+    for k in range(nn):
+        p = k
+        big = abs(lu[k, k])
+        for r in range(k + 1, nn):
+            if abs(lu[r, k]) > big:
+                p, big = r, abs(lu[r, k])
+        if big == 0.0:
+            singular = True
+            break
+        if p != k:
+            for q in range(nn):
+                lu[k, q], lu[p, q] = lu[p, q], lu[k, q]
+            out[k], out[p] = out[p], out[k]
+        inv = 1.0 / lu[k, k]
+        for r in range(k + 1, nn):
+            f = lu[r, k] * inv
+            if f != 0.0:
+                for q in range(k + 1, nn):
+                    lu[r, q] -= f * lu[k, q]
+                out[r] -= f * out[k]
+    if singular:
+        _pinv_solve_k(orig, rhs, out)
+        return
+    for k in range(nn - 1, -1, -1):
+        s = out[k]
+        for q in range(k + 1, nn):
+            s -= lu[k, q] * out[q]
+        out[k] = s / lu[k, k]
+
+
+def _pinv_solve_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
+    """Minimum-norm least-squares ``out`` of ``mat·out = rhs``, ``mat`` symmetric.
+
+    Cyclic Jacobi eigendecomposition; eigenvalues below ``n·ε·max|λ|`` count as zero (the
+    ``rcond`` of ``np.linalg.lstsq``).  ``mat`` is overwritten.
+    """
+    nn = rhs.shape[0]
+    vec = np.eye(nn)
+    for _ in range(50):
+        off = 0.0
+        for p in range(nn):
+            for q in range(p + 1, nn):
+                off += mat[p, q] * mat[p, q]
+        if off == 0.0:
+            break
+        for p in range(nn):
+            for q in range(p + 1, nn):
+                if mat[p, q] == 0.0:
+                    continue
+                theta = 0.5 * (mat[q, q] - mat[p, p]) / mat[p, q]
+                t = math.copysign(1.0, theta) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(nn):  # columns p, q
+                    akp, akq = mat[k, p], mat[k, q]
+                    mat[k, p], mat[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(nn):  # rows p, q
+                    apk, aqk = mat[p, k], mat[q, k]
+                    mat[p, k], mat[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(nn):
+                    vkp, vkq = vec[k, p], vec[k, q]
+                    vec[k, p], vec[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    big = 0.0
+    for k in range(nn):
+        big = max(big, abs(mat[k, k]))
+    cut = nn * 2.220446049250313e-16 * big
+    out[:] = 0.0
+    for k in range(nn):
+        lam = mat[k, k]
+        if abs(lam) > cut:
+            proj = 0.0
+            for r in range(nn):
+                proj += vec[r, k] * rhs[r]
+            for r in range(nn):
+                out[r] += vec[r, k] * proj / lam
+
+
+_pinv_solve_k = Kernel(_pinv_solve_loops)
+_solve8_k = Kernel(_solve8_loops)
+
+
+def _iterate_loops(
+    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
+    prm: FloatArray, st: FloatArray,
+) -> int:
+    """One iteration of :func:`project_stable`'s loop on ``st``; returns why it stopped
+    (an index of ``_MESSAGES``; 0: not converged)."""
+    omega, zeta_lo, zeta_hi, radius, tol = prm[0], prm[1], prm[2], prm[3], prm[5]
+    cur = int(st[_ST_SLOT])
+    trial_slot = 1 - cur
+    hess, damped = np.empty((8, 8)), np.empty((8, 8))
+    grad, step, rhs = np.empty(8), np.empty(8), np.empty(8)
+    rot_new, c_new = np.empty(9), np.empty(3)
+    _system_k(cur, evs, feet, sc, prm, hess, grad)
+    zeta, eta, mu = st[_ST_ZETA], st[_ST_ETA], st[_ST_MU]
+    if (zeta >= zeta_hi and grad[7] <= 0.0) or (zeta <= zeta_lo and grad[7] >= 0.0):
+        # C4 active: hold the perimeter at its bound (active set)
+        hess[7, :] = 0.0
+        hess[:, 7] = 0.0
+        hess[7, 7] = 1.0
+        grad[7] = 0.0
+    cd, a, b, kappa = sc[cur, 0], sc[cur, 1], sc[cur, 2], sc[cur, 3]
+    scale_len = max(a, b)
+    accepted = False
+    stop = 1
+    move = 0.0
+    eta_new = zeta_new = cd_new = 0.0
+    for trial in range(_MAX_REJECT):
+        # Marquardt: diag(H) scaled by 1 + μ (plus a floor of μ·1e-12)
+        damped[:, :] = hess
+        for r in range(8):
+            damped[r, r] = damped[r, r] * (1.0 + mu) + mu * 1e-12
+            rhs[r] = -grad[r]
+        _solve8_k(damped, rhs, step)
+        if trial == 0:
+            # the quadratic model's predicted decrease; below the tolerance, stop
+            pred = 0.0
+            for r in range(8):
+                hs = 0.0
+                for q in range(8):
+                    hs += hess[r, q] * step[q]
+                pred -= grad[r] * step[r] + 0.5 * step[r] * hs
+            if pred <= tol * cd:
+                stop = 2
+                break
+        s0, s1, s2, s3, s4, s5, deta, dzeta = (
+            step[0], step[1], step[2], step[3], step[4], step[5], step[6], step[7]
+        )
+        # how far the step moves the curve (an in-plane turn moves a circle nowhere)
+        move = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        move += (abs(deta) * (1.0 + abs(kappa)) + abs(dzeta)) * scale_len
+        move += math.hypot(s3, s4) * scale_len + abs(s5) * abs(a - b)
+        # c ← c + R·δc (C5 by the radial clip), R ← R·exp([δψ]×)
+        _clip_center_k(
+            st[0] + st[3] * s0 + st[4] * s1 + st[5] * s2,
+            st[1] + st[6] * s0 + st[7] * s1 + st[8] * s2,
+            st[2] + st[9] * s0 + st[10] * s1 + st[11] * s2,
+            prm, radius, c_new,
+        )
+        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows_k(s3, s4, s5)
+        for i in range(3):
+            ri0, ri1, ri2 = st[3 + 3 * i], st[4 + 3 * i], st[5 + 3 * i]
+            rot_new[3 * i] = ri0 * e00 + ri1 * e10 + ri2 * e20
+            rot_new[3 * i + 1] = ri0 * e01 + ri1 * e11 + ri2 * e21
+            rot_new[3 * i + 2] = ri0 * e02 + ri1 * e12 + ri2 * e22
+        eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
+        zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
+        cd_new = _evaluate_k(
+            trial_slot, cur, c_new, rot_new, eta_new, zeta_new, pts, tab, evs, feet, sc, prm
+        )
+        if cd_new <= cd:
+            accepted = True
+            break
+        mu = max(4.0 * mu, 0.25)
+        if move < 0.1 * tol * omega:
+            stop = 3
+            break
+    st[_ST_MU] = mu
+    if not accepted:
+        return stop
+    decrease = cd - cd_new
+    st[0:3] = c_new
+    st[3:12] = rot_new
+    st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta_new, zeta_new, trial_slot
+    st[_ST_RESIDUAL] = move
+    st[_ST_MU] = max(mu / 4.0, 1e-6)
+    if decrease <= tol * cd_new or move <= 0.1 * tol * omega:
+        return 4
+    last = st[_ST_LAST]
+    if 0.0 < decrease < last < math.inf:
+        # linear convergence at the rate r = d_k / d_{k-1}: what is left to gain
+        rate = decrease / last
+        if decrease * rate <= 0.25 * (1.0 - rate) * tol * cd_new:
+            return 5
+    st[_ST_LAST] = decrease
+    return 0
+
+
+_iterate_k = Kernel(_iterate_loops)
+
+
 def _canonical(
     c: list[float], rot: list[list[float]], a: float, b: float, t: FloatArray
 ) -> tuple[Ellipse3D, FloatArray]:
@@ -886,153 +1510,24 @@ def _canonical(
     return Ellipse3D(center, a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]), check=False), t
 
 
-def _equal_arc_keypoints(e: Ellipse3D, t_foot: FloatArray) -> FloatArray:
-    """The output keypoints of ``spacing="arc"``: :meth:`Ellipse3D.equal_arc_keypoints`."""
-    return e.equal_arc_keypoints(t_foot, check=False)
+def _solve_numpy(
+    plane: _Plane,
+    starts: list[_Raw],
+    omega: float,
+    n_samples: int,
+    bounds: tuple[float, float, float, float],
+    tol: float,
+    max_iter: int,
+    deadline: float,
+) -> _Solved:
+    """The solver of :func:`project_stable` (numpy engine): the start, then damped
+    Gauss–Newton iterations until a stopping rule or a budget.
 
-
-def project_stable(
-    x: ArrayLike,
-    perimeter: float,
-    *,
-    lambda4: float = 1e-3,
-    lambda5: float = 0.01,
-    init: Ellipse3D | None = None,
-    spacing: str = "arc",
-    n_samples: int | None = None,
-    max_iter: int = 40,
-    tol: float = 1e-4,
-    time_limit: float = 0.05,
-    check: bool = True,
-) -> StableProjection:
-    """Project a rim onto the stable manifold: ``ProjectStableConfig`` of eq40.
-
-    Finds the ellipse of eq34 minimising ``J2 = CD(ellipse, x)²`` (eq35) subject to C4
-    (eq39, perimeter ``χ`` within ``ω·(1 ± λ4)``) and C5 (``‖c − x̄‖ < λ5``), and samples
-    it at the keypoints.  See the module notes for the parameterisation (C4 and C5 hold by
-    construction at every iterate) and the solver.
-
-    Output keypoints (``spacing="arc"``, the default): the ellipse sampled at ``n_x``
-    points equally spaced in arc length (the uniform keypoint spacing of eq48), running in
-    the same direction as ``x``, with the common arc offset chosen so that keypoint ``i``
-    sits where input keypoint ``i``'s foot point is on average (circular mean of the
-    offsets).  This is smooth in ``x``, keeps every keypoint's identity, and returns a rim
-    already on the manifold and evenly spaced unchanged (idempotence), so point-to-point
-    errors between projected rims are meaningful to the controller.  With
-    ``spacing="foot"`` keypoint ``i`` is instead the point of the ellipse nearest to
-    ``x[i]`` (its foot point): the least displacement of each keypoint, uneven spacing.
-
-    Parameters
-    ----------
-    x : array_like, shape (n_x, 3)
-        Rim keypoints in ring order, metres; at least 3, not collinear.
-    perimeter : float
-        The rim's perimeter ``ω``, metres, positive.
-    lambda4 : float, optional
-        C4 tolerance ``λ4`` (eq39), non-negative: the ellipse's perimeter stays within
-        ``ω·(1 ± λ4)`` by construction (``0`` holds it at ``ω`` exactly); checked on
-        exit.
-    lambda5 : float, optional
-        C5 radius ``λ5``, metres, positive.
-    init : Ellipse3D, optional
-        Warm start (e.g. the projection of the nearest tree node).  The solver starts
-        from whichever of ``init`` and the closed-form :func:`fit_ellipse3d` of ``x`` (a
-        principal-axes ellipse when fewer than five keypoints or no ellipse fits) has
-        the lower cost: a neighbour's ellipse is often a worse start than the fit of
-        the new keypoints, never a better answer than their optimum.  Each start has
-        its perimeter clipped into the C4 band and its centre moved into the C5 ball.
-    spacing : {"arc", "foot"}, optional
-        How the output keypoints are placed on the ellipse (see above).
-    n_samples : int, optional
-        Points of the ellipse, equally spaced in ``θ``, on which the ellipse→keypoint term
-        is evaluated (eq36 uses 2000); at least 16.  Default ``max(128, 4·n_x)``.
-    max_iter : int, optional
-        Iteration budget (Gauss–Newton iterations).
-    tol : float, optional
-        Convergence tolerance: stop when the relative decrease of the Chamfer distance
-        predicted by the Gauss–Newton model, or achieved by the last step, is below
-        ``tol`` (the default, 1e-4, is ~1 µm for a rim whose Chamfer distance to its
-        ellipse is ~1 cm), or when a step moves the ellipse by less than ``0.1·tol·ω``.
-    time_limit : float, optional
-        Wall-clock budget, seconds.
-    check : bool, optional
-        Validate the arguments (default) and warn (``logging``, WARNING) when the
-        perimeter or the rim's size does not look like metres.  ``check=False`` is for hot
-        paths whose arguments are already known to be good — a finite ``(n_x, 3)`` float
-        array, positive ``perimeter`` and ``lambda5``, ``lambda4 >= 0``, ``spacing`` one
-        of the two names, an :class:`Ellipse3D` or None as ``init``, valid budgets —
-        and skips those checks (a few µs); collinear points still raise.
-
-    Returns
-    -------
-    StableProjection
-        ``success`` is False when a budget ran out first; the result then still
-        satisfies C4 and C5 and ``residual`` says how far from converged it is.
-        ``success`` is also False, with a ``message`` naming units, when the rim's size
-        is more than a factor 10 away from what a rim of that perimeter spans (``2π`` ×
-        its RMS radius against ``perimeter``; within ~10 % of each other for any
-        ellipse): an ellipse of perimeter ``ω`` then cannot stand for the rim, as when
-        millimetres are mixed with metres.
-
-    Raises
-    ------
-    ValueError
-        ``x`` with NaN/inf, wrong shape, fewer than 3 points, or collinear/coincident
-        points; non-positive ``perimeter`` or ``lambda5``; negative ``lambda4``; bad
-        budgets.
-    TypeError
-        ``init`` is not an :class:`Ellipse3D`.
+    ``bounds`` is ``(ζ_lo, ζ_hi, C5 radius, distance floor)``; ``deadline`` a
+    ``time.perf_counter()`` value.
     """
-    t_start = time.perf_counter()
-    if check:
-        xa = check_ring(x, "x", min_points=3)
-        omega = check_positive(perimeter, "perimeter")
-        lam4 = check_positive(lambda4, "lambda4", allow_zero=True)
-        lam5 = check_positive(lambda5, "lambda5")
-        if spacing not in ("arc", "foot"):
-            raise ValueError(f"spacing must be 'arc' or 'foot', got {spacing!r}")
-        n_samples = (
-            max(128, 4 * xa.shape[0])
-            if n_samples is None
-            else check_int(n_samples, "n_samples", minimum=16)
-        )
-        max_iter = check_int(max_iter, "max_iter", minimum=0)
-        tol = check_positive(tol, "tol")
-        time_limit = check_positive(time_limit, "time_limit")
-        if init is not None and not isinstance(init, Ellipse3D):
-            raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
-        if not _LENGTH_LO <= omega <= _LENGTH_HI:  # (the call costs ~10 µs; skip it in range)
-            warn_length_scale(omega, "perimeter")
-    else:
-        xa = np.asarray(x, dtype=np.float64)
-        omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
-        n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
-    n = xa.shape[0]
-    plane = _plane(xa, "x")
-    centroid = plane.centroid
-    # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
-    size_ratio = 2.0 * math.pi * plane.rms / omega
-    if check and not _LENGTH_LO <= 2.0 * plane.rms <= _LENGTH_HI:
-        warn_length_scale(2.0 * plane.rms, "the diameter of x")
-    # keep C5's strict inequality with a margin well above rounding
-    radius = lam5 * (1.0 - 1e-9)
-
-    # candidate starts: the closed-form fit (principal axes when it fails) and the warm
-    # start; the solver starts from the one with the lower cost
-    starts: list[_Raw] = []
-    fit = _fit_raw(plane) if n >= 5 else None
-    starts.append(fit if fit is not None else _pca_raw(plane))
-    if init is not None:
-        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
-        starts.append(
-            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
-        )
-    # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
-    # perimeter (shorter by a relative 4e-7) also satisfies it
-    lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
-    zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
+    zeta_lo, zeta_hi, radius, floor = bounds
     prob = _Problem(plane.centred, plane.centroid_list, omega, n_samples, _BETA)
-    floor = 1e-9 * omega
 
     centroid_l = plane.centroid_list
     # the iterate's centre and rotation rows are plain floats (3×3 algebra in Python)
@@ -1134,16 +1629,295 @@ def project_stable(
                 message = "converged (remaining decrease below tol)"
                 break
         last_decrease = decrease
-        if time.perf_counter() - t_start > time_limit:
+        if time.perf_counter() > deadline:
             message = "time budget exhausted"
             break
+    return _Solved(c, rot, ev.a, ev.b, ev.t, ev.cd, iterations, residual, success, message)
+
+
+@dataclass(frozen=True, slots=True)
+class _Solved:
+    """What a solver engine hands back to :func:`project_stable`."""
+
+    c: list[float]  # centre
+    rot: list[list[float]]  # rows of R = [u, v, n]
+    a: float
+    b: float
+    t: FloatArray  # (n,) foot parameters of the keypoints
+    cd: float  # Chamfer distance at the answer
+    iterations: int
+    residual: float
+    success: bool
+    message: str
+
+
+def prepare_engine(engine: str = "auto") -> str:
+    """Resolve :func:`project_stable`'s engine and get the numba engine's kernels ready.
+
+    The first use of ``engine="numba"`` in a process compiles its kernels (a few tens of
+    seconds) or loads them from numba's disk cache (under a second); every later call
+    returns at once.  :func:`project_stable` calls this before its clock starts, and so
+    does the planner (:func:`soibag.planning.plan_soi_path`) before its own, so that the
+    compilation counts against no time budget.  An application with real-time threads
+    (robot feedback) calls it before they start: numba's first compilation in a process
+    holds the interpreter for up to ~0.1 s at a time.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}, optional
+        The requested engine (see :mod:`soibag.accel`).
+
+    Returns
+    -------
+    str
+        The engine that runs: ``"numpy"`` or ``"numba"``.
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of the names.
+    ModuleNotFoundError
+        ``engine="numba"`` without numba installed.
+    """
+    eng = resolve_engine(engine)
+    if eng == "numba":
+        _compile_numba_engine()
+    return eng
+
+
+@functools.cache
+def _compile_numba_engine() -> None:
+    """Compile the numba engine's kernels (or load them from numba's disk cache) once.
+
+    Run by the first :func:`project_stable` call with ``engine="numba"`` before its clock
+    starts, so that compiling (tens of seconds; well under a second from the cache) does
+    not count against ``time_limit``: a small ellipse projected with the argument types of
+    a real call.
+    """
+    th = np.arange(8) * (math.pi / 4.0)
+    pts = np.column_stack((0.1 * np.cos(th), 0.05 * np.sin(th), np.zeros(8)))
+    plane = _plane(pts, "x", "numba")
+    fit = _fit_raw(plane, "numba")
+    starts = [fit if fit is not None else _pca_raw(plane)]
+    sol = _solve_numba(plane, starts, 0.5, 32, (-1e-3, 1e-3, 0.01, 1e-9), 1e-4, 2, math.inf)
+    ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
+    ellipse.equal_arc_keypoints(t_fin, check=False, engine="numba")
+
+
+def _solve_numba(
+    plane: _Plane,
+    starts: list[_Raw],
+    omega: float,
+    n_samples: int,
+    bounds: tuple[float, float, float, float],
+    tol: float,
+    max_iter: int,
+    deadline: float,
+) -> _Solved:
+    """:func:`_solve_numpy` run by the compiled kernels (engine ``"numba"``): the same
+    start selection and iterations; the time budget is checked here between iterations."""
+    n = plane.centred.shape[0]
+    zeta_lo, zeta_hi, radius, floor = bounds
+    keep = 1.0 - _BETA
+    prm = np.array(
+        (omega, zeta_lo, zeta_hi, radius, floor, tol, keep, math.sqrt(keep), *plane.centroid_list)
+    )
+    cand = np.array([[*c0, *rot0[0], *rot0[1], *rot0[2], a0, b0] for c0, rot0, a0, b0 in starts])
+    tab = _sample_tables(n_samples)[0]  # the numpy engine's angles
+    evs = np.empty((2, n_samples + n, 6))
+    feet = np.empty((2, n, 3))
+    sc = np.empty((2, 4))
+    st = np.empty(_ST_SIZE)
+    pts = plane.centred
+    _start_k(cand, pts, tab, evs, feet, sc, prm, st)
+    iterations = 0
+    success = False
+    message = "iteration budget exhausted"
+    for iterations in range(1, max_iter + 1):  # noqa: B007
+        code = _iterate_k(pts, tab, evs, feet, sc, prm, st)
+        if code:
+            success = True
+            message = _MESSAGES[code]
+            break
+        if time.perf_counter() > deadline:
+            message = "time budget exhausted"
+            break
+    slot = int(st[_ST_SLOT])
+    r = st[3:12].tolist()
+    return _Solved(
+        st[0:3].tolist(), [r[0:3], r[3:6], r[6:9]], float(sc[slot, 1]), float(sc[slot, 2]),
+        feet[slot, :, 0].copy(), float(sc[slot, 0]), iterations, float(st[_ST_RESIDUAL]),
+        success, message,
+    )
+
+
+def project_stable(
+    x: ArrayLike,
+    perimeter: float,
+    *,
+    lambda4: float = 1e-3,
+    lambda5: float = 0.01,
+    init: Ellipse3D | None = None,
+    spacing: str = "arc",
+    n_samples: int | None = None,
+    max_iter: int = 40,
+    tol: float = 1e-4,
+    time_limit: float = 0.05,
+    check: bool = True,
+    engine: str = "auto",
+) -> StableProjection:
+    """Project a rim onto the stable manifold: ``ProjectStableConfig`` of eq40.
+
+    Finds the ellipse of eq34 minimising ``J2 = CD(ellipse, x)²`` (eq35) subject to C4
+    (eq39, perimeter ``χ`` within ``ω·(1 ± λ4)``) and C5 (``‖c − x̄‖ < λ5``), and samples
+    it at the keypoints.  See the module notes for the parameterisation (C4 and C5 hold by
+    construction at every iterate) and the solver.
+
+    Output keypoints (``spacing="arc"``, the default): the ellipse sampled at ``n_x``
+    points equally spaced in arc length (the uniform keypoint spacing of eq48), running in
+    the same direction as ``x``, with the common arc offset chosen so that keypoint ``i``
+    sits where input keypoint ``i``'s foot point is on average (circular mean of the
+    offsets).  This is smooth in ``x``, keeps every keypoint's identity, and returns a rim
+    already on the manifold and evenly spaced unchanged (idempotence), so point-to-point
+    errors between projected rims are meaningful to the controller.  With
+    ``spacing="foot"`` keypoint ``i`` is instead the point of the ellipse nearest to
+    ``x[i]`` (its foot point): the least displacement of each keypoint, uneven spacing.
+
+    Parameters
+    ----------
+    x : array_like, shape (n_x, 3)
+        Rim keypoints in ring order, metres; at least 3, not collinear.
+    perimeter : float
+        The rim's perimeter ``ω``, metres, positive.
+    lambda4 : float, optional
+        C4 tolerance ``λ4`` (eq39), non-negative: the ellipse's perimeter stays within
+        ``ω·(1 ± λ4)`` by construction (``0`` holds it at ``ω`` exactly); checked on
+        exit.
+    lambda5 : float, optional
+        C5 radius ``λ5``, metres, positive.
+    init : Ellipse3D, optional
+        Warm start (e.g. the projection of the nearest tree node).  The solver starts
+        from whichever of ``init`` and the closed-form :func:`fit_ellipse3d` of ``x`` (a
+        principal-axes ellipse when fewer than five keypoints or no ellipse fits) has
+        the lower cost: a neighbour's ellipse is often a worse start than the fit of
+        the new keypoints, never a better answer than their optimum.  Each start has
+        its perimeter clipped into the C4 band and its centre moved into the C5 ball.
+    spacing : {"arc", "foot"}, optional
+        How the output keypoints are placed on the ellipse (see above).
+    n_samples : int, optional
+        Points of the ellipse, equally spaced in ``θ``, on which the ellipse→keypoint term
+        is evaluated (eq36 uses 2000); at least 16.  Default ``max(128, 4·n_x)``.
+    max_iter : int, optional
+        Iteration budget (Gauss–Newton iterations).
+    tol : float, optional
+        Convergence tolerance: stop when the relative decrease of the Chamfer distance
+        predicted by the Gauss–Newton model, or achieved by the last step, is below
+        ``tol`` (the default, 1e-4, is ~1 µm for a rim whose Chamfer distance to its
+        ellipse is ~1 cm), or when a step moves the ellipse by less than ``0.1·tol·ω``.
+    time_limit : float, optional
+        Wall-clock budget, seconds.
+    check : bool, optional
+        Validate the arguments (default) and warn (``logging``, WARNING) when the
+        perimeter or the rim's size does not look like metres.  ``check=False`` is for hot
+        paths whose arguments are already known to be good — a finite ``(n_x, 3)`` float
+        array, positive ``perimeter`` and ``lambda5``, ``lambda4 >= 0``, ``spacing`` one
+        of the two names, an :class:`Ellipse3D` or None as ``init``, valid budgets —
+        and skips those checks (a few µs); collinear points still raise.
+    engine : {"auto", "numpy", "numba"}, optional
+        Who runs the solver (:mod:`soibag.accel`).  ``"numpy"``: the vectorised
+        implementation; ``"numba"``: the same algorithm — start selection, iterations,
+        damping, stopping rules, output sampling — as loops compiled by numba (the
+        ``fast`` extra), the same iterations and answers to rounding and several times
+        faster (module notes); ``"auto"`` (default): ``"numba"`` when numba is installed.
+        Validated whatever ``check`` is.
+
+    Returns
+    -------
+    StableProjection
+        ``success`` is False when a budget ran out first; the result then still
+        satisfies C4 and C5 and ``residual`` says how far from converged it is.
+        ``success`` is also False, with a ``message`` naming units, when the rim's size
+        is more than a factor 10 away from what a rim of that perimeter spans (``2π`` ×
+        its RMS radius against ``perimeter``; within ~10 % of each other for any
+        ellipse): an ellipse of perimeter ``ω`` then cannot stand for the rim, as when
+        millimetres are mixed with metres.
+
+    Raises
+    ------
+    ValueError
+        ``x`` with NaN/inf, wrong shape, fewer than 3 points, or collinear/coincident
+        points; non-positive ``perimeter`` or ``lambda5``; negative ``lambda4``; bad
+        budgets; an unknown ``engine``.
+    TypeError
+        ``init`` is not an :class:`Ellipse3D`.
+    ModuleNotFoundError
+        ``engine="numba"`` without numba installed.
+    """
+    eng = prepare_engine(engine)  # (compiles once per process, before the clock starts)
+    t_start = time.perf_counter()
+    if check:
+        xa = check_ring(x, "x", min_points=3)
+        omega = check_positive(perimeter, "perimeter")
+        lam4 = check_positive(lambda4, "lambda4", allow_zero=True)
+        lam5 = check_positive(lambda5, "lambda5")
+        if spacing not in ("arc", "foot"):
+            raise ValueError(f"spacing must be 'arc' or 'foot', got {spacing!r}")
+        n_samples = (
+            max(128, 4 * xa.shape[0])
+            if n_samples is None
+            else check_int(n_samples, "n_samples", minimum=16)
+        )
+        max_iter = check_int(max_iter, "max_iter", minimum=0)
+        tol = check_positive(tol, "tol")
+        time_limit = check_positive(time_limit, "time_limit")
+        if init is not None and not isinstance(init, Ellipse3D):
+            raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
+        if not _LENGTH_LO <= omega <= _LENGTH_HI:  # (the call costs ~10 µs; skip it in range)
+            warn_length_scale(omega, "perimeter")
+    else:
+        xa = np.asarray(x, dtype=np.float64)
+        omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
+        n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
+    n = xa.shape[0]
+    plane = _plane(xa, "x", eng)
+    centroid = plane.centroid
+    # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
+    size_ratio = 2.0 * math.pi * plane.rms / omega
+    if check and not _LENGTH_LO <= 2.0 * plane.rms <= _LENGTH_HI:
+        warn_length_scale(2.0 * plane.rms, "the diameter of x")
+    # keep C5's strict inequality with a margin well above rounding
+    radius = lam5 * (1.0 - 1e-9)
+
+    # candidate starts: the closed-form fit (principal axes when it fails) and the warm
+    # start; the solver starts from the one with the lower cost
+    starts: list[_Raw] = []
+    fit = _fit_raw(plane, eng) if n >= 5 else None
+    starts.append(fit if fit is not None else _pca_raw(plane))
+    if init is not None:
+        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
+        starts.append(
+            (init.center.tolist(), [list(r) for r in zip(u0, v0, n0, strict=True)], init.a, init.b)
+        )
+    # C4 band for ζ = ln(χ/ω), a hair inside λ4 so that the paper's 2000-point polygon
+    # perimeter (shorter by a relative 4e-7) also satisfies it
+    lam4_in = max(0.0, lam4 * (1.0 - 1e-6) - 1e-6)
+    zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
+    floor = 1e-9 * omega
+    bounds = (zeta_lo, zeta_hi, radius, floor)
+    solve = _solve_numba if eng == "numba" else _solve_numpy
+    sol = solve(plane, starts, omega, n_samples, bounds, tol, max_iter, t_start + time_limit)
+    success, message = sol.success, sol.message
     # (Ellipse3D re-orthonormalises u, v: the accumulated rotation drifts by rounding only)
-    ellipse, t_fin = _canonical(c, rot, ev.a, ev.b, ev.t)
-    x_out = _equal_arc_keypoints(ellipse, t_fin) if spacing == "arc" else ellipse.point_at(t_fin)
+    ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
+    x_out = (
+        ellipse.equal_arc_keypoints(t_fin, check=False, engine=eng)
+        if spacing == "arc"
+        else ellipse.point_at(t_fin)
+    )
     ratio = ellipse.perimeter / omega
     dx, dy, dz = (ellipse.center - centroid).tolist()
     offset = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if not (abs(ratio - 1.0) <= lam4 + 1e-12 and offset < lam5 and math.isfinite(ev.cd)):
+    if not (abs(ratio - 1.0) <= lam4 + 1e-12 and offset < lam5 and math.isfinite(sol.cd)):
         # cannot happen by construction; reported rather than hidden (NaN fails too)
         success = False
         message = f"constraint check failed (ratio {ratio}, offset {offset})"
@@ -1158,11 +1932,11 @@ def project_stable(
     return StableProjection(
         x=x_out,
         ellipse=ellipse,
-        cost=ev.cd * ev.cd,
+        cost=sol.cd * sol.cd,
         success=success,
-        iterations=iterations,
+        iterations=sol.iterations,
         time_s=time.perf_counter() - t_start,
-        residual=residual,
+        residual=sol.residual,
         perimeter_ratio=ratio,
         center_offset=offset,
         message=message,
