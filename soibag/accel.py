@@ -29,6 +29,7 @@ import importlib
 import importlib.util
 import logging
 import threading
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -113,7 +114,9 @@ class Kernel:
     Notes
     -----
     Calling a :class:`Kernel` compiles ``func`` with ``numba.njit(cache=cache,
-    nogil=True)`` once (thread-safe) and then calls the compiled function.  It raises
+    nogil=True)`` once (thread-safe) and then calls the compiled function.  A kernel may
+    call other :class:`Kernel` constants by their global names (shared helpers): those
+    are compiled first and ``func`` is compiled against them.  It raises
     :class:`ModuleNotFoundError` when numba is absent: callers choose the engine with
     :func:`resolve_engine` first.  Kernels are meant to be module-level constants; the
     compiled function is the only state they hold.
@@ -142,9 +145,33 @@ class Kernel:
                             name="numba",
                         )
                     numba = importlib.import_module("numba")
-                    fn = numba.njit(cache=self._cache, nogil=True)(self.py_func)
+                    fn = numba.njit(cache=self._cache, nogil=True)(self._bound())
                     self._compiled = fn
         return fn
+
+    def _bound(self) -> Callable[..., Any]:
+        """:attr:`py_func` with the Kernels it names as globals bound to their compiled form."""
+        func = self.py_func
+        code = getattr(func, "__code__", None)
+        env = getattr(func, "__globals__", None)
+        if not isinstance(code, types.CodeType) or not isinstance(env, dict):
+            return func
+        used = {
+            name: obj
+            for name in code.co_names
+            if isinstance(obj := env.get(name), Kernel) and obj is not self
+        }
+        if not used:
+            return func
+        bound_env = dict(env)
+        bound_env.update({name: obj.compiled for name, obj in used.items()})
+        out = types.FunctionType(
+            code, bound_env, func.__name__, func.__defaults__, func.__closure__
+        )
+        out.__module__ = func.__module__
+        out.__qualname__ = func.__qualname__
+        out.__doc__ = func.__doc__
+        return out
 
     def __call__(self, *args: Any) -> Any:
         fn = self._compiled

@@ -65,6 +65,7 @@ from soibag._validate import (
     check_unit_interval,
     warn_length_scale,
 )
+from soibag.accel import Kernel, resolve_engine
 from soibag.frames import align_ring, plane_frame, resample_ring
 from soibag.geometry import spacing_cv
 from soibag.perception import voxel_downsample
@@ -131,6 +132,12 @@ class SPRConfig:
         interpolant at the end, keeping their mean arc position.
     max_time : float
         Wall-clock budget of one registration, seconds.
+    engine : {"auto", "numpy", "numba"}
+        Implementation of the EM's M-step (solve, hidden-node completion, σ² and the
+        stopping test) and of the final rigid fit and even spacing: ``"numpy"``
+        (vectorised), ``"numba"`` (compiled loops, the ``fast`` extra) or ``"auto"``
+        (numba when installed, see :mod:`soibag.accel`).  Both run the same algorithm
+        and the same float32 E-step; their nodes agree to float64 rounding.
     """
 
     w: float = 0.1
@@ -150,6 +157,7 @@ class SPRConfig:
     visibility_fraction: float = 0.4
     even_spacing: bool = True
     max_time: float = 1.0
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         w = check_unit_interval(self.w, "w")
@@ -187,6 +195,7 @@ class SPRConfig:
         if not isinstance(self.even_spacing, bool):
             raise TypeError("even_spacing must be a bool")
         object.__setattr__(self, "max_time", check_positive(self.max_time, "max_time"))
+        resolve_engine(self.engine, "engine")  # ValueError / ModuleNotFoundError
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -544,6 +553,528 @@ def _rigid_completion(
     return out
 
 
+# ------------------------------------------------------------------- compiled engine
+# Plain loops compiled by numba (soibag.accel.Kernel) for engine="numba".  They compute
+# what the numpy helpers above compute, in the same order of decisions; only the
+# rounding of float64 sums differs.  The E-step's float32 products and exponentials stay
+# on numpy in both engines: any other implementation rounds them differently (float32,
+# ~1e-7 relative), which the EM would carry into the nodes.
+
+
+def _nb_setup(
+    y0s: FloatArray, beta: float, ring: bool, k: int, reg: float, tau: float, lam: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_kernel`, :func:`_lle_weights` and the M-step's fixed parts, as loops.
+
+    Returns ``G`` (M, M), ``λI + τΦG`` (M, M) and ``τΦY0`` (M, 3).
+    """
+    m = y0s.shape[0]
+    g = np.empty((m, m))
+    if ring:
+        e = np.empty(m)
+        for i in range(m):
+            j = (i + 1) % m
+            d0 = y0s[j, 0] - y0s[i, 0]
+            d1 = y0s[j, 1] - y0s[i, 1]
+            d2 = y0s[j, 2] - y0s[i, 2]
+            e[i] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        s = np.cumsum(e)
+        total = s[m - 1]
+        for i in range(m):
+            s[i] -= e[i]
+        radius = total / (2.0 * np.pi)
+        for i in range(m):
+            for j in range(m):
+                d = 2.0 * radius * np.sin(np.abs(s[i] - s[j]) * (np.pi / total))
+                g[i, j] = np.exp(-(d * d) / (2.0 * beta * beta))
+    else:
+        for i in range(m):
+            for j in range(m):
+                ab = y0s[i, 0] * y0s[j, 0] + y0s[i, 1] * y0s[j, 1] + y0s[i, 2] * y0s[j, 2]
+                aa = y0s[i, 0] * y0s[i, 0] + y0s[i, 1] * y0s[i, 1] + y0s[i, 2] * y0s[i, 2]
+                bb = y0s[j, 0] * y0s[j, 0] + y0s[j, 1] * y0s[j, 1] + y0s[j, 2] * y0s[j, 2]
+                d2 = max(-2.0 * ab + aa + bb, 0.0)
+                g[i, j] = np.exp(-d2 / (2.0 * beta * beta))
+    # LLE weights over cyclic index neighbours: I − L
+    kk = min(k, (m - 1) // 2)
+    nn = 2 * kk
+    iml = np.eye(m)
+    nb = np.empty(nn, dtype=np.int64)
+    diff = np.empty((nn, 3))
+    gram = np.empty((nn, nn))
+    ones = np.ones(nn)
+    for i in range(m):
+        for a in range(nn):
+            off = a - kk if a < kk else a - kk + 1
+            nb[a] = (i + off) % m
+            for d in range(3):
+                diff[a, d] = y0s[nb[a], d] - y0s[i, d]
+        tr = 0.0
+        for a in range(nn):
+            for b in range(nn):
+                gram[a, b] = (
+                    diff[a, 0] * diff[b, 0] + diff[a, 1] * diff[b, 1] + diff[a, 2] * diff[b, 2]
+                )
+            tr += gram[a, a]
+        add = (tr if tr > 0.0 else 1.0) * reg
+        for a in range(nn):
+            gram[a, a] += add
+        wts = np.linalg.solve(gram, ones)
+        tot = wts.sum()
+        for a in range(nn):
+            iml[i, nb[a]] -= wts[a] / tot
+    phi = np.ascontiguousarray(iml.T) @ iml
+    reg0 = tau * (phi @ g)
+    for i in range(m):
+        reg0[i, i] += lam
+    tau_phi_y0 = tau * (phi @ y0s)
+    return g, reg0, tau_phi_y0
+
+
+def _nb_kabsch(src: FloatArray, dst: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`_kabsch` as loops (the same LAPACK SVD, ``gesdd``)."""
+    n = src.shape[0]
+    cs = np.zeros(3)
+    cd = np.zeros(3)
+    for i in range(n):
+        for d in range(3):
+            cs[d] += src[i, d]
+            cd[d] += dst[i, d]
+    cs /= n
+    cd /= n
+    h = np.zeros((3, 3))
+    for i in range(n):
+        for a in range(3):
+            sa = src[i, a] - cs[a]
+            for b in range(3):
+                h[a, b] += sa * (dst[i, b] - cd[b])
+    u, _, vt = np.linalg.svd(h)
+    rot = np.ascontiguousarray(vt.T) @ np.ascontiguousarray(u.T)
+    det = (
+        rot[0, 0] * (rot[1, 1] * rot[2, 2] - rot[1, 2] * rot[2, 1])
+        - rot[0, 1] * (rot[1, 0] * rot[2, 2] - rot[1, 2] * rot[2, 0])
+        + rot[0, 2] * (rot[1, 0] * rot[2, 1] - rot[1, 1] * rot[2, 0])
+    )
+    if det < 0.0:
+        v = np.ascontiguousarray(vt.T)
+        for a in range(3):
+            v[a, 2] = -v[a, 2]
+        rot = v @ np.ascontiguousarray(u.T)
+    trans = np.empty(3)
+    for a in range(3):
+        trans[a] = cd[a] - (rot[a, 0] * cs[0] + rot[a, 1] * cs[1] + rot[a, 2] * cs[2])
+    return rot, trans
+
+
+def _nb_complete_hidden(
+    y: FloatArray, hidden: BoolArray, y0: FloatArray, eps: float
+) -> FloatArray:
+    """:func:`_complete_hidden` with the ring's cyclic second differences ``lap``."""
+    m = y.shape[0]
+    nh = 0
+    for i in range(m):
+        if hidden[i]:
+            nh += 1
+    nv = m - nh
+    h_idx = np.empty(nh, dtype=np.int64)
+    v_idx = np.empty(nv, dtype=np.int64)
+    ih = 0
+    iv = 0
+    for i in range(m):
+        if hidden[i]:
+            h_idx[ih] = i
+            ih += 1
+        else:
+            v_idx[iv] = i
+            iv += 1
+    if nv >= 3:
+        src = np.empty((nv, 3))
+        dst = np.empty((nv, 3))
+        for a in range(nv):
+            for d in range(3):
+                src[a, d] = y0[v_idx[a], d]
+                dst[a, d] = y[v_idx[a], d]
+        rot, trans = _NB_KABSCH(src, dst)
+    else:
+        rot = np.eye(3)
+        trans = np.zeros(3)
+        for d in range(3):
+            sy = 0.0
+            s0 = 0.0
+            for a in range(nv):
+                sy += y[v_idx[a], d]
+                s0 += y0[v_idx[a], d]
+            trans[d] = sy / nv - s0 / nv
+    # lap = I − (shift₊ + shift₋)/2; rhs_full = (lap Y0) Rᵀ − lap[:, V] Y_V
+    rhs_full = np.empty((m, 3))
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        l0 = np.empty(3)
+        for d in range(3):
+            l0[d] = y0[i, d] - 0.5 * y0[ip, d] - 0.5 * y0[im, d]
+        for d in range(3):
+            t = rot[d, 0] * l0[0] + rot[d, 1] * l0[1] + rot[d, 2] * l0[2]
+            lv = 0.0
+            if not hidden[i]:
+                lv += y[i, d]
+            if not hidden[ip]:
+                lv -= 0.5 * y[ip, d]
+            if not hidden[im]:
+                lv -= 0.5 * y[im, d]
+            rhs_full[i, d] = t - lv
+    # a_h = lap[:, H] (m, nh)
+    a_h = np.zeros((m, nh))
+    for c in range(nh):
+        j = h_idx[c]
+        a_h[j, c] += 1.0
+        a_h[(j - 1) % m, c] -= 0.5  # row j−1 has −0.5 at column j (its +1 neighbour)
+        a_h[(j + 1) % m, c] -= 0.5
+    a_ht = np.ascontiguousarray(a_h.T)
+    ata = a_ht @ a_h
+    for c in range(nh):
+        ata[c, c] += eps
+    rhs = a_ht @ rhs_full
+    for c in range(nh):
+        j = h_idx[c]
+        for d in range(3):
+            rt = rot[d, 0] * y0[j, 0] + rot[d, 1] * y0[j, 1] + rot[d, 2] * y0[j, 2]
+            rhs[c, d] += eps * (rt + trans[d])
+    sol = np.linalg.solve(ata, rhs)
+    out = y.copy()
+    for c in range(nh):
+        for d in range(3):
+            out[h_idx[c], d] = sol[c, d]
+    return out
+
+
+def _nb_mstep(
+    p1: FloatArray,
+    px: FloatArray,
+    pt1: FloatArray,
+    xx: FloatArray,
+    n_p: float,
+    g: FloatArray,
+    reg0: FloatArray,
+    y0s: FloatArray,
+    tau_phi_y0: FloatArray,
+    use_tau: bool,
+    reg_scale: float,
+    y: FloatArray,
+    hidden: BoolArray,
+    n_hidden: int,
+) -> tuple[FloatArray, float, float]:
+    """The M-step, hidden-node completion, σ² and the stopping step, as loops.
+
+    Returns the new nodes (M, 3), the unfloored σ² and the largest node motion across
+    the ring (normalised units).
+    """
+    m = p1.shape[0]
+    a = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            a[i, j] = p1[i] * g[i, j] + reg_scale * reg0[i, j]
+    b = np.empty((m, 3))
+    for i in range(m):
+        for d in range(3):
+            t = px[i, d] - p1[i] * y0s[i, d]
+            if use_tau:
+                t -= reg_scale * tau_phi_y0[i, d]
+            b[i, d] = t
+    wmat = np.linalg.solve(a, b)
+    y_new = y0s + g @ wmat
+    if n_hidden > 0:
+        y_new = _NB_COMPLETE_HIDDEN(y_new, hidden, y0s, 1e-6)
+    s_x = 0.0
+    for n in range(xx.shape[0]):
+        s_x += pt1[n] * xx[n]
+    s_xy = 0.0
+    s_y = 0.0
+    for i in range(m):
+        yy = 0.0
+        for d in range(3):
+            s_xy += px[i, d] * y_new[i, d]
+            yy += y_new[i, d] * y_new[i, d]
+        s_y += p1[i] * yy
+    s2 = (s_x - 2.0 * s_xy + s_y) / (3.0 * n_p)
+    # |dy|² − (dy·t)²/|t|²: the squared motion normal to the tangent t
+    step2 = -np.inf
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        dt = 0.0
+        dd = 0.0
+        tt = 0.0
+        for d in range(3):
+            dy = y_new[i, d] - y[i, d]
+            tg = y_new[ip, d] - y_new[im, d]
+            dt += dy * tg
+            dd += dy * dy
+            tt += tg * tg
+        p2 = dd - dt * dt / max(tt, 1e-24)
+        if np.isnan(p2):
+            return y_new, s2, np.nan  # as numpy's max: a NaN motion never converges
+        if p2 > step2:
+            step2 = p2
+    return y_new, s2, np.sqrt(max(step2, 0.0))
+
+
+def _nb_catmull_rom(nodes: FloatArray, coef: FloatArray) -> FloatArray:
+    """:func:`_catmull_rom_dense` as loops, ``coef`` (per_segment, 4)."""
+    m = nodes.shape[0]
+    ps = coef.shape[0]
+    out = np.empty((m * ps, 3))
+    for i in range(m):
+        for s in range(ps):
+            for d in range(3):
+                v = 0.0
+                for c in range(4):
+                    v += coef[s, c] * nodes[(i + c - 1) % m, d]
+                out[i * ps + s, d] = v
+    return out
+
+
+def _nb_nearest(a: FloatArray, b: FloatArray) -> NDArray[np.int64]:
+    """:func:`_nearest` as loops: argmin over ``b``'s rows of ``‖b‖² − 2 a·b``."""
+    out = np.empty(a.shape[0], dtype=np.int64)
+    bb = np.empty(b.shape[0])
+    for q in range(b.shape[0]):
+        bb[q] = b[q, 0] * b[q, 0] + b[q, 1] * b[q, 1] + b[q, 2] * b[q, 2]
+    for p in range(a.shape[0]):
+        best = np.inf
+        arg = 0
+        for q in range(b.shape[0]):
+            v = -2.0 * (a[p, 0] * b[q, 0] + a[p, 1] * b[q, 1] + a[p, 2] * b[q, 2]) + bb[q]
+            if v < best:
+                best = v
+                arg = q
+        out[p] = arg
+    return out
+
+
+def _nb_rotvec_matrix(v0: float, v1: float, v2: float) -> FloatArray:
+    """Rotation matrix of a rotation vector, through the unit quaternion (as scipy)."""
+    angle = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        sc = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+    else:
+        sc = np.sin(angle / 2.0) / angle
+    x = v0 * sc
+    y = v1 * sc
+    z = v2 * sc
+    w = np.cos(angle / 2.0)
+    r = np.empty((3, 3))
+    r[0, 0] = x * x - y * y - z * z + w * w
+    r[1, 0] = 2.0 * (x * y + z * w)
+    r[2, 0] = 2.0 * (x * z - y * w)
+    r[0, 1] = 2.0 * (x * y - z * w)
+    r[1, 1] = -x * x + y * y - z * z + w * w
+    r[2, 1] = 2.0 * (y * z + x * w)
+    r[0, 2] = 2.0 * (x * z + y * w)
+    r[1, 2] = 2.0 * (y * z - x * w)
+    r[2, 2] = -x * x - y * y + z * z + w * w
+    return r
+
+
+def _nb_rigid_fit(
+    y: FloatArray, use: NDArray[np.int64], y0: FloatArray, coef: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_rigid_fit` (one Gauss–Newton step) as loops."""
+    k = use.shape[0]
+    pts = np.empty((k, 3))
+    src = np.empty((k, 3))
+    for a in range(k):
+        for d in range(3):
+            pts[a, d] = y[use[a], d]
+            src[a, d] = y0[use[a], d]
+    dense0 = _NB_CATMULL_ROM(y0, coef)
+    nd = dense0.shape[0]
+    tang0 = np.empty((nd, 3))
+    for i in range(nd):
+        ip = (i + 1) % nd
+        im = (i - 1) % nd
+        s = 0.0
+        for d in range(3):
+            t = dense0[ip, d] - dense0[im, d]
+            tang0[i, d] = t
+            s += t * t
+        nrm = max(np.sqrt(s), 1e-12)
+        for d in range(3):
+            tang0[i, d] /= nrm
+    rot, trans = _NB_KABSCH(src, pts)
+    moved = np.empty((nd, 3))
+    for i in range(nd):
+        for d in range(3):
+            moved[i, d] = (
+                dense0[i, 0] * rot[d, 0] + dense0[i, 1] * rot[d, 1] + dense0[i, 2] * rot[d, 2]
+            ) + trans[d]
+    j = _NB_NEAREST(pts, moved)
+    # Gauss–Newton on Σ‖P_k (q_k − p_k)‖², rows B_k = P_k [−[q_k]×, I]
+    h = np.zeros((6, 6))
+    gv = np.zeros(6)
+    bk = np.empty((3, 6))
+    for a in range(k):
+        q = moved[j[a]]
+        tq = np.empty(3)
+        for d in range(3):
+            ja = j[a]
+            tq[d] = tang0[ja, 0] * rot[d, 0] + tang0[ja, 1] * rot[d, 1] + tang0[ja, 2] * rot[d, 2]
+        cross = np.zeros((3, 3))
+        cross[0, 1] = q[2]
+        cross[0, 2] = -q[1]
+        cross[1, 0] = -q[2]
+        cross[1, 2] = q[0]
+        cross[2, 0] = q[1]
+        cross[2, 1] = -q[0]
+        for r in range(3):
+            for c in range(3):
+                bk[r, 3 + c] = (1.0 if r == c else 0.0) - tq[r] * tq[c]
+        for r in range(3):
+            for c in range(3):
+                bk[r, c] = bk[r, 3] * cross[0, c] + bk[r, 4] * cross[1, c] + bk[r, 5] * cross[2, c]
+        for r in range(3):
+            res = q[r] - pts[a, r]
+            for c in range(6):
+                gv[c] += bk[r, c] * res
+                for c2 in range(6):
+                    h[c, c2] += bk[r, c] * bk[r, c2]
+    tr = 0.0
+    for c in range(6):
+        tr += h[c, c]
+    for c in range(6):
+        h[c, c] += 1e-6 * tr + 1e-12
+    step = -np.linalg.solve(h, gv)
+    d_rot = _NB_ROTVEC(step[0], step[1], step[2])
+    rot2 = d_rot @ rot
+    trans2 = d_rot @ trans + step[3:]
+    return rot2, trans2
+
+
+def _nb_rigid_completion(
+    y: FloatArray, hidden: BoolArray, y0: FloatArray, rot: FloatArray, trans: FloatArray
+) -> FloatArray:
+    """:func:`_rigid_completion` as loops."""
+    m = y.shape[0]
+    rigid = np.empty((m, 3))
+    for i in range(m):
+        for d in range(3):
+            rt = y0[i, 0] * rot[d, 0] + y0[i, 1] * rot[d, 1] + y0[i, 2] * rot[d, 2]
+            rigid[i, d] = rt + trans[d]
+    off = np.empty((m, 3))
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        t = np.empty(3)
+        s = 0.0
+        for d in range(3):
+            t[d] = rigid[ip, d] - rigid[im, d]
+            s += t[d] * t[d]
+        nrm = max(np.sqrt(s), 1e-12)
+        dot = 0.0
+        for d in range(3):
+            t[d] /= nrm
+            off[i, d] = y[i, d] - rigid[i, d]
+            dot += off[i, d] * t[d]
+        for d in range(3):
+            off[i, d] -= dot * t[d]
+    out = y.copy()
+    start = -1
+    for i in range(m):
+        if not hidden[i]:
+            start = i
+            break
+    i = 0
+    while i < m:
+        kk = (start + i) % m
+        if not hidden[kk]:
+            i += 1
+            continue
+        first = kk
+        n_run = 0
+        while i < m and hidden[(start + i) % m]:
+            n_run += 1
+            i += 1
+        left = (first - 1) % m
+        right = (first + n_run) % m
+        for r in range(n_run):
+            idx = (first + r) % m
+            f = (r + 1) / (n_run + 1)
+            for d in range(3):
+                out[idx, d] = rigid[idx, d] + (1.0 - f) * off[left, d] + f * off[right, d]
+    return out
+
+
+def _nb_even_spacing(
+    nodes: FloatArray, coef: FloatArray, anchors: FloatArray, use_anchors: bool
+) -> FloatArray:
+    """:func:`_even_spacing` as loops (``anchors`` ignored unless ``use_anchors``)."""
+    m = nodes.shape[0]
+    ps = coef.shape[0]
+    dense = _NB_CATMULL_ROM(nodes, coef)
+    nd = dense.shape[0]
+    step = np.empty((nd, 3))
+    seg = np.empty(nd)
+    for i in range(nd):
+        ip = (i + 1) % nd
+        s = 0.0
+        for d in range(3):
+            t = dense[ip, d] - dense[i, d]
+            step[i, d] = t
+            s += t * t
+        seg[i] = np.sqrt(s)
+    cum = np.empty(nd + 1)
+    cum[0] = 0.0
+    acc = 0.0
+    for i in range(nd):
+        acc += seg[i]
+        cum[i + 1] = acc
+    total = cum[nd]
+    if total <= 0.0:
+        return nodes.copy()
+    s_old = np.empty(m)
+    if use_anchors:
+        j = _NB_NEAREST(anchors, dense)
+        for a in range(m):
+            ja = j[a]
+            num = 0.0
+            for d in range(3):
+                num += (anchors[a, d] - dense[ja, d]) * step[ja, d]
+            t_proj = num / max(seg[ja] ** 2, 1e-300)
+            s_old[a] = cum[ja] + min(max(t_proj, -1.0), 1.0) * seg[ja]
+    else:
+        for a in range(m):
+            s_old[a] = cum[a * ps]
+    sn = 0.0
+    cs = 0.0
+    for a in range(m):
+        ang = (s_old[a] - a * (total / m)) * (2.0 * np.pi / total)
+        sn += np.sin(ang)
+        cs += np.cos(ang)
+    off = np.arctan2(sn, cs) * total / (2.0 * np.pi)
+    out = np.empty((m, 3))
+    for a in range(m):
+        s_new = (a * (total / m) + off) % total
+        idx = np.searchsorted(cum, s_new, side="right") - 1
+        idx = min(idx, nd - 1)
+        ln = seg[idx]
+        t = (s_new - cum[idx]) / ln if ln > 0.0 else 0.0
+        for d in range(3):
+            out[a, d] = dense[idx, d] + t * step[idx, d]
+    return out
+
+_NB_SETUP = Kernel(_nb_setup)
+_NB_KABSCH = Kernel(_nb_kabsch)
+_NB_COMPLETE_HIDDEN = Kernel(_nb_complete_hidden)
+_NB_MSTEP = Kernel(_nb_mstep)
+_NB_CATMULL_ROM = Kernel(_nb_catmull_rom)
+_NB_NEAREST = Kernel(_nb_nearest)
+_NB_ROTVEC = Kernel(_nb_rotvec_matrix)
+_NB_RIGID_FIT = Kernel(_nb_rigid_fit)
+_NB_RIGID_COMPLETION = Kernel(_nb_rigid_completion)
+_NB_EVEN_SPACING = Kernel(_nb_even_spacing)
+
+
 def _check_cloud(cloud: ArrayLike, n_nodes: int) -> FloatArray:
     x = check_array(cloud, "cloud", shape=(None, 3))
     if x.shape[0] == 0:
@@ -650,14 +1181,20 @@ def _register(
     n_pts = xs.shape[0]
     mass = float(cw.sum())
 
-    g = _kernel(y0s, cfg.beta, cfg.kernel)
-    lmat = _lle_weights(y0s, cfg.neighbors, cfg.lle_reg)
-    iml = np.eye(m) - lmat
-    phi = iml.T @ iml
-    # λ I + τ Φ G  and  τ Φ Y0  (the M-step's fixed parts)
-    reg0 = cfg.tau * (phi @ g)
-    reg0.flat[:: m + 1] += cfg.lambda_
-    tau_phi_y0 = cfg.tau * (phi @ y0s)
+    compiled = resolve_engine(cfg.engine, "engine") == "numba"
+    if compiled:
+        g, reg0, tau_phi_y0 = _NB_SETUP(
+            y0s, cfg.beta, cfg.kernel == "ring", cfg.neighbors, cfg.lle_reg, cfg.tau, cfg.lambda_
+        )
+    else:
+        g = _kernel(y0s, cfg.beta, cfg.kernel)
+        lmat = _lle_weights(y0s, cfg.neighbors, cfg.lle_reg)
+        iml = np.eye(m) - lmat
+        phi = iml.T @ iml
+        # λ I + τ Φ G  and  τ Φ Y0  (the M-step's fixed parts)
+        reg0 = cfg.tau * (phi @ g)
+        reg0.flat[:: m + 1] += cfg.lambda_
+        tau_phi_y0 = cfg.tau * (phi @ y0s)
     lap: FloatArray | None = None  # the ring's second differences, built when first needed
 
     xx = np.einsum("nd,nd->n", xs, xs)
@@ -737,35 +1274,45 @@ def _register(
         # ---- M-step: (d(P1) G + μσ²(λI + τΦG)) W = PX − d(P1)Y0 − μσ²τ Φ Y0 ----
         # both regularisers carry μσ² and the same annealing factor: one scalar
         reg_scale = cfg.anneal ** (it - 1) * (n_p / m) * sigma2
-        a = p1[:, None] * g
-        a += reg_scale * reg0
-        b = px - p1[:, None] * y0s
-        if cfg.tau > 0.0:
-            b -= reg_scale * tau_phi_y0
-        wmat = _solve(a, b)
-        y_new = y0s + g @ wmat
-        if n_vis < m:
-            # hidden nodes follow the local structure: least ||(I − L) Y||² over them with
-            # the visible nodes fixed (a rigid motion of the template is reproduced)
-            if lap is None:
-                ring_idx = np.arange(m)
-                lap = np.eye(m)
-                lap[ring_idx, (ring_idx + 1) % m] -= 0.5
-                lap[ring_idx, (ring_idx - 1) % m] -= 0.5
-            y_new = _complete_hidden(y_new, hidden, lap, y0s, 1e-6)
-        # ---- σ² update ----
-        yy_new = np.einsum("md,md->m", y_new, y_new)
-        s2 = (float(pt1 @ xx) - 2.0 * float(np.sum(px * y_new)) + float(p1 @ yy_new)) / (_D * n_p)
-        sigma2 = max(s2, s2min)
-        # scale-free test on the motion across the ring: the slide along it is not
-        # observable (and is reset by the even-spacing projection)
-        # |dy|² − (dy·t)²/|t|² is the squared motion normal to the tangent t
-        dy = y_new - y
-        tang = _central(y_new)
-        dt = np.einsum("md,md->m", dy, tang)
-        perp2 = np.einsum("md,md->m", dy, dy)
-        perp2 -= dt * dt / np.maximum(np.einsum("md,md->m", tang, tang), 1e-24)
-        step = float(np.sqrt(max(float(perp2.max()), 0.0)))
+        if compiled:
+            # the same M-step, completion, σ² and stopping step as below, as loops
+            y_new, s2, step = _NB_MSTEP(
+                p1, px, pt1, xx, n_p, g, reg0, y0s, tau_phi_y0, cfg.tau > 0.0, reg_scale,
+                y, hidden, m - n_vis,
+            )
+            sigma2 = max(s2, s2min)
+        else:
+            a = p1[:, None] * g
+            a += reg_scale * reg0
+            b = px - p1[:, None] * y0s
+            if cfg.tau > 0.0:
+                b -= reg_scale * tau_phi_y0
+            wmat = _solve(a, b)
+            y_new = y0s + g @ wmat
+            if n_vis < m:
+                # hidden nodes follow the local structure: least ||(I − L) Y||² over them with
+                # the visible nodes fixed (a rigid motion of the template is reproduced)
+                if lap is None:
+                    ring_idx = np.arange(m)
+                    lap = np.eye(m)
+                    lap[ring_idx, (ring_idx + 1) % m] -= 0.5
+                    lap[ring_idx, (ring_idx - 1) % m] -= 0.5
+                y_new = _complete_hidden(y_new, hidden, lap, y0s, 1e-6)
+            # ---- σ² update ----
+            yy_new = np.einsum("md,md->m", y_new, y_new)
+            s2 = (
+                float(pt1 @ xx) - 2.0 * float(np.sum(px * y_new)) + float(p1 @ yy_new)
+            ) / (_D * n_p)
+            sigma2 = max(s2, s2min)
+            # scale-free test on the motion across the ring: the slide along it is not
+            # observable (and is reset by the even-spacing projection)
+            # |dy|² − (dy·t)²/|t|² is the squared motion normal to the tangent t
+            dy = y_new - y
+            tang = _central(y_new)
+            dt = np.einsum("md,md->m", dy, tang)
+            perp2 = np.einsum("md,md->m", dy, dy)
+            perp2 -= dt * dt / np.maximum(np.einsum("md,md->m", tang, tang), 1e-24)
+            step = float(np.sqrt(max(float(perp2.max()), 0.0)))
         y = y_new
         if step < cfg.tol:
             converged = True
@@ -780,12 +1327,19 @@ def _register(
         converged = False
     if cfg.even_spacing:
         n_hidden = int(np.count_nonzero(hidden))
-        if n_hidden <= m - 3:
+        if n_hidden <= m - 3 and compiled:
+            rot, trans = _NB_RIGID_FIT(y, (~hidden).nonzero()[0], y0s, _CR_COEF_4)
+            if n_hidden > 0:
+                y = _NB_RIGID_COMPLETION(y, hidden, y0s, rot, trans)
+            y = _NB_EVEN_SPACING(y, _CR_COEF_4, y0s @ rot.T + trans, True)
+        elif n_hidden <= m - 3:
             rot, trans = _rigid_fit(y, (~hidden).nonzero()[0], y0s)
             if n_hidden > 0:
                 y = _rigid_completion(y, hidden, y0s, rot, trans)
             # the template's nodes, moved rigidly, fix where node 0 goes (identity)
             y = _even_spacing(y, anchors=y0s @ rot.T + trans)
+        elif compiled:
+            y = _NB_EVEN_SPACING(y, _CR_COEF_4, y, False)
         else:
             y = _even_spacing(y)
     out = y * scale + centre
