@@ -561,6 +561,153 @@ def _rigid_completion(
 # ~1e-7 relative), which the EM would carry into the nodes.
 
 
+def _nb_matmul(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a @ b`` for small 2-D arrays, skipping ``a``'s zeros (banded operators)."""
+    n, k = a.shape
+    out = np.zeros((n, b.shape[1]))
+    for i in range(n):
+        for c in range(k):
+            f = a[i, c]
+            if f != 0.0:
+                for j in range(b.shape[1]):
+                    out[i, j] += f * b[c, j]
+    return out
+
+
+def _nb_solve(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a⁻¹ b`` for a small dense square ``a`` and 2-D ``b``: LU with partial pivoting
+    (what LAPACK ``gesv`` does).  Raises :class:`numpy.linalg.LinAlgError` when singular.
+    """
+    n = a.shape[0]
+    lu = a.copy()
+    x = b.copy()
+    nk = x.shape[1]
+    for c in range(n):
+        p = c
+        best = abs(lu[c, c])
+        for r in range(c + 1, n):
+            v = abs(lu[r, c])
+            if v > best:
+                best = v
+                p = r
+        if not best > 0.0:
+            raise np.linalg.LinAlgError("singular matrix")
+        if p != c:
+            for j in range(n):
+                lu[c, j], lu[p, j] = lu[p, j], lu[c, j]
+            for j in range(nk):
+                x[c, j], x[p, j] = x[p, j], x[c, j]
+        piv = lu[c, c]
+        for r in range(c + 1, n):
+            f = lu[r, c] / piv
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    lu[r, j] -= f * lu[c, j]
+                for j in range(nk):
+                    x[r, j] -= f * x[c, j]
+    for c in range(n - 1, -1, -1):
+        for j in range(nk):
+            s = x[c, j]
+            for r in range(c + 1, n):
+                s -= lu[c, r] * x[r, j]
+            x[c, j] = s / lu[c, c]
+    return x
+
+
+def _nb_rotation_polar(h: FloatArray) -> FloatArray:
+    """The rotation ``V diag(1, 1, ±1) Uᵀ`` of :func:`_kabsch` for ``h = U S Vᵀ`` (3, 3).
+
+    Cyclic Jacobi eigen-decomposition of ``hᵀh = V S² Vᵀ``, then ``u_i = h v_i / s_i``
+    for the two largest (orthogonalised), ``u_3 = u_1 × u_2``.  The result does not
+    depend on the signs or order an SVD picks, so it equals LAPACK's to rounding.
+    """
+    s = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            s[a, b] = h[0, a] * h[0, b] + h[1, a] * h[1, b] + h[2, a] * h[2, b]
+    v = np.eye(3)
+    for _ in range(50):
+        off = s[0, 1] * s[0, 1] + s[0, 2] * s[0, 2] + s[1, 2] * s[1, 2]
+        if not off > 1e-36 * (s[0, 0] ** 2 + s[1, 1] ** 2 + s[2, 2] ** 2):
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                if s[p, q] == 0.0:
+                    continue
+                theta = (s[q, q] - s[p, p]) / (2.0 * s[p, q])
+                tt = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    tt = -tt
+                c = 1.0 / np.sqrt(tt * tt + 1.0)
+                sn = tt * c
+                for k in range(3):  # s ← Jᵀ s J
+                    skp = s[k, p]
+                    skq = s[k, q]
+                    s[k, p] = c * skp - sn * skq
+                    s[k, q] = sn * skp + c * skq
+                for k in range(3):
+                    spk = s[p, k]
+                    sqk = s[q, k]
+                    s[p, k] = c * spk - sn * sqk
+                    s[q, k] = sn * spk + c * sqk
+                for k in range(3):
+                    vkp = v[k, p]
+                    vkq = v[k, q]
+                    v[k, p] = c * vkp - sn * vkq
+                    v[k, q] = sn * vkp + c * vkq
+    # eigenvectors by decreasing eigenvalue (a stable 3-element sort)
+    o0, o1, o2 = 0, 1, 2
+    if s[o1, o1] > s[o0, o0]:
+        o0, o1 = o1, o0
+    if s[o2, o2] > s[o1, o1]:
+        o1, o2 = o2, o1
+        if s[o1, o1] > s[o0, o0]:
+            o0, o1 = o1, o0
+    vs = np.empty((3, 3))
+    for k in range(3):
+        vs[k, 0] = v[k, o0]
+        vs[k, 1] = v[k, o1]
+        vs[k, 2] = v[k, o2]
+    # v_3 = v_1 × v_2 makes V a rotation; U from h v_i
+    vs[0, 2] = vs[1, 0] * vs[2, 1] - vs[2, 0] * vs[1, 1]
+    vs[1, 2] = vs[2, 0] * vs[0, 1] - vs[0, 0] * vs[2, 1]
+    vs[2, 2] = vs[0, 0] * vs[1, 1] - vs[1, 0] * vs[0, 1]
+    u = np.zeros((3, 3))
+    for c in range(2):
+        for k in range(3):
+            u[k, c] = h[k, 0] * vs[0, c] + h[k, 1] * vs[1, c] + h[k, 2] * vs[2, c]
+    # normalise u_1, then Gram–Schmidt u_2 ⟂ u_1 (s_2 > 0 for any ring: ≥ 3 nodes not
+    # on one line; a rank-1 h leaves u_2 free, as in an SVD)
+    n1 = max(np.sqrt(u[0, 0] ** 2 + u[1, 0] ** 2 + u[2, 0] ** 2), 1e-300)
+    for k in range(3):
+        u[k, 0] /= n1
+    d12 = u[0, 0] * u[0, 1] + u[1, 0] * u[1, 1] + u[2, 0] * u[2, 1]
+    for k in range(3):
+        u[k, 1] -= d12 * u[k, 0]
+    n2 = np.sqrt(u[0, 1] ** 2 + u[1, 1] ** 2 + u[2, 1] ** 2)
+    if not n2 > 1e-300:
+        # any unit vector ⟂ u_1
+        k0 = 0 if abs(u[0, 0]) < 0.6 else 1
+        e = np.zeros(3)
+        e[k0] = 1.0
+        de = e[0] * u[0, 0] + e[1] * u[1, 0] + e[2] * u[2, 0]
+        for k in range(3):
+            u[k, 1] = e[k] - de * u[k, 0]
+        n2 = np.sqrt(u[0, 1] ** 2 + u[1, 1] ** 2 + u[2, 1] ** 2)
+    for k in range(3):
+        u[k, 1] /= n2
+    # u_3 = u_1 × u_2 and v_3 = v_1 × v_2: U and V are rotations, so V Uᵀ is the proper
+    # rotation _kabsch returns (its reflection fix picks exactly this third term)
+    u[0, 2] = u[1, 0] * u[2, 1] - u[2, 0] * u[1, 1]
+    u[1, 2] = u[2, 0] * u[0, 1] - u[0, 0] * u[2, 1]
+    u[2, 2] = u[0, 0] * u[1, 1] - u[1, 0] * u[0, 1]
+    rot = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            rot[a, b] = vs[a, 0] * u[b, 0] + vs[a, 1] * u[b, 1] + vs[a, 2] * u[b, 2]
+    return rot
+
+
 def _nb_setup(
     y0s: FloatArray, beta: float, ring: bool, k: int, reg: float, tau: float, lam: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -602,7 +749,7 @@ def _nb_setup(
     nb = np.empty(nn, dtype=np.int64)
     diff = np.empty((nn, 3))
     gram = np.empty((nn, nn))
-    ones = np.ones(nn)
+    ones = np.ones((nn, 1))
     for i in range(m):
         for a in range(nn):
             off = a - kk if a < kk else a - kk + 1
@@ -619,20 +766,20 @@ def _nb_setup(
         add = (tr if tr > 0.0 else 1.0) * reg
         for a in range(nn):
             gram[a, a] += add
-        wts = np.linalg.solve(gram, ones)
+        wts = _NB_SOLVE(gram, ones)
         tot = wts.sum()
         for a in range(nn):
-            iml[i, nb[a]] -= wts[a] / tot
-    phi = np.ascontiguousarray(iml.T) @ iml
-    reg0 = tau * (phi @ g)
+            iml[i, nb[a]] -= wts[a, 0] / tot
+    phi = _NB_MATMUL(np.ascontiguousarray(iml.T), iml)
+    reg0 = tau * _NB_MATMUL(phi, g)
     for i in range(m):
         reg0[i, i] += lam
-    tau_phi_y0 = tau * (phi @ y0s)
+    tau_phi_y0 = tau * _NB_MATMUL(phi, y0s)
     return g, reg0, tau_phi_y0
 
 
 def _nb_kabsch(src: FloatArray, dst: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """:func:`_kabsch` as loops (the same LAPACK SVD, ``gesdd``)."""
+    """:func:`_kabsch` as loops (the rotation by :func:`_nb_rotation_polar`)."""
     n = src.shape[0]
     cs = np.zeros(3)
     cd = np.zeros(3)
@@ -648,18 +795,7 @@ def _nb_kabsch(src: FloatArray, dst: FloatArray) -> tuple[FloatArray, FloatArray
             sa = src[i, a] - cs[a]
             for b in range(3):
                 h[a, b] += sa * (dst[i, b] - cd[b])
-    u, _, vt = np.linalg.svd(h)
-    rot = np.ascontiguousarray(vt.T) @ np.ascontiguousarray(u.T)
-    det = (
-        rot[0, 0] * (rot[1, 1] * rot[2, 2] - rot[1, 2] * rot[2, 1])
-        - rot[0, 1] * (rot[1, 0] * rot[2, 2] - rot[1, 2] * rot[2, 0])
-        + rot[0, 2] * (rot[1, 0] * rot[2, 1] - rot[1, 1] * rot[2, 0])
-    )
-    if det < 0.0:
-        v = np.ascontiguousarray(vt.T)
-        for a in range(3):
-            v[a, 2] = -v[a, 2]
-        rot = v @ np.ascontiguousarray(u.T)
+    rot = _NB_ROTATION(h)
     trans = np.empty(3)
     for a in range(3):
         trans[a] = cd[a] - (rot[a, 0] * cs[0] + rot[a, 1] * cs[1] + rot[a, 2] * cs[2])
@@ -731,16 +867,16 @@ def _nb_complete_hidden(
         a_h[(j - 1) % m, c] -= 0.5  # row j−1 has −0.5 at column j (its +1 neighbour)
         a_h[(j + 1) % m, c] -= 0.5
     a_ht = np.ascontiguousarray(a_h.T)
-    ata = a_ht @ a_h
+    ata = _NB_MATMUL(a_ht, a_h)
     for c in range(nh):
         ata[c, c] += eps
-    rhs = a_ht @ rhs_full
+    rhs = _NB_MATMUL(a_ht, rhs_full)
     for c in range(nh):
         j = h_idx[c]
         for d in range(3):
             rt = rot[d, 0] * y0[j, 0] + rot[d, 1] * y0[j, 1] + rot[d, 2] * y0[j, 2]
             rhs[c, d] += eps * (rt + trans[d])
-    sol = np.linalg.solve(ata, rhs)
+    sol = _NB_SOLVE(ata, rhs)
     out = y.copy()
     for c in range(nh):
         for d in range(3):
@@ -781,8 +917,7 @@ def _nb_mstep(
             if use_tau:
                 t -= reg_scale * tau_phi_y0[i, d]
             b[i, d] = t
-    wmat = np.linalg.solve(a, b)
-    y_new = y0s + g @ wmat
+    y_new = y0s + _NB_MATMUL(g, _NB_SOLVE(a, b))
     if n_hidden > 0:
         y_new = _NB_COMPLETE_HIDDEN(y_new, hidden, y0s, 1e-6)
     s_x = 0.0
@@ -944,11 +1079,14 @@ def _nb_rigid_fit(
         tr += h[c, c]
     for c in range(6):
         h[c, c] += 1e-6 * tr + 1e-12
-    step = -np.linalg.solve(h, gv)
+    step = -_NB_SOLVE(h, gv.reshape(6, 1))[:, 0]
     d_rot = _NB_ROTVEC(step[0], step[1], step[2])
-    rot2 = d_rot @ rot
-    trans2 = d_rot @ trans + step[3:]
-    return rot2, trans2
+    trans2 = np.empty(3)
+    for d in range(3):
+        trans2[d] = (
+            d_rot[d, 0] * trans[0] + d_rot[d, 1] * trans[1] + d_rot[d, 2] * trans[2]
+        ) + step[3 + d]
+    return _NB_MATMUL(d_rot, rot), trans2
 
 
 def _nb_rigid_completion(
@@ -1055,14 +1193,25 @@ def _nb_even_spacing(
     out = np.empty((m, 3))
     for a in range(m):
         s_new = (a * (total / m) + off) % total
-        idx = np.searchsorted(cum, s_new, side="right") - 1
-        idx = min(idx, nd - 1)
+        # numpy.searchsorted(cum, s_new, side="right") − 1: the last cum[i] <= s_new
+        lo = 0
+        hi = nd + 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cum[mid] <= s_new:
+                lo = mid + 1
+            else:
+                hi = mid
+        idx = min(lo - 1, nd - 1)
         ln = seg[idx]
         t = (s_new - cum[idx]) / ln if ln > 0.0 else 0.0
         for d in range(3):
             out[a, d] = dense[idx, d] + t * step[idx, d]
     return out
 
+_NB_MATMUL = Kernel(_nb_matmul)
+_NB_SOLVE = Kernel(_nb_solve)
+_NB_ROTATION = Kernel(_nb_rotation_polar)
 _NB_SETUP = Kernel(_nb_setup)
 _NB_KABSCH = Kernel(_nb_kabsch)
 _NB_COMPLETE_HIDDEN = Kernel(_nb_complete_hidden)
@@ -1073,6 +1222,35 @@ _NB_ROTVEC = Kernel(_nb_rotvec_matrix)
 _NB_RIGID_FIT = Kernel(_nb_rigid_fit)
 _NB_RIGID_COMPLETION = Kernel(_nb_rigid_completion)
 _NB_EVEN_SPACING = Kernel(_nb_even_spacing)
+#: The kernels ``_register`` calls (the others are compiled into them).
+_NB_KERNELS = (_NB_SETUP, _NB_MSTEP, _NB_RIGID_FIT, _NB_RIGID_COMPLETION, _NB_EVEN_SPACING)
+
+
+def _nb_warm() -> float:
+    """Compile (or load from numba's disk cache) the numba engine's kernels, once.
+
+    Each kernel is called on a small ring with the argument types ``_register`` passes
+    (contiguous float64 arrays, a bool mask, int64 indices), so no later call compiles.
+    Returns the seconds spent (0 when all were ready): the caller keeps them out of the
+    registration's time budget, so a first frame never stops early because it compiled.
+    """
+    if all(getattr(k.compiled, "signatures", ()) for k in _NB_KERNELS):
+        return 0.0
+    t = time.perf_counter()
+    ang = np.arange(8) * (np.pi / 4.0)
+    ring = np.stack([np.cos(ang), np.sin(ang), 0.1 * np.cos(2.0 * ang)], axis=1)
+    g, reg0, tau_phi_y0 = _NB_SETUP(ring, 1.0, True, 2, 1e-8, 5.0, 100.0)
+    hidden = np.zeros(8, dtype=bool)
+    hidden[0] = True
+    pxo = np.ones((8, _D + 1))
+    _NB_MSTEP(
+        pxo[:, _D].copy(), pxo[:, :_D].copy(), np.ones(4), np.ones(4), 8.0, g, reg0, ring,
+        tau_phi_y0, True, 0.1, ring, hidden, 1,
+    )
+    rot, trans = _NB_RIGID_FIT(ring, (~hidden).nonzero()[0], ring, _CR_COEF_4)
+    _NB_RIGID_COMPLETION(ring, hidden, ring, rot, trans)
+    _NB_EVEN_SPACING(ring, _CR_COEF_4, ring, True)
+    return time.perf_counter() - t
 
 
 def _check_cloud(cloud: ArrayLike, n_nodes: int) -> FloatArray:
@@ -1183,6 +1361,7 @@ def _register(
 
     compiled = resolve_engine(cfg.engine, "engine") == "numba"
     if compiled:
+        t0 += _nb_warm()  # compiling is not part of the registration's time budget
         g, reg0, tau_phi_y0 = _NB_SETUP(
             y0s, cfg.beta, cfg.kernel == "ring", cfg.neighbors, cfg.lle_reg, cfg.tau, cfg.lambda_
         )
@@ -1277,8 +1456,8 @@ def _register(
         if compiled:
             # the same M-step, completion, σ² and stopping step as below, as loops
             y_new, s2, step = _NB_MSTEP(
-                p1, px, pt1, xx, n_p, g, reg0, y0s, tau_phi_y0, cfg.tau > 0.0, reg_scale,
-                y, hidden, m - n_vis,
+                np.ascontiguousarray(p1), np.ascontiguousarray(px), pt1, xx, n_p, g, reg0,
+                y0s, tau_phi_y0, cfg.tau > 0.0, reg_scale, y, hidden, m - n_vis,
             )
             sigma2 = max(s2, s2min)
         else:
@@ -1488,6 +1667,8 @@ class SPRTracker:
         self.min_visible = check_unit_interval(min_visible, "min_visible")
         self.max_sigma = check_positive(max_sigma, "max_sigma")
         self._warm = dataclasses.replace(cfg, sigma2_init=self.motion**2)
+        if resolve_engine(cfg.engine, "config.engine") == "numba":
+            _nb_warm()  # compile now rather than in the first frame
         self._nodes: FloatArray | None = None
         self._sigma2 = float(self.motion**2)
         self.n_lost = 0

@@ -61,3 +61,19 @@ def test_compiled_kernel_matches_python() -> None:
     assert _SUM(x) == pytest.approx(_SUM.py_func(x), rel=1e-14)
     assert "compiled" in repr(_SUM) and "not" not in repr(_SUM)
     assert _SUM.compiled is _SUM.compiled  # compiled once
+
+
+def _loop_norm2_sum(a: np.ndarray) -> float:
+    return _SUM(a) + 1.0  # calls another Kernel by its global name
+
+
+_NORM2_PLUS_ONE = Kernel(_loop_norm2_sum)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba (the fast extra) is not installed")
+def test_kernel_calls_kernel_by_global_name() -> None:
+    x = np.arange(4.0)
+    # compiled against the helper's compiled form; the reference is the closed form
+    assert _NORM2_PLUS_ONE(x) == pytest.approx(float(x @ x) + 1.0, rel=0, abs=0)
+    assert _SUM.py_func is _loop_sum  # the helper's own function is untouched
+    assert _NORM2_PLUS_ONE.py_func(x) == pytest.approx(15.0, rel=0, abs=0)
