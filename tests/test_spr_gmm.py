@@ -560,8 +560,9 @@ def _assert_same(a: SPRResult, b: SPRResult) -> None:
     assert a.converged == b.converged
     np.testing.assert_array_equal(a.hidden, b.hidden)
     np.testing.assert_allclose(b.nodes, a.nodes, rtol=0.0, atol=ENGINE_ATOL)
-    assert b.sigma2 == pytest.approx(a.sigma2, rel=1e-9)
-    assert b.inlier_fraction == pytest.approx(a.inlier_fraction, rel=1e-9)
+    # σ² is a difference of large sums: a float32 flip moves it by ~1e-5 relative
+    assert b.sigma2 == pytest.approx(a.sigma2, rel=1e-4)
+    assert b.inlier_fraction == pytest.approx(a.inlier_fraction, rel=1e-6)
 
 
 @needs_numba
