@@ -42,6 +42,22 @@ rotation about its own axis when the ring is not circular.
 
 :class:`SPRTracker` runs this every frame, warm-started from the previous estimate, keeps
 node identity and orientation, and reinitialises (flagged) when tracking is lost.
+
+**Engines** (``SPRConfig.engine``, :mod:`soibag.accel`).  At the sizes of a tracked rim
+(32–40 nodes, a few hundred voxel centroids) the time goes to the ~1 µs of each of the
+hundreds of small numpy calls per registration, not to arithmetic.  ``"numba"`` runs the
+same algorithm with its small dense pieces as compiled loops: the fixed parts (kernel
+``G``, LLE weights, ``λI + τΦG``), each iteration's M-step (the ``M × M`` solve, the
+hidden-node Laplacian completion and its Kabsch fit, σ², the stopping step) and the final
+rigid fit, rigid completion and even spacing.  The E-step — float32 BLAS products and
+exponentials — is the *same numpy code* in both engines: any other implementation would
+round it differently.  So the engines differ only in float64 rounding (~1e-16 m on the
+nodes, same iterations, same decisions), except that such a difference can, rarely, flip
+one float32 rounding of the E-step, which moves the nodes by ~1e-8 m — the numpy engine's
+own float32 resolution.  On the cycle benchmark's frames the tracking stage is ~2.2×
+faster (``soibag bench kernels --only cycle``).  The kernels are compiled on first use
+(~30 s once; numba caches them on disk, later processes load them in under a second),
+outside the registration's time budget; :class:`SPRTracker` compiles them when built.
 """
 
 from __future__ import annotations

@@ -7,15 +7,31 @@ the Jacobian update and the controller (the simulated camera's render and the si
 step are reported beside it but are the plant, not the controller).  The reference beside
 it is the same loop with the MPC solved by its cvxpy/Clarabel reference backend, which a
 user would otherwise write.
+
+The tracking stage is then replayed on the fast run's own frames: every rim cloud the
+loop's tracker saw, in order, fed to two fresh :class:`~soibag.spr_gmm.SPRTracker` s —
+``engine="numpy"`` and ``engine="numba"`` (the loop's own ``"auto"`` when numba is
+installed) — in the same process, with their times per frame, their ratio, their largest
+node difference and how many frames ran the same EM iterations.
 """
 
 from __future__ import annotations
 
+import math
+import time
+
+import numpy as np
+from numpy.typing import NDArray
+
+from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table
+from soibag.hardware.protocols import DepthCamera, RGBDFrame
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingReport, BaggingTask, run_bagging
+from soibag.perception import rim_cloud
+from soibag.pipeline import BaggingReport, BaggingTask, LoopConfig, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
+from soibag.spr_gmm import SPRConfig, SPRTracker
 
 __all__ = ["run"]
 
@@ -23,17 +39,81 @@ BUDGET_MS = 8.0
 _STAGES = ("perception", "tracking", "jacobian", "control")
 
 
-def _run(name: str, seed: int, backend: str) -> BaggingReport:
+class _RecordingCamera:
+    """A camera passed through, keeping the rim cloud of each new frame (the tracker's input).
+
+    The loop tracks every frame whose stamp advances, once, in order; the cloud is computed
+    as the loop computes it (``rim_cloud`` with the loop's ``depth_offset``).  The copy is
+    made inside ``capture``, which the cycle does not count.
+    """
+
+    def __init__(self, camera: DepthCamera) -> None:
+        self.camera = camera
+        self.clouds: list[NDArray[np.float64]] = []
+        self._last = -math.inf
+        self._offset = LoopConfig().depth_offset
+
+    def capture(self) -> RGBDFrame:
+        frame = self.camera.capture()
+        if float(frame.stamp) > self._last:
+            self._last = float(frame.stamp)
+            self.clouds.append(rim_cloud(frame, depth_offset=self._offset))
+        return frame
+
+
+def _run(
+    name: str, seed: int, backend: str
+) -> tuple[BaggingReport, list[NDArray[np.float64]], BaggingTask]:
     obj = catalogue()[name]
     sim = BagRimSim(**bagging_start(obj, 1000 + seed))
-    return run_bagging(
+    camera = _RecordingCamera(SimDepthCamera(sim, rng=seed))
+    task = BaggingTask(obj, 0.68)
+    report = run_bagging(
         sim,
-        SimDepthCamera(sim, rng=seed),
-        BaggingTask(obj, 0.68),
+        camera,
+        task,
         controller="mpc",
         controller_options={"backend": backend},
         rng=seed,
     )
+    return report, camera.clouds, task
+
+
+def _replay(
+    name: str, clouds: list[NDArray[np.float64]], task: BaggingTask
+) -> list[str]:
+    """Both tracker engines on the loop's clouds: one table row."""
+    engines = ("numpy", "numba") if numba_available() else ("numpy",)
+    trackers = {
+        e: SPRTracker(task.n_x, SPRConfig(engine=e), perimeter=task.perimeter) for e in engines
+    }
+    times: dict[str, list[float]] = {e: [] for e in engines}
+    max_diff = 0.0
+    same = 0
+    for k, cloud in enumerate(clouds):
+        res = {}
+        for e, tracker in trackers.items():
+            t0 = time.perf_counter()
+            res[e] = tracker.update(cloud)
+            if k > 0:  # frame 0 builds the ring (init_ring), not a tracking step
+                times[e].append(time.perf_counter() - t0)
+        a, b = res["numpy"], res[engines[-1]]
+        same += int(a.iterations == b.iterations)
+        if a.nodes.shape == b.nodes.shape:
+            max_diff = max(max_diff, float(np.abs(a.nodes - b.nodes).max(initial=0.0)))
+    row = [name, str(len(clouds))]
+    for e in ("numpy", "numba"):
+        if e in times:
+            ms = np.array(times[e]) * 1e3
+            row.append(f"{np.median(ms):.2f} / {np.percentile(ms, 95):.2f}")
+        else:
+            row.append("numba not installed")
+    if len(engines) == 2:
+        ratio = float(np.median(times["numpy"]) / np.median(times["numba"]))
+        row += [f"{ratio:.2f}x", f"{max_diff:.1e}", f"{same} / {len(clouds)}"]
+    else:
+        row += ["", "", ""]
+    return row
 
 
 def run(quick: bool = False) -> str:
@@ -52,9 +132,11 @@ def run(quick: bool = False) -> str:
     """
     names = ("coffee_box",) if quick else ("coffee_box", "grapefruit")
     rows = []
+    replay_rows = []
     for name in names:
-        fast = _run(name, 0, "fast")
-        ref = _run(name, 0, "cvxpy")
+        fast, clouds, task = _run(name, 0, "fast")
+        ref = _run(name, 0, "cvxpy")[0]
+        replay_rows.append(_replay(name, clouds, task))
         for label, rep in (("fast", fast), ("cvxpy", ref)):
             t, p = rep.timings, rep.timings_p95
             cyc, cyc95 = t["cycle"], p["cycle"]
@@ -94,4 +176,20 @@ def run(quick: bool = False) -> str:
         ],
         rows,
     )
-    return head + "\n" + table
+    replay = format_table(
+        [
+            "object",
+            "frames",
+            "numpy engine median / p95 ms",
+            "numba engine median / p95 ms",
+            "numba speed-up (medians)",
+            "max node difference m",
+            "equal EM iterations",
+        ],
+        replay_rows,
+    )
+    replay_head = (
+        "tracking stage replayed on the fast run's frames (every cloud its tracker saw, in "
+        "order; frame 0 builds the ring and is not timed): SPRTracker with each engine"
+    )
+    return head + "\n" + table + "\n\n" + replay_head + "\n" + replay

@@ -9,6 +9,11 @@ Cases (the same clouds for both methods, warm-started from the previous frame's 
   frames by :class:`soibag.sim.SimDepthCamera` (noise-free, an arm-like box passing over
   the rim in frames 40–59): perception (:func:`soibag.perception.rim_cloud`) + :class:`SPRTracker`.
 
+Both engines of :class:`SPRConfig` (``"numpy"`` and, when numba is installed, ``"numba"``)
+run on the same clouds in the same process: their times, their largest node difference
+and whether their EM iteration counts are equal.  The quality columns and the tracking
+metrics are the numba engine's when it runs (the default ``"auto"``), else numpy's.
+
 pycpd's ``DeformableRegistration`` (an optional ``bench`` extra) is run with the same
 outlier weight, initial σ² and kernel width, once to convergence and once stopped at our
 iteration count.  Reported per case: time, node-to-rim RMS (mm), node RMS against the
@@ -23,12 +28,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table, median_time
 from soibag.geometry import Box, nearest_both, spacing_cv
 from soibag.hardware.protocols import CameraIntrinsics
 from soibag.perception import rim_cloud
 from soibag.sim.camera import SimDepthCamera, StaticRim, look_at
-from soibag.spr_gmm import SPRConfig, SPRTracker, spr_register
+from soibag.spr_gmm import SPRConfig, SPRResult, SPRTracker, spr_register
 from soibag.synthetic import RimCurve, sample_rim_cloud
 
 __all__ = ["run"]
@@ -40,6 +46,10 @@ TUBE_RADIUS = 0.004
 DEPTH_OFFSET = 0.25 * np.pi * TUBE_RADIUS
 #: The tracking scene's table: a grey floor under the rim (low chroma, not rim-coloured).
 GREY_TABLE = (110, 110, 100)
+
+
+def _engines() -> tuple[str, ...]:
+    return ("numpy", "numba") if numba_available() else ("numpy",)
 
 
 def _rim_rms(nodes: FloatArray, dense: FloatArray) -> float:
@@ -109,7 +119,8 @@ def _registration_rows(quick: bool) -> tuple[list[list[str]], list[str]]:
     prev, now = _scene()
     init = prev.nodes(N_NODES)
     sigma2 = 0.01**2
-    cfg = SPRConfig(sigma2_init=sigma2)
+    engines = _engines()
+    cfgs = {e: SPRConfig(sigma2_init=sigma2, engine=e) for e in engines}
     cases = [
         ("5.5k", 5000, 500, None),
         ("22k", 20000, 2000, None),
@@ -126,15 +137,26 @@ def _registration_rows(quick: bool) -> tuple[list[list[str]], list[str]]:
             now, n_rim, n_outliers=n_out, n_nodes=N_NODES, noise=0.002, occlusion=occ, rng=7
         )
         pts = cloud.points
-        res = spr_register(pts, init, cfg)
+        results = {e: spr_register(pts, init, c) for e, c in cfgs.items()}
+        res = results[engines[-1]]
+        entries = []
+        for e, c in cfgs.items():
 
-        def ours_call(pts: FloatArray = pts) -> object:
-            return spr_register(pts, init, cfg)
+            def ours_call(pts: FloatArray = pts, c: SPRConfig = c) -> object:
+                return spr_register(pts, init, c)
 
-        t_ours = median_time(ours_call, repeat=3 if quick else 21)
+            t_ours = median_time(ours_call, repeat=3 if quick else 21)
+            entries.append((f"soibag spr ({e})", results[e].nodes, t_ours, results[e].iterations))
+        if len(engines) == 2:
+            a, b = results["numpy"], results["numba"]
+            notes.append(
+                f"{name}: engines numpy vs numba: max |node difference| "
+                f"{float(np.abs(a.nodes - b.nodes).max()):.1e} m, iterations "
+                f"{a.iterations} / {b.iterations}, numba {entries[0][2] / entries[1][2]:.2f}x "
+                "faster"
+            )
         hidden_truth = ~cloud.node_visible
-        ours = res.nodes
-        entries = [("soibag spr", ours, t_ours, res.iterations)]
+        n_ours = len(entries)
         if have_pycpd:
             t0 = time.perf_counter()
             conv = _pycpd(pts, init, sigma2, conv_iters, 1e-9)
@@ -144,15 +166,15 @@ def _registration_rows(quick: bool) -> tuple[list[list[str]], list[str]]:
             t_same = time.perf_counter() - t0
             entries.append(("pycpd (converged)", conv, t_conv, -1))
             entries.append((f"pycpd ({res.iterations} it)", same, t_same, res.iterations))
-        ref_rim = _rim_rms(entries[1][1], cloud.dense) if have_pycpd else np.nan
-        ref_node = _node_rms(entries[1][1], cloud.nodes) if have_pycpd else np.nan
+        ref_rim = _rim_rms(entries[n_ours][1], cloud.dense) if have_pycpd else np.nan
+        ref_node = _node_rms(entries[n_ours][1], cloud.nodes) if have_pycpd else np.nan
         for label, nodes, t, it in entries:
             rim = _rim_rms(nodes, cloud.dense)
             nrms = _node_rms(nodes, cloud.nodes)
             hid = "-"
             if occ is not None:
                 hid = f"{1e3 * float(_node_dist(nodes, cloud.dense)[hidden_truth].max()):.1f}"
-            speed = entries[1][2] / t if have_pycpd else np.nan
+            speed = entries[n_ours][2] / t if have_pycpd else np.nan
             rows.append(
                 [
                     name,
@@ -209,7 +231,11 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         frames.append(camera.capture())
         truths.append(curve.nodes(N_NODES))
         denses.append(curve.points(2048))
-    tracker = SPRTracker(N_NODES)
+    engines = _engines()
+    trackers = {e: SPRTracker(N_NODES, SPRConfig(engine=e)) for e in engines}
+    t_by_engine: dict[str, list[float]] = {e: [] for e in engines}
+    max_diff = 0.0
+    same_iters = 0
     t_perc: list[float] = []
     t_track: list[float] = []
     errs: list[float] = []
@@ -226,11 +252,20 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         t0 = time.perf_counter()
         pts = rim_cloud(frame, depth_offset=DEPTH_OFFSET)
         t1 = time.perf_counter()
-        res = tracker.update(pts)
-        t2 = time.perf_counter()
+        by_engine: dict[str, SPRResult] = {}
+        for e, tracker in trackers.items():
+            ta = time.perf_counter()
+            by_engine[e] = tracker.update(pts)
+            if k > 0:
+                t_by_engine[e].append(time.perf_counter() - ta)
+        res = by_engine[engines[-1]]
         if k > 0:
             t_perc.append(t1 - t0)
-            t_track.append(t2 - t1)
+            t_track.append(t_by_engine[engines[-1]][-1])
+        ref = by_engine["numpy"]
+        same_iters += int(ref.iterations == res.iterations)
+        if ref.nodes.shape == res.nodes.shape:
+            max_diff = max(max_diff, float(np.abs(ref.nodes - res.nodes).max(initial=0.0)))
         n_pts.append(pts.shape[0])
         lost += int(res.lost)
         reinit += int(res.reinitialised and k > 0)
@@ -253,15 +288,32 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
     tp = np.array(t_perc) * 1e3
     tt = np.array(t_track) * 1e3
     tot = tp + tt
+    engine_rows = []
+    for e in engines:
+        te = np.array(t_by_engine[e]) * 1e3
+        engine_rows.append(
+            [
+                f"tracking time, {e} engine, median / p95 / max (ms)",
+                f"{np.median(te):.2f} / {np.percentile(te, 95):.2f} / {te.max():.2f}",
+            ]
+        )
+    if len(engines) == 2:
+        ratio = np.median(t_by_engine["numpy"]) / np.median(t_by_engine["numba"])
+        engine_rows += [
+            ["tracking speed-up numba / numpy (ratio of medians)", f"{ratio:.2f}x"],
+            ["engines: max node difference (m)", f"{max_diff:.1e}"],
+            ["engines: frames with equal EM iterations", f"{same_iters} / {n_frames}"],
+        ]
     rows = [
         ["frames", str(n_frames)],
         ["rim points per frame (mean)", f"{np.mean(n_pts):.0f}"],
+        *engine_rows,
         [
             "perception time mean / median / min / max (ms)",
             f"{tp.mean():.2f} / {np.median(tp):.2f} / {tp.min():.2f} / {tp.max():.2f}",
         ],
         [
-            "tracking time mean / median / min / max (ms)",
+            f"tracking time ({engines[-1]}) mean / median / min / max (ms)",
             f"{tt.mean():.2f} / {np.median(tt):.2f} / {tt.min():.2f} / {tt.max():.2f}",
         ],
         [
