@@ -48,6 +48,7 @@ from soibag.objects import catalogue
 from soibag.pipeline import BaggingTask, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
+from soibag.spr_gmm import prepare_engine
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -192,6 +193,10 @@ def bagging_on_fakes(args: argparse.Namespace) -> int:
     limits = SafetyLimits(max_translation_step=0.011, max_rotation_step=0.055,
                           workspace_min=(-0.6, -0.7, 0.05), workspace_max=(0.6, 0.7, 0.9),
                           max_grasp_distance=0.4)
+    # the tracker's compiled kernels (the fast extra) are loaded before the arms are
+    # connected: numba holds the GIL while it loads them, which the feedback streams'
+    # 0.1 s staleness limit would see as a stall
+    prepare_engine()
     with contextlib.ExitStack() as stack:
         servers = [stack.enter_context(FakeCR5Server(dialect=args.dialect, initial_pose=f))
                    for f in starts]

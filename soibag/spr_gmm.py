@@ -57,7 +57,9 @@ one float32 rounding of the E-step, which moves the nodes by ~1e-8 m — the num
 own float32 resolution.  On the cycle benchmark's frames the tracking stage is ~2.2×
 faster (``soibag bench kernels --only cycle``).  The kernels are compiled on first use
 (~30 s once; numba caches them on disk, later processes load them in under a second),
-outside the registration's time budget; :class:`SPRTracker` compiles them when built.
+outside the registration's time budget; :class:`SPRTracker` compiles them when built, and
+:func:`prepare_engine` does it on request (before connecting a robot: numba holds the GIL
+while it loads).
 """
 
 from __future__ import annotations
@@ -86,7 +88,7 @@ from soibag.frames import align_ring, plane_frame, resample_ring
 from soibag.geometry import spacing_cv
 from soibag.perception import voxel_downsample
 
-__all__ = ["SPRConfig", "SPRResult", "SPRTracker", "init_ring", "spr_register"]
+__all__ = ["SPRConfig", "SPRResult", "SPRTracker", "init_ring", "prepare_engine", "spr_register"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -1269,6 +1271,40 @@ def _nb_warm() -> float:
     return time.perf_counter() - t
 
 
+def prepare_engine(engine: str = "auto") -> float:
+    """Compile (or load from numba's disk cache) the numba engine's kernels now.
+
+    :class:`SPRTracker` does this when it is built and :func:`spr_register` on its first
+    call (outside its time budget).  Call it earlier when a first delay would hurt: numba
+    holds Python's GIL for up to ~0.1 s at a time while it loads (and for seconds while it
+    compiles), which an in-process thread with a deadline — a robot's feedback reader,
+    :class:`soibag.hardware.cr5.DualCR5`'s watchdog — sees as a stall.  So prepare the
+    engine before connecting the arms.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}
+        As ``SPRConfig.engine``; nothing is done (and numba is not imported) when it
+        resolves to ``"numpy"``.
+
+    Returns
+    -------
+    float
+        Seconds spent: ~30 s on the very first use (compiling), well under 1 s in a new
+        process with the cache, 0 once prepared.
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
+    ModuleNotFoundError
+        ``engine="numba"`` and numba is not installed.
+    """
+    if resolve_engine(engine, "engine") != "numba":
+        return 0.0
+    return _nb_warm()
+
+
 def _check_cloud(cloud: ArrayLike, n_nodes: int) -> FloatArray:
     x = check_array(cloud, "cloud", shape=(None, 3))
     if x.shape[0] == 0:
@@ -1683,8 +1719,7 @@ class SPRTracker:
         self.min_visible = check_unit_interval(min_visible, "min_visible")
         self.max_sigma = check_positive(max_sigma, "max_sigma")
         self._warm = dataclasses.replace(cfg, sigma2_init=self.motion**2)
-        if resolve_engine(cfg.engine, "config.engine") == "numba":
-            _nb_warm()  # compile now rather than in the first frame
+        prepare_engine(cfg.engine)  # compile now rather than in the first frame
         self._nodes: FloatArray | None = None
         self._sigma2 = float(self.motion**2)
         self.n_lost = 0

@@ -13,7 +13,14 @@ from scipy.spatial.transform import Rotation
 from soibag import accel
 from soibag.accel import numba_available
 from soibag.perception import voxel_downsample
-from soibag.spr_gmm import SPRConfig, SPRResult, SPRTracker, init_ring, spr_register
+from soibag.spr_gmm import (
+    SPRConfig,
+    SPRResult,
+    SPRTracker,
+    init_ring,
+    prepare_engine,
+    spr_register,
+)
 from soibag.synthetic import RimCurve, sample_rim_cloud
 
 M = 40
@@ -637,3 +644,19 @@ def test_engine_auto_falls_back_without_numba(
     # "auto" without numba is the numpy engine itself: the same numbers, bit for bit
     np.testing.assert_array_equal(auto.nodes, ref.nodes)
     assert auto.iterations == ref.iterations and auto.sigma2 == ref.sigma2
+
+
+def test_prepare_engine() -> None:
+    assert prepare_engine("numpy") == 0.0  # nothing to compile
+    with pytest.raises(ValueError, match="engine must be one of"):
+        prepare_engine("gpu")
+    if numba_available():
+        assert prepare_engine("numba") >= 0.0
+        assert prepare_engine("auto") == 0.0  # prepared: nothing left to do
+
+
+def test_prepare_engine_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(accel, "numba_available", lambda: False)
+    assert prepare_engine("auto") == 0.0
+    with pytest.raises(ModuleNotFoundError, match="numba"):
+        prepare_engine("numba")
