@@ -42,6 +42,24 @@ rotation about its own axis when the ring is not circular.
 
 :class:`SPRTracker` runs this every frame, warm-started from the previous estimate, keeps
 node identity and orientation, and reinitialises (flagged) when tracking is lost.
+
+**Engines** (``SPRConfig.engine``, :mod:`soibag.accel`).  At the sizes of a tracked rim
+(32–40 nodes, a few hundred voxel centroids) the time goes to the ~1 µs of each of the
+hundreds of small numpy calls per registration, not to arithmetic.  ``"numba"`` runs the
+same algorithm with its small dense pieces as compiled loops: the fixed parts (kernel
+``G``, LLE weights, ``λI + τΦG``), each iteration's M-step (the ``M × M`` solve, the
+hidden-node Laplacian completion and its Kabsch fit, σ², the stopping step) and the final
+rigid fit, rigid completion and even spacing.  The E-step — float32 BLAS products and
+exponentials — is the *same numpy code* in both engines: any other implementation would
+round it differently.  So the engines differ only in float64 rounding (~1e-16 m on the
+nodes, same iterations, same decisions), except that such a difference can, rarely, flip
+one float32 rounding of the E-step, which moves the nodes by ~1e-8 m — the numpy engine's
+own float32 resolution.  On the cycle benchmark's frames the tracking stage is ~2.2×
+faster (``soibag bench kernels --only cycle``).  The kernels are compiled on first use
+(~30 s once; numba caches them on disk, later processes load them in under a second),
+outside the registration's time budget; :class:`SPRTracker` compiles them when built, and
+:func:`prepare_engine` does it on request (before connecting a robot: numba holds the GIL
+while it loads).
 """
 
 from __future__ import annotations
@@ -65,11 +83,12 @@ from soibag._validate import (
     check_unit_interval,
     warn_length_scale,
 )
+from soibag.accel import Kernel, resolve_engine
 from soibag.frames import align_ring, plane_frame, resample_ring
 from soibag.geometry import spacing_cv
 from soibag.perception import voxel_downsample
 
-__all__ = ["SPRConfig", "SPRResult", "SPRTracker", "init_ring", "spr_register"]
+__all__ = ["SPRConfig", "SPRResult", "SPRTracker", "init_ring", "prepare_engine", "spr_register"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -131,6 +150,12 @@ class SPRConfig:
         interpolant at the end, keeping their mean arc position.
     max_time : float
         Wall-clock budget of one registration, seconds.
+    engine : {"auto", "numpy", "numba"}
+        Implementation of the EM's M-step (solve, hidden-node completion, σ² and the
+        stopping test) and of the final rigid fit and even spacing: ``"numpy"``
+        (vectorised), ``"numba"`` (compiled loops, the ``fast`` extra) or ``"auto"``
+        (numba when installed, see :mod:`soibag.accel`).  Both run the same algorithm
+        and the same float32 E-step; their nodes agree to float64 rounding.
     """
 
     w: float = 0.1
@@ -150,6 +175,7 @@ class SPRConfig:
     visibility_fraction: float = 0.4
     even_spacing: bool = True
     max_time: float = 1.0
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         w = check_unit_interval(self.w, "w")
@@ -187,6 +213,7 @@ class SPRConfig:
         if not isinstance(self.even_spacing, bool):
             raise TypeError("even_spacing must be a bool")
         object.__setattr__(self, "max_time", check_positive(self.max_time, "max_time"))
+        resolve_engine(self.engine, "engine")  # ValueError / ModuleNotFoundError
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -544,6 +571,740 @@ def _rigid_completion(
     return out
 
 
+# ------------------------------------------------------------------- compiled engine
+# Plain loops compiled by numba (soibag.accel.Kernel) for engine="numba".  They compute
+# what the numpy helpers above compute, in the same order of decisions; only the
+# rounding of float64 sums differs.  The E-step's float32 products and exponentials stay
+# on numpy in both engines: any other implementation rounds them differently (float32,
+# ~1e-7 relative), which the EM would carry into the nodes.
+
+
+def _nb_matmul(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a @ b`` for small 2-D arrays, skipping ``a``'s zeros (banded operators)."""
+    n, k = a.shape
+    out = np.zeros((n, b.shape[1]))
+    for i in range(n):
+        for c in range(k):
+            f = a[i, c]
+            if f != 0.0:
+                for j in range(b.shape[1]):
+                    out[i, j] += f * b[c, j]
+    return out
+
+
+def _nb_solve(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a⁻¹ b`` for a small dense square ``a`` and 2-D ``b``: LU with partial pivoting
+    (what LAPACK ``gesv`` does).  Raises :class:`numpy.linalg.LinAlgError` when singular.
+    """
+    n = a.shape[0]
+    lu = a.copy()
+    x = b.copy()
+    nk = x.shape[1]
+    for c in range(n):
+        p = c
+        best = abs(lu[c, c])
+        for r in range(c + 1, n):
+            v = abs(lu[r, c])
+            if v > best:
+                best = v
+                p = r
+        if not best > 0.0:
+            raise np.linalg.LinAlgError("singular matrix")
+        if p != c:
+            for j in range(n):
+                lu[c, j], lu[p, j] = lu[p, j], lu[c, j]
+            for j in range(nk):
+                x[c, j], x[p, j] = x[p, j], x[c, j]
+        piv = lu[c, c]
+        for r in range(c + 1, n):
+            f = lu[r, c] / piv
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    lu[r, j] -= f * lu[c, j]
+                for j in range(nk):
+                    x[r, j] -= f * x[c, j]
+    for c in range(n - 1, -1, -1):
+        for j in range(nk):
+            s = x[c, j]
+            for r in range(c + 1, n):
+                s -= lu[c, r] * x[r, j]
+            x[c, j] = s / lu[c, c]
+    return x
+
+
+def _nb_rotation_polar(h: FloatArray) -> FloatArray:
+    """The rotation ``V diag(1, 1, ±1) Uᵀ`` of :func:`_kabsch` for ``h = U S Vᵀ`` (3, 3).
+
+    Cyclic Jacobi eigen-decomposition of ``hᵀh = V S² Vᵀ``, then ``u_i = h v_i / s_i``
+    for the two largest (orthogonalised), ``u_3 = u_1 × u_2``.  The result does not
+    depend on the signs or order an SVD picks, so it equals LAPACK's to rounding.
+    """
+    s = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            s[a, b] = h[0, a] * h[0, b] + h[1, a] * h[1, b] + h[2, a] * h[2, b]
+    v = np.eye(3)
+    for _ in range(50):
+        off = s[0, 1] * s[0, 1] + s[0, 2] * s[0, 2] + s[1, 2] * s[1, 2]
+        if not off > 1e-36 * (s[0, 0] ** 2 + s[1, 1] ** 2 + s[2, 2] ** 2):
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                if s[p, q] == 0.0:
+                    continue
+                theta = (s[q, q] - s[p, p]) / (2.0 * s[p, q])
+                tt = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    tt = -tt
+                c = 1.0 / np.sqrt(tt * tt + 1.0)
+                sn = tt * c
+                for k in range(3):  # s ← Jᵀ s J
+                    skp = s[k, p]
+                    skq = s[k, q]
+                    s[k, p] = c * skp - sn * skq
+                    s[k, q] = sn * skp + c * skq
+                for k in range(3):
+                    spk = s[p, k]
+                    sqk = s[q, k]
+                    s[p, k] = c * spk - sn * sqk
+                    s[q, k] = sn * spk + c * sqk
+                for k in range(3):
+                    vkp = v[k, p]
+                    vkq = v[k, q]
+                    v[k, p] = c * vkp - sn * vkq
+                    v[k, q] = sn * vkp + c * vkq
+    # eigenvectors by decreasing eigenvalue (a stable 3-element sort)
+    o0, o1, o2 = 0, 1, 2
+    if s[o1, o1] > s[o0, o0]:
+        o0, o1 = o1, o0
+    if s[o2, o2] > s[o1, o1]:
+        o1, o2 = o2, o1
+        if s[o1, o1] > s[o0, o0]:
+            o0, o1 = o1, o0
+    vs = np.empty((3, 3))
+    for k in range(3):
+        vs[k, 0] = v[k, o0]
+        vs[k, 1] = v[k, o1]
+        vs[k, 2] = v[k, o2]
+    # v_3 = v_1 × v_2 makes V a rotation; U from h v_i
+    vs[0, 2] = vs[1, 0] * vs[2, 1] - vs[2, 0] * vs[1, 1]
+    vs[1, 2] = vs[2, 0] * vs[0, 1] - vs[0, 0] * vs[2, 1]
+    vs[2, 2] = vs[0, 0] * vs[1, 1] - vs[1, 0] * vs[0, 1]
+    u = np.zeros((3, 3))
+    for c in range(2):
+        for k in range(3):
+            u[k, c] = h[k, 0] * vs[0, c] + h[k, 1] * vs[1, c] + h[k, 2] * vs[2, c]
+    # normalise u_1, then Gram–Schmidt u_2 ⟂ u_1 (s_2 > 0 for any ring: ≥ 3 nodes not
+    # on one line; a rank-1 h leaves u_2 free, as in an SVD)
+    n1 = max(np.sqrt(u[0, 0] ** 2 + u[1, 0] ** 2 + u[2, 0] ** 2), 1e-300)
+    for k in range(3):
+        u[k, 0] /= n1
+    d12 = u[0, 0] * u[0, 1] + u[1, 0] * u[1, 1] + u[2, 0] * u[2, 1]
+    for k in range(3):
+        u[k, 1] -= d12 * u[k, 0]
+    n2 = np.sqrt(u[0, 1] ** 2 + u[1, 1] ** 2 + u[2, 1] ** 2)
+    if not n2 > 1e-300:
+        # any unit vector ⟂ u_1
+        k0 = 0 if abs(u[0, 0]) < 0.6 else 1
+        e = np.zeros(3)
+        e[k0] = 1.0
+        de = e[0] * u[0, 0] + e[1] * u[1, 0] + e[2] * u[2, 0]
+        for k in range(3):
+            u[k, 1] = e[k] - de * u[k, 0]
+        n2 = np.sqrt(u[0, 1] ** 2 + u[1, 1] ** 2 + u[2, 1] ** 2)
+    for k in range(3):
+        u[k, 1] /= n2
+    # u_3 = u_1 × u_2 and v_3 = v_1 × v_2: U and V are rotations, so V Uᵀ is the proper
+    # rotation _kabsch returns (its reflection fix picks exactly this third term)
+    u[0, 2] = u[1, 0] * u[2, 1] - u[2, 0] * u[1, 1]
+    u[1, 2] = u[2, 0] * u[0, 1] - u[0, 0] * u[2, 1]
+    u[2, 2] = u[0, 0] * u[1, 1] - u[1, 0] * u[0, 1]
+    rot = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            rot[a, b] = vs[a, 0] * u[b, 0] + vs[a, 1] * u[b, 1] + vs[a, 2] * u[b, 2]
+    return rot
+
+
+def _nb_setup(
+    y0s: FloatArray, beta: float, ring: bool, k: int, reg: float, tau: float, lam: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_kernel`, :func:`_lle_weights` and the M-step's fixed parts, as loops.
+
+    Returns ``G`` (M, M), ``λI + τΦG`` (M, M) and ``τΦY0`` (M, 3).
+    """
+    m = y0s.shape[0]
+    g = np.empty((m, m))
+    if ring:
+        e = np.empty(m)
+        for i in range(m):
+            j = (i + 1) % m
+            d0 = y0s[j, 0] - y0s[i, 0]
+            d1 = y0s[j, 1] - y0s[i, 1]
+            d2 = y0s[j, 2] - y0s[i, 2]
+            e[i] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        s = np.cumsum(e)
+        total = s[m - 1]
+        for i in range(m):
+            s[i] -= e[i]
+        radius = total / (2.0 * np.pi)
+        for i in range(m):
+            for j in range(m):
+                d = 2.0 * radius * np.sin(np.abs(s[i] - s[j]) * (np.pi / total))
+                g[i, j] = np.exp(-(d * d) / (2.0 * beta * beta))
+    else:
+        for i in range(m):
+            for j in range(m):
+                ab = y0s[i, 0] * y0s[j, 0] + y0s[i, 1] * y0s[j, 1] + y0s[i, 2] * y0s[j, 2]
+                aa = y0s[i, 0] * y0s[i, 0] + y0s[i, 1] * y0s[i, 1] + y0s[i, 2] * y0s[i, 2]
+                bb = y0s[j, 0] * y0s[j, 0] + y0s[j, 1] * y0s[j, 1] + y0s[j, 2] * y0s[j, 2]
+                d2 = max(-2.0 * ab + aa + bb, 0.0)
+                g[i, j] = np.exp(-d2 / (2.0 * beta * beta))
+    # LLE weights over cyclic index neighbours: I − L
+    kk = min(k, (m - 1) // 2)
+    nn = 2 * kk
+    iml = np.eye(m)
+    nb = np.empty(nn, dtype=np.int64)
+    diff = np.empty((nn, 3))
+    gram = np.empty((nn, nn))
+    ones = np.ones((nn, 1))
+    for i in range(m):
+        for a in range(nn):
+            off = a - kk if a < kk else a - kk + 1
+            nb[a] = (i + off) % m
+            for d in range(3):
+                diff[a, d] = y0s[nb[a], d] - y0s[i, d]
+        tr = 0.0
+        for a in range(nn):
+            for b in range(nn):
+                gram[a, b] = (
+                    diff[a, 0] * diff[b, 0] + diff[a, 1] * diff[b, 1] + diff[a, 2] * diff[b, 2]
+                )
+            tr += gram[a, a]
+        add = (tr if tr > 0.0 else 1.0) * reg
+        for a in range(nn):
+            gram[a, a] += add
+        wts = _NB_SOLVE(gram, ones)
+        tot = wts.sum()
+        for a in range(nn):
+            iml[i, nb[a]] -= wts[a, 0] / tot
+    phi = _NB_MATMUL(np.ascontiguousarray(iml.T), iml)
+    reg0 = tau * _NB_MATMUL(phi, g)
+    for i in range(m):
+        reg0[i, i] += lam
+    tau_phi_y0 = tau * _NB_MATMUL(phi, y0s)
+    return g, reg0, tau_phi_y0
+
+
+def _nb_kabsch(src: FloatArray, dst: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`_kabsch` as loops (the rotation by :func:`_nb_rotation_polar`)."""
+    n = src.shape[0]
+    cs = np.zeros(3)
+    cd = np.zeros(3)
+    for i in range(n):
+        for d in range(3):
+            cs[d] += src[i, d]
+            cd[d] += dst[i, d]
+    cs /= n
+    cd /= n
+    h = np.zeros((3, 3))
+    for i in range(n):
+        for a in range(3):
+            sa = src[i, a] - cs[a]
+            for b in range(3):
+                h[a, b] += sa * (dst[i, b] - cd[b])
+    rot = _NB_ROTATION(h)
+    trans = np.empty(3)
+    for a in range(3):
+        trans[a] = cd[a] - (rot[a, 0] * cs[0] + rot[a, 1] * cs[1] + rot[a, 2] * cs[2])
+    return rot, trans
+
+
+def _nb_complete_hidden(
+    y: FloatArray, hidden: BoolArray, y0: FloatArray, eps: float
+) -> FloatArray:
+    """:func:`_complete_hidden` with the ring's cyclic second differences ``lap``."""
+    m = y.shape[0]
+    nh = 0
+    for i in range(m):
+        if hidden[i]:
+            nh += 1
+    nv = m - nh
+    h_idx = np.empty(nh, dtype=np.int64)
+    v_idx = np.empty(nv, dtype=np.int64)
+    ih = 0
+    iv = 0
+    for i in range(m):
+        if hidden[i]:
+            h_idx[ih] = i
+            ih += 1
+        else:
+            v_idx[iv] = i
+            iv += 1
+    if nv >= 3:
+        src = np.empty((nv, 3))
+        dst = np.empty((nv, 3))
+        for a in range(nv):
+            for d in range(3):
+                src[a, d] = y0[v_idx[a], d]
+                dst[a, d] = y[v_idx[a], d]
+        rot, trans = _NB_KABSCH(src, dst)
+    else:
+        rot = np.eye(3)
+        trans = np.zeros(3)
+        for d in range(3):
+            sy = 0.0
+            s0 = 0.0
+            for a in range(nv):
+                sy += y[v_idx[a], d]
+                s0 += y0[v_idx[a], d]
+            trans[d] = sy / nv - s0 / nv
+    # lap = I − (shift₊ + shift₋)/2; rhs_full = (lap Y0) Rᵀ − lap[:, V] Y_V
+    rhs_full = np.empty((m, 3))
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        l0 = np.empty(3)
+        for d in range(3):
+            l0[d] = y0[i, d] - 0.5 * y0[ip, d] - 0.5 * y0[im, d]
+        for d in range(3):
+            t = rot[d, 0] * l0[0] + rot[d, 1] * l0[1] + rot[d, 2] * l0[2]
+            lv = 0.0
+            if not hidden[i]:
+                lv += y[i, d]
+            if not hidden[ip]:
+                lv -= 0.5 * y[ip, d]
+            if not hidden[im]:
+                lv -= 0.5 * y[im, d]
+            rhs_full[i, d] = t - lv
+    # a_h = lap[:, H] (m, nh)
+    a_h = np.zeros((m, nh))
+    for c in range(nh):
+        j = h_idx[c]
+        a_h[j, c] += 1.0
+        a_h[(j - 1) % m, c] -= 0.5  # row j−1 has −0.5 at column j (its +1 neighbour)
+        a_h[(j + 1) % m, c] -= 0.5
+    a_ht = np.ascontiguousarray(a_h.T)
+    ata = _NB_MATMUL(a_ht, a_h)
+    for c in range(nh):
+        ata[c, c] += eps
+    rhs = _NB_MATMUL(a_ht, rhs_full)
+    for c in range(nh):
+        j = h_idx[c]
+        for d in range(3):
+            rt = rot[d, 0] * y0[j, 0] + rot[d, 1] * y0[j, 1] + rot[d, 2] * y0[j, 2]
+            rhs[c, d] += eps * (rt + trans[d])
+    sol = _NB_SOLVE(ata, rhs)
+    out = y.copy()
+    for c in range(nh):
+        for d in range(3):
+            out[h_idx[c], d] = sol[c, d]
+    return out
+
+
+def _nb_mstep(
+    p1: FloatArray,
+    px: FloatArray,
+    pt1: FloatArray,
+    xx: FloatArray,
+    n_p: float,
+    g: FloatArray,
+    reg0: FloatArray,
+    y0s: FloatArray,
+    tau_phi_y0: FloatArray,
+    use_tau: bool,
+    reg_scale: float,
+    y: FloatArray,
+    hidden: BoolArray,
+    n_hidden: int,
+) -> tuple[FloatArray, float, float]:
+    """The M-step, hidden-node completion, σ² and the stopping step, as loops.
+
+    Returns the new nodes (M, 3), the unfloored σ² and the largest node motion across
+    the ring (normalised units).
+    """
+    m = p1.shape[0]
+    a = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            a[i, j] = p1[i] * g[i, j] + reg_scale * reg0[i, j]
+    b = np.empty((m, 3))
+    for i in range(m):
+        for d in range(3):
+            t = px[i, d] - p1[i] * y0s[i, d]
+            if use_tau:
+                t -= reg_scale * tau_phi_y0[i, d]
+            b[i, d] = t
+    y_new = y0s + _NB_MATMUL(g, _NB_SOLVE(a, b))
+    if n_hidden > 0:
+        y_new = _NB_COMPLETE_HIDDEN(y_new, hidden, y0s, 1e-6)
+    s_x = 0.0
+    for n in range(xx.shape[0]):
+        s_x += pt1[n] * xx[n]
+    s_xy = 0.0
+    s_y = 0.0
+    for i in range(m):
+        yy = 0.0
+        for d in range(3):
+            s_xy += px[i, d] * y_new[i, d]
+            yy += y_new[i, d] * y_new[i, d]
+        s_y += p1[i] * yy
+    s2 = (s_x - 2.0 * s_xy + s_y) / (3.0 * n_p)
+    # |dy|² − (dy·t)²/|t|²: the squared motion normal to the tangent t
+    step2 = -np.inf
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        dt = 0.0
+        dd = 0.0
+        tt = 0.0
+        for d in range(3):
+            dy = y_new[i, d] - y[i, d]
+            tg = y_new[ip, d] - y_new[im, d]
+            dt += dy * tg
+            dd += dy * dy
+            tt += tg * tg
+        p2 = dd - dt * dt / max(tt, 1e-24)
+        if np.isnan(p2):
+            return y_new, s2, np.nan  # as numpy's max: a NaN motion never converges
+        if p2 > step2:
+            step2 = p2
+    return y_new, s2, np.sqrt(max(step2, 0.0))
+
+
+def _nb_catmull_rom(nodes: FloatArray, coef: FloatArray) -> FloatArray:
+    """:func:`_catmull_rom_dense` as loops, ``coef`` (per_segment, 4)."""
+    m = nodes.shape[0]
+    ps = coef.shape[0]
+    out = np.empty((m * ps, 3))
+    for i in range(m):
+        for s in range(ps):
+            for d in range(3):
+                v = 0.0
+                for c in range(4):
+                    v += coef[s, c] * nodes[(i + c - 1) % m, d]
+                out[i * ps + s, d] = v
+    return out
+
+
+def _nb_nearest(a: FloatArray, b: FloatArray) -> NDArray[np.int64]:
+    """:func:`_nearest` as loops: argmin over ``b``'s rows of ``‖b‖² − 2 a·b``."""
+    out = np.empty(a.shape[0], dtype=np.int64)
+    bb = np.empty(b.shape[0])
+    for q in range(b.shape[0]):
+        bb[q] = b[q, 0] * b[q, 0] + b[q, 1] * b[q, 1] + b[q, 2] * b[q, 2]
+    for p in range(a.shape[0]):
+        best = np.inf
+        arg = 0
+        for q in range(b.shape[0]):
+            v = -2.0 * (a[p, 0] * b[q, 0] + a[p, 1] * b[q, 1] + a[p, 2] * b[q, 2]) + bb[q]
+            if v < best:
+                best = v
+                arg = q
+        out[p] = arg
+    return out
+
+
+def _nb_rotvec_matrix(v0: float, v1: float, v2: float) -> FloatArray:
+    """Rotation matrix of a rotation vector, through the unit quaternion (as scipy)."""
+    angle = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        sc = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
+    else:
+        sc = np.sin(angle / 2.0) / angle
+    x = v0 * sc
+    y = v1 * sc
+    z = v2 * sc
+    w = np.cos(angle / 2.0)
+    r = np.empty((3, 3))
+    r[0, 0] = x * x - y * y - z * z + w * w
+    r[1, 0] = 2.0 * (x * y + z * w)
+    r[2, 0] = 2.0 * (x * z - y * w)
+    r[0, 1] = 2.0 * (x * y - z * w)
+    r[1, 1] = -x * x + y * y - z * z + w * w
+    r[2, 1] = 2.0 * (y * z + x * w)
+    r[0, 2] = 2.0 * (x * z + y * w)
+    r[1, 2] = 2.0 * (y * z - x * w)
+    r[2, 2] = -x * x - y * y + z * z + w * w
+    return r
+
+
+def _nb_rigid_fit(
+    y: FloatArray, use: NDArray[np.int64], y0: FloatArray, coef: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`_rigid_fit` (one Gauss–Newton step) as loops."""
+    k = use.shape[0]
+    pts = np.empty((k, 3))
+    src = np.empty((k, 3))
+    for a in range(k):
+        for d in range(3):
+            pts[a, d] = y[use[a], d]
+            src[a, d] = y0[use[a], d]
+    dense0 = _NB_CATMULL_ROM(y0, coef)
+    nd = dense0.shape[0]
+    tang0 = np.empty((nd, 3))
+    for i in range(nd):
+        ip = (i + 1) % nd
+        im = (i - 1) % nd
+        s = 0.0
+        for d in range(3):
+            t = dense0[ip, d] - dense0[im, d]
+            tang0[i, d] = t
+            s += t * t
+        nrm = max(np.sqrt(s), 1e-12)
+        for d in range(3):
+            tang0[i, d] /= nrm
+    rot, trans = _NB_KABSCH(src, pts)
+    moved = np.empty((nd, 3))
+    for i in range(nd):
+        for d in range(3):
+            moved[i, d] = (
+                dense0[i, 0] * rot[d, 0] + dense0[i, 1] * rot[d, 1] + dense0[i, 2] * rot[d, 2]
+            ) + trans[d]
+    j = _NB_NEAREST(pts, moved)
+    # Gauss–Newton on Σ‖P_k (q_k − p_k)‖², rows B_k = P_k [−[q_k]×, I]
+    h = np.zeros((6, 6))
+    gv = np.zeros(6)
+    bk = np.empty((3, 6))
+    for a in range(k):
+        q = moved[j[a]]
+        tq = np.empty(3)
+        for d in range(3):
+            ja = j[a]
+            tq[d] = tang0[ja, 0] * rot[d, 0] + tang0[ja, 1] * rot[d, 1] + tang0[ja, 2] * rot[d, 2]
+        cross = np.zeros((3, 3))
+        cross[0, 1] = q[2]
+        cross[0, 2] = -q[1]
+        cross[1, 0] = -q[2]
+        cross[1, 2] = q[0]
+        cross[2, 0] = q[1]
+        cross[2, 1] = -q[0]
+        for r in range(3):
+            for c in range(3):
+                bk[r, 3 + c] = (1.0 if r == c else 0.0) - tq[r] * tq[c]
+        for r in range(3):
+            for c in range(3):
+                bk[r, c] = bk[r, 3] * cross[0, c] + bk[r, 4] * cross[1, c] + bk[r, 5] * cross[2, c]
+        for r in range(3):
+            res = q[r] - pts[a, r]
+            for c in range(6):
+                gv[c] += bk[r, c] * res
+                for c2 in range(6):
+                    h[c, c2] += bk[r, c] * bk[r, c2]
+    tr = 0.0
+    for c in range(6):
+        tr += h[c, c]
+    for c in range(6):
+        h[c, c] += 1e-6 * tr + 1e-12
+    step = -_NB_SOLVE(h, gv.reshape(6, 1))[:, 0]
+    d_rot = _NB_ROTVEC(step[0], step[1], step[2])
+    trans2 = np.empty(3)
+    for d in range(3):
+        trans2[d] = (
+            d_rot[d, 0] * trans[0] + d_rot[d, 1] * trans[1] + d_rot[d, 2] * trans[2]
+        ) + step[3 + d]
+    return _NB_MATMUL(d_rot, rot), trans2
+
+
+def _nb_rigid_completion(
+    y: FloatArray, hidden: BoolArray, y0: FloatArray, rot: FloatArray, trans: FloatArray
+) -> FloatArray:
+    """:func:`_rigid_completion` as loops."""
+    m = y.shape[0]
+    rigid = np.empty((m, 3))
+    for i in range(m):
+        for d in range(3):
+            rt = y0[i, 0] * rot[d, 0] + y0[i, 1] * rot[d, 1] + y0[i, 2] * rot[d, 2]
+            rigid[i, d] = rt + trans[d]
+    off = np.empty((m, 3))
+    for i in range(m):
+        ip = (i + 1) % m
+        im = (i - 1) % m
+        t = np.empty(3)
+        s = 0.0
+        for d in range(3):
+            t[d] = rigid[ip, d] - rigid[im, d]
+            s += t[d] * t[d]
+        nrm = max(np.sqrt(s), 1e-12)
+        dot = 0.0
+        for d in range(3):
+            t[d] /= nrm
+            off[i, d] = y[i, d] - rigid[i, d]
+            dot += off[i, d] * t[d]
+        for d in range(3):
+            off[i, d] -= dot * t[d]
+    out = y.copy()
+    start = -1
+    for i in range(m):
+        if not hidden[i]:
+            start = i
+            break
+    i = 0
+    while i < m:
+        kk = (start + i) % m
+        if not hidden[kk]:
+            i += 1
+            continue
+        first = kk
+        n_run = 0
+        while i < m and hidden[(start + i) % m]:
+            n_run += 1
+            i += 1
+        left = (first - 1) % m
+        right = (first + n_run) % m
+        for r in range(n_run):
+            idx = (first + r) % m
+            f = (r + 1) / (n_run + 1)
+            for d in range(3):
+                out[idx, d] = rigid[idx, d] + (1.0 - f) * off[left, d] + f * off[right, d]
+    return out
+
+
+def _nb_even_spacing(
+    nodes: FloatArray, coef: FloatArray, anchors: FloatArray, use_anchors: bool
+) -> FloatArray:
+    """:func:`_even_spacing` as loops (``anchors`` ignored unless ``use_anchors``)."""
+    m = nodes.shape[0]
+    ps = coef.shape[0]
+    dense = _NB_CATMULL_ROM(nodes, coef)
+    nd = dense.shape[0]
+    step = np.empty((nd, 3))
+    seg = np.empty(nd)
+    for i in range(nd):
+        ip = (i + 1) % nd
+        s = 0.0
+        for d in range(3):
+            t = dense[ip, d] - dense[i, d]
+            step[i, d] = t
+            s += t * t
+        seg[i] = np.sqrt(s)
+    cum = np.empty(nd + 1)
+    cum[0] = 0.0
+    acc = 0.0
+    for i in range(nd):
+        acc += seg[i]
+        cum[i + 1] = acc
+    total = cum[nd]
+    if total <= 0.0:
+        return nodes.copy()
+    s_old = np.empty(m)
+    if use_anchors:
+        j = _NB_NEAREST(anchors, dense)
+        for a in range(m):
+            ja = j[a]
+            num = 0.0
+            for d in range(3):
+                num += (anchors[a, d] - dense[ja, d]) * step[ja, d]
+            t_proj = num / max(seg[ja] ** 2, 1e-300)
+            s_old[a] = cum[ja] + min(max(t_proj, -1.0), 1.0) * seg[ja]
+    else:
+        for a in range(m):
+            s_old[a] = cum[a * ps]
+    sn = 0.0
+    cs = 0.0
+    for a in range(m):
+        ang = (s_old[a] - a * (total / m)) * (2.0 * np.pi / total)
+        sn += np.sin(ang)
+        cs += np.cos(ang)
+    off = np.arctan2(sn, cs) * total / (2.0 * np.pi)
+    out = np.empty((m, 3))
+    for a in range(m):
+        s_new = (a * (total / m) + off) % total
+        # numpy.searchsorted(cum, s_new, side="right") − 1: the last cum[i] <= s_new
+        lo = 0
+        hi = nd + 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cum[mid] <= s_new:
+                lo = mid + 1
+            else:
+                hi = mid
+        idx = min(lo - 1, nd - 1)
+        ln = seg[idx]
+        t = (s_new - cum[idx]) / ln if ln > 0.0 else 0.0
+        for d in range(3):
+            out[a, d] = dense[idx, d] + t * step[idx, d]
+    return out
+
+_NB_MATMUL = Kernel(_nb_matmul)
+_NB_SOLVE = Kernel(_nb_solve)
+_NB_ROTATION = Kernel(_nb_rotation_polar)
+_NB_SETUP = Kernel(_nb_setup)
+_NB_KABSCH = Kernel(_nb_kabsch)
+_NB_COMPLETE_HIDDEN = Kernel(_nb_complete_hidden)
+_NB_MSTEP = Kernel(_nb_mstep)
+_NB_CATMULL_ROM = Kernel(_nb_catmull_rom)
+_NB_NEAREST = Kernel(_nb_nearest)
+_NB_ROTVEC = Kernel(_nb_rotvec_matrix)
+_NB_RIGID_FIT = Kernel(_nb_rigid_fit)
+_NB_RIGID_COMPLETION = Kernel(_nb_rigid_completion)
+_NB_EVEN_SPACING = Kernel(_nb_even_spacing)
+#: The kernels ``_register`` calls (the others are compiled into them).
+_NB_KERNELS = (_NB_SETUP, _NB_MSTEP, _NB_RIGID_FIT, _NB_RIGID_COMPLETION, _NB_EVEN_SPACING)
+
+
+def _nb_warm() -> float:
+    """Compile (or load from numba's disk cache) the numba engine's kernels, once.
+
+    Each kernel is called on a small ring with the argument types ``_register`` passes
+    (contiguous float64 arrays, a bool mask, int64 indices), so no later call compiles.
+    Returns the seconds spent (0 when all were ready): the caller keeps them out of the
+    registration's time budget, so a first frame never stops early because it compiled.
+    """
+    if all(getattr(k.compiled, "signatures", ()) for k in _NB_KERNELS):
+        return 0.0
+    t = time.perf_counter()
+    ang = np.arange(8) * (np.pi / 4.0)
+    ring = np.stack([np.cos(ang), np.sin(ang), 0.1 * np.cos(2.0 * ang)], axis=1)
+    g, reg0, tau_phi_y0 = _NB_SETUP(ring, 1.0, True, 2, 1e-8, 5.0, 100.0)
+    hidden = np.zeros(8, dtype=bool)
+    hidden[0] = True
+    pxo = np.ones((8, _D + 1))
+    _NB_MSTEP(
+        pxo[:, _D].copy(), pxo[:, :_D].copy(), np.ones(4), np.ones(4), 8.0, g, reg0, ring,
+        tau_phi_y0, True, 0.1, ring, hidden, 1,
+    )
+    rot, trans = _NB_RIGID_FIT(ring, (~hidden).nonzero()[0], ring, _CR_COEF_4)
+    _NB_RIGID_COMPLETION(ring, hidden, ring, rot, trans)
+    _NB_EVEN_SPACING(ring, _CR_COEF_4, ring, True)
+    return time.perf_counter() - t
+
+
+def prepare_engine(engine: str = "auto") -> float:
+    """Compile (or load from numba's disk cache) the numba engine's kernels now.
+
+    :class:`SPRTracker` does this when it is built and :func:`spr_register` on its first
+    call (outside its time budget).  Call it earlier when a first delay would hurt: numba
+    holds Python's GIL for up to ~0.1 s at a time while it loads (and for seconds while it
+    compiles), which an in-process thread with a deadline — a robot's feedback reader,
+    :class:`soibag.hardware.cr5.DualCR5`'s watchdog — sees as a stall.  So prepare the
+    engine before connecting the arms.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}
+        As ``SPRConfig.engine``; nothing is done (and numba is not imported) when it
+        resolves to ``"numpy"``.
+
+    Returns
+    -------
+    float
+        Seconds spent: ~30 s on the very first use (compiling), well under 1 s in a new
+        process with the cache, 0 once prepared.
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
+    ModuleNotFoundError
+        ``engine="numba"`` and numba is not installed.
+    """
+    if resolve_engine(engine, "engine") != "numba":
+        return 0.0
+    return _nb_warm()
+
+
 def _check_cloud(cloud: ArrayLike, n_nodes: int) -> FloatArray:
     x = check_array(cloud, "cloud", shape=(None, 3))
     if x.shape[0] == 0:
@@ -650,14 +1411,21 @@ def _register(
     n_pts = xs.shape[0]
     mass = float(cw.sum())
 
-    g = _kernel(y0s, cfg.beta, cfg.kernel)
-    lmat = _lle_weights(y0s, cfg.neighbors, cfg.lle_reg)
-    iml = np.eye(m) - lmat
-    phi = iml.T @ iml
-    # λ I + τ Φ G  and  τ Φ Y0  (the M-step's fixed parts)
-    reg0 = cfg.tau * (phi @ g)
-    reg0.flat[:: m + 1] += cfg.lambda_
-    tau_phi_y0 = cfg.tau * (phi @ y0s)
+    compiled = resolve_engine(cfg.engine, "engine") == "numba"
+    if compiled:
+        t0 += _nb_warm()  # compiling is not part of the registration's time budget
+        g, reg0, tau_phi_y0 = _NB_SETUP(
+            y0s, cfg.beta, cfg.kernel == "ring", cfg.neighbors, cfg.lle_reg, cfg.tau, cfg.lambda_
+        )
+    else:
+        g = _kernel(y0s, cfg.beta, cfg.kernel)
+        lmat = _lle_weights(y0s, cfg.neighbors, cfg.lle_reg)
+        iml = np.eye(m) - lmat
+        phi = iml.T @ iml
+        # λ I + τ Φ G  and  τ Φ Y0  (the M-step's fixed parts)
+        reg0 = cfg.tau * (phi @ g)
+        reg0.flat[:: m + 1] += cfg.lambda_
+        tau_phi_y0 = cfg.tau * (phi @ y0s)
     lap: FloatArray | None = None  # the ring's second differences, built when first needed
 
     xx = np.einsum("nd,nd->n", xs, xs)
@@ -737,35 +1505,45 @@ def _register(
         # ---- M-step: (d(P1) G + μσ²(λI + τΦG)) W = PX − d(P1)Y0 − μσ²τ Φ Y0 ----
         # both regularisers carry μσ² and the same annealing factor: one scalar
         reg_scale = cfg.anneal ** (it - 1) * (n_p / m) * sigma2
-        a = p1[:, None] * g
-        a += reg_scale * reg0
-        b = px - p1[:, None] * y0s
-        if cfg.tau > 0.0:
-            b -= reg_scale * tau_phi_y0
-        wmat = _solve(a, b)
-        y_new = y0s + g @ wmat
-        if n_vis < m:
-            # hidden nodes follow the local structure: least ||(I − L) Y||² over them with
-            # the visible nodes fixed (a rigid motion of the template is reproduced)
-            if lap is None:
-                ring_idx = np.arange(m)
-                lap = np.eye(m)
-                lap[ring_idx, (ring_idx + 1) % m] -= 0.5
-                lap[ring_idx, (ring_idx - 1) % m] -= 0.5
-            y_new = _complete_hidden(y_new, hidden, lap, y0s, 1e-6)
-        # ---- σ² update ----
-        yy_new = np.einsum("md,md->m", y_new, y_new)
-        s2 = (float(pt1 @ xx) - 2.0 * float(np.sum(px * y_new)) + float(p1 @ yy_new)) / (_D * n_p)
-        sigma2 = max(s2, s2min)
-        # scale-free test on the motion across the ring: the slide along it is not
-        # observable (and is reset by the even-spacing projection)
-        # |dy|² − (dy·t)²/|t|² is the squared motion normal to the tangent t
-        dy = y_new - y
-        tang = _central(y_new)
-        dt = np.einsum("md,md->m", dy, tang)
-        perp2 = np.einsum("md,md->m", dy, dy)
-        perp2 -= dt * dt / np.maximum(np.einsum("md,md->m", tang, tang), 1e-24)
-        step = float(np.sqrt(max(float(perp2.max()), 0.0)))
+        if compiled:
+            # the same M-step, completion, σ² and stopping step as below, as loops
+            y_new, s2, step = _NB_MSTEP(
+                np.ascontiguousarray(p1), np.ascontiguousarray(px), pt1, xx, n_p, g, reg0,
+                y0s, tau_phi_y0, cfg.tau > 0.0, reg_scale, y, hidden, m - n_vis,
+            )
+            sigma2 = max(s2, s2min)
+        else:
+            a = p1[:, None] * g
+            a += reg_scale * reg0
+            b = px - p1[:, None] * y0s
+            if cfg.tau > 0.0:
+                b -= reg_scale * tau_phi_y0
+            wmat = _solve(a, b)
+            y_new = y0s + g @ wmat
+            if n_vis < m:
+                # hidden nodes follow the local structure: least ||(I − L) Y||² over them with
+                # the visible nodes fixed (a rigid motion of the template is reproduced)
+                if lap is None:
+                    ring_idx = np.arange(m)
+                    lap = np.eye(m)
+                    lap[ring_idx, (ring_idx + 1) % m] -= 0.5
+                    lap[ring_idx, (ring_idx - 1) % m] -= 0.5
+                y_new = _complete_hidden(y_new, hidden, lap, y0s, 1e-6)
+            # ---- σ² update ----
+            yy_new = np.einsum("md,md->m", y_new, y_new)
+            s2 = (
+                float(pt1 @ xx) - 2.0 * float(np.sum(px * y_new)) + float(p1 @ yy_new)
+            ) / (_D * n_p)
+            sigma2 = max(s2, s2min)
+            # scale-free test on the motion across the ring: the slide along it is not
+            # observable (and is reset by the even-spacing projection)
+            # |dy|² − (dy·t)²/|t|² is the squared motion normal to the tangent t
+            dy = y_new - y
+            tang = _central(y_new)
+            dt = np.einsum("md,md->m", dy, tang)
+            perp2 = np.einsum("md,md->m", dy, dy)
+            perp2 -= dt * dt / np.maximum(np.einsum("md,md->m", tang, tang), 1e-24)
+            step = float(np.sqrt(max(float(perp2.max()), 0.0)))
         y = y_new
         if step < cfg.tol:
             converged = True
@@ -780,12 +1558,19 @@ def _register(
         converged = False
     if cfg.even_spacing:
         n_hidden = int(np.count_nonzero(hidden))
-        if n_hidden <= m - 3:
+        if n_hidden <= m - 3 and compiled:
+            rot, trans = _NB_RIGID_FIT(y, (~hidden).nonzero()[0], y0s, _CR_COEF_4)
+            if n_hidden > 0:
+                y = _NB_RIGID_COMPLETION(y, hidden, y0s, rot, trans)
+            y = _NB_EVEN_SPACING(y, _CR_COEF_4, y0s @ rot.T + trans, True)
+        elif n_hidden <= m - 3:
             rot, trans = _rigid_fit(y, (~hidden).nonzero()[0], y0s)
             if n_hidden > 0:
                 y = _rigid_completion(y, hidden, y0s, rot, trans)
             # the template's nodes, moved rigidly, fix where node 0 goes (identity)
             y = _even_spacing(y, anchors=y0s @ rot.T + trans)
+        elif compiled:
+            y = _NB_EVEN_SPACING(y, _CR_COEF_4, y, False)
         else:
             y = _even_spacing(y)
     out = y * scale + centre
@@ -934,6 +1719,7 @@ class SPRTracker:
         self.min_visible = check_unit_interval(min_visible, "min_visible")
         self.max_sigma = check_positive(max_sigma, "max_sigma")
         self._warm = dataclasses.replace(cfg, sigma2_init=self.motion**2)
+        prepare_engine(cfg.engine)  # compile now rather than in the first frame
         self._nodes: FloatArray | None = None
         self._sigma2 = float(self.motion**2)
         self.n_lost = 0
