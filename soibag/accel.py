@@ -29,6 +29,7 @@ import importlib
 import importlib.util
 import logging
 import threading
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -113,7 +114,11 @@ class Kernel:
     Notes
     -----
     Calling a :class:`Kernel` compiles ``func`` with ``numba.njit(cache=cache,
-    nogil=True)`` once (thread-safe) and then calls the compiled function.  It raises
+    nogil=True)`` once (thread-safe) and then calls the compiled function.  A kernel may
+    call other kernels through module-level names: the :class:`Kernel` objects among
+    ``func``'s globals are compiled too and called compiled (each as a function of its
+    own, which keeps numba's compile time linear in the code; numba cannot take a
+    compiled function as an argument without a large cost per call).  It raises
     :class:`ModuleNotFoundError` when numba is absent: callers choose the engine with
     :func:`resolve_engine` first.  Kernels are meant to be module-level constants; the
     compiled function is the only state they hold.
@@ -142,9 +147,31 @@ class Kernel:
                             name="numba",
                         )
                     numba = importlib.import_module("numba")
-                    fn = numba.njit(cache=self._cache, nogil=True)(self.py_func)
+                    fn = numba.njit(cache=self._cache, nogil=True)(self._resolved())
                     self._compiled = fn
         return fn
+
+    def _resolved(self) -> Callable[..., Any]:
+        """:attr:`py_func` with the kernels it names as globals replaced by their compiled form."""
+        func = self.py_func
+        if not isinstance(func, types.FunctionType):
+            return func
+        glob = func.__globals__
+        deps = {
+            name: dep.compiled
+            for name in func.__code__.co_names
+            if isinstance(dep := glob.get(name), Kernel)
+        }
+        if not deps:
+            return func
+        out = types.FunctionType(
+            func.__code__, {**glob, **deps}, func.__name__, func.__defaults__, func.__closure__
+        )
+        out.__qualname__ = func.__qualname__
+        out.__module__ = func.__module__
+        out.__doc__ = func.__doc__
+        out.__kwdefaults__ = func.__kwdefaults__
+        return out
 
     def __call__(self, *args: Any) -> Any:
         fn = self._compiled

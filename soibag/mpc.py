@@ -70,6 +70,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 
+from soibag import _mpc_kernel as kernel
 from soibag._format import summary_repr
 from soibag._validate import (
     check_array,
@@ -77,6 +78,7 @@ from soibag._validate import (
     check_positive,
     check_ring,
 )
+from soibag.accel import resolve_engine
 from soibag.control import DEFAULT_U_MAX, MPCSolution, as_command_bound
 
 if TYPE_CHECKING:
@@ -162,6 +164,13 @@ class MPCConfig:
         projected Newton phase (default True).  (Shifting them by one step, as the
         time shift of the horizon suggests, was right less often on the closed loop's
         sequences, whether the waypoints advanced or not.)
+    engine : {"auto", "numpy", "numba"}, optional
+        How the fast backend runs (see :mod:`soibag.accel`): ``"numpy"``, vectorised
+        numpy calls; ``"numba"``, the same algorithm as loops compiled by numba (the
+        ``fast`` extra; :class:`ModuleNotFoundError` here when numba is missing), same
+        iterations and decisions, the same solution to rounding; ``"auto"`` (default),
+        ``"numba"`` when numba can be imported, else ``"numpy"``.  Ignored by the
+        ``"cvxpy"`` backend.
 
     Notes
     -----
@@ -178,6 +187,7 @@ class MPCConfig:
     time_limit: float = 0.05
     tol: float = 1e-10
     warm_start: bool = True
+    engine: str = "auto"
 
     def __post_init__(self) -> None:
         h = check_int(self.horizon, "horizon", minimum=1)
@@ -199,6 +209,7 @@ class MPCConfig:
         object.__setattr__(self, "tol", tol)
         if not isinstance(self.warm_start, bool):
             raise TypeError(f"warm_start must be a bool, got {type(self.warm_start).__name__}")
+        resolve_engine(self.engine, "engine")
 
     def _bound(self) -> FloatArray:
         return as_command_bound(self.u_max)
@@ -699,6 +710,91 @@ class CvxpyMPCProblem:
 ConstraintHook = Callable[[Any, Any], Sequence[Any]]
 
 
+#: Statuses of the compiled engine's return codes.
+_KERNEL_STATUS = {
+    kernel.DONE_OPTIMAL: "optimal",
+    kernel.DONE_ITERATION_LIMIT: "iteration_limit",
+    kernel.DONE_TIME_LIMIT: "time_limit",
+}
+
+
+class _CompiledState:
+    """The compiled engine's tables (from the config, read-only) and state of one ShapeMPC."""
+
+    def __init__(self, mpc: ShapeMPC) -> None:
+        cfg = mpc.config
+        h = cfg.horizon
+        n = 12 * h
+        basis = mpc._basis
+        c = np.ascontiguousarray
+        Qa = c(basis.Qa)
+        la_inv = basis.la_inv
+        self.tables = (
+            c(basis.At),
+            Qa,
+            c(Qa.T),
+            c(Qa[:, None, :] * Qa[None, :, :]),  # QQ[k, k', p] = Qa[k, p] Qa[k', p]
+            c(basis.la.ravel()),
+            np.zeros(h) if la_inv is None else c(la_inv.ravel()),
+            c(mpc._C),
+            c(mpc._w),
+            c(mpc._sr2),
+            c(mpc._hi_y),
+            np.array(
+                [
+                    min(cfg.max_iterations, _PDAS_ITERATIONS),
+                    int(cfg.warm_start),
+                    int(la_inv is not None),
+                    int(mpc._w_uniform is not None),
+                ],
+                dtype=np.int64,
+            ),
+            np.array(
+                [
+                    cfg.tol,
+                    basis.max_at,
+                    mpc._n_box,
+                    mpc._box[0],
+                    mpc._box[1],
+                    mpc._input_limit,
+                    0.0 if mpc._w_uniform is None else mpc._w_uniform,
+                ]
+            ),
+        )
+        self.ws = np.zeros(kernel.workspace_size(h, 3 * mpc.n_x))
+        self.ist = np.zeros(kernel.STATE_SIZE, dtype=np.int64)
+        self.held = np.zeros(n, dtype=np.int64)
+        self.prev = np.zeros(n)
+        self.reset()
+        self._compile(h, 3 * mpc.n_x)
+
+    def _compile(self, h: int, n3: int) -> None:
+        """Compile the three kernels now, on scratch state (not inside a timed solve)."""
+        x, J, T = np.zeros(n3), np.zeros((n3, 12)), np.zeros((h, n3))
+        ist = np.zeros_like(self.ist)
+        ist[kernel.I_HELD] = -1
+        args = (
+            *self.tables,
+            x,
+            J,
+            T,
+            self.ws.copy(),
+            ist,
+            self.held.copy(),
+            self.prev.copy(),
+            np.empty((h, 12)),
+            np.empty((h, n3)),
+        )
+        kernel.SOLVE_KERNEL(*args)
+        kernel.NEWTON_KERNEL(*args, True)
+        kernel.FINISH_KERNEL(*args)
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self.ist[:] = 0
+        self.ist[kernel.I_HELD] = -1
+
+
 class ShapeMPC:
     """Model-predictive shape servoing of the rim along ``G`` (eq42–eq45).
 
@@ -785,6 +881,9 @@ class ShapeMPC:
         self._prev: FloatArray | None = None
         self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
+        # the compiled engine's tables and state (built on its first solve)
+        self._engine = resolve_engine(config.engine, "engine")
+        self._compiled: _CompiledState | None = None
 
     def _overflow_free_limit(self) -> float:
         """The ``s = ‖x‖² + ‖Ĵ‖²_F + ‖targets‖²`` below which the fast solve cannot overflow.
@@ -810,12 +909,20 @@ class ShapeMPC:
 
     def __repr__(self) -> str:
         c = self.config
-        return f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r})"
+        return (
+            f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r}, "
+            f"engine={self._engine!r})"
+        )
 
     @property
     def config(self) -> MPCConfig:
         """The settings (read-only: the fast backend's tables are derived from them)."""
         return self._config
+
+    @property
+    def engine(self) -> str:
+        """The engine the fast backend runs on, ``"numpy"`` or ``"numba"`` (resolved)."""
+        return self._engine
 
     @property
     def horizon(self) -> int:
@@ -826,6 +933,8 @@ class ShapeMPC:
         """Forget the warm start (the next solve starts from zero commands)."""
         self._prev = None
         self._prev_held = None
+        if self._compiled is not None:
+            self._compiled.reset()
 
     @property
     def problem(self) -> CvxpyMPCProblem:
@@ -921,6 +1030,8 @@ class ShapeMPC:
             cost = float(
                 self._w @ np.einsum("ij,ij->i", err, err) + self._rho @ np.einsum("ij,ij->i", U, U)
             )
+        elif self._engine == "numba":
+            U, pred, cost, status, iterations = self._solve_compiled(xr, Jm, T, unchecked)
         else:
             U, pred, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
         return MPCSolution(
@@ -1085,6 +1196,52 @@ class ShapeMPC:
         if status != "optimal":
             logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
         return U, pred, cost, status, iterations
+
+    def _solve_compiled(
+        self, x: FloatArray, J: FloatArray, T: FloatArray, unchecked: bool
+    ) -> tuple[FloatArray, FloatArray, float, str, int]:
+        """:meth:`_solve_fast` on the compiled engine (:mod:`soibag._mpc_kernel`).
+
+        The kernel runs the active-set phase (at most ``_PDAS_ITERATIONS`` face solves,
+        bounded work) in one call and the projected Newton phase one iteration per call,
+        so that the time budget is checked here, between calls, as the numpy engine
+        checks it between iterations.
+        """
+        cfg = self._config
+        h = cfg.horizon
+        st = self._compiled
+        if st is None:
+            st = self._compiled = _CompiledState(self)
+        if not J.flags.c_contiguous:
+            J = np.ascontiguousarray(J)
+        U = np.empty((h, 12))
+        pred = np.empty((h, 3 * self.n_x))
+        args = (*st.tables, x.reshape(-1), J, T.reshape(h, -1), st.ws, st.ist, st.held, st.prev)
+        t_end = time.perf_counter() + cfg.time_limit
+        code = kernel.SOLVE_KERNEL(*args, U, pred)
+        if code == kernel.NOT_FINITE:
+            if unchecked:
+                self._validate(x, J, T, quick=False)  # names the argument holding NaN
+            raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
+        iterations = int(st.ist[kernel.I_ITER])
+        status = "optimal"
+        if code == kernel.CONTINUE:  # projected Newton, as _finish_fast
+            budget = cfg.max_iterations - iterations
+            if budget <= 0 or t_end - time.perf_counter() <= 0.0:
+                status = "iteration_limit" if budget <= 0 else "time_limit"
+                kernel.FINISH_KERNEL(*args, U, pred)
+            else:
+                st.ist[kernel.I_PN_BUDGET] = budget
+                newton, perf_counter = kernel.NEWTON_KERNEL, time.perf_counter
+                while code == kernel.CONTINUE:
+                    code = newton(*args, U, pred, perf_counter() <= t_end)
+                if code == kernel.NOT_POSITIVE_DEFINITE:
+                    raise ValueError("H must be positive definite (Cholesky failed)")
+                status = _KERNEL_STATUS[code]
+                iterations += int(st.ist[kernel.I_PN_ITER])
+        if status != "optimal":
+            logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
+        return U, pred, float(st.ws[kernel.S_COST]), status, iterations
 
     def _linear_terms(
         self, x: FloatArray, J: FloatArray, T: FloatArray

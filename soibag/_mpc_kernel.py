@@ -1,0 +1,831 @@
+r"""The compiled engine of the fast MPC backend: :class:`soibag.mpc.ShapeMPC` as plain loops.
+
+Three :class:`soibag.accel.Kernel` functions run the algorithm of the numpy engine
+(``ShapeMPC._solve_fast``; the notes of :mod:`soibag.mpc` explain the method) step for
+step: the same linear terms ``Ĝ = ĴᵀĴ`` and ``q``, the eigendecomposition of ``Ĝ``, the
+primal–dual active-set phase from the previous solution's held bounds with the same face
+solves (the Schur complement ``(H⁻¹)_AA`` when at most half the entries are held, ``H_FF``
+otherwise), the same projected-gradient KKT test, releases and holds, the same projected
+Newton fallback (same start, ε-active set, face solves and Armijo arc search), and the
+same command, prediction and cost.  Only the order of the floating-point sums differs
+(loops instead of BLAS) and the eigendecomposition is LAPACK's ``syevd`` instead of
+``syev``, so both engines agree to rounding.
+
+``(H⁻¹)_AA`` is assembled entry by entry as ``Σ_p Qa[k,p] Qa[k',p] N[j,j',p]`` with
+``N[j,j',p] = Σ_l Qg[j,l] Qg[j',l] / (la_p lg_l + 1)`` (once per solve): ``h`` products
+per entry instead of the ``12 h`` of ``S D Sᵀ``.
+
+The kernels keep no state: the caller (:class:`soibag.mpc.ShapeMPC`) owns every array.
+numba cannot read a clock, so the time budget is checked by the caller between calls:
+
+* :data:`SOLVE_KERNEL` — linear terms, eigendecomposition, the active-set phase (at most
+  ``max_pdas`` face solves, bounded work) and, when it converges, the command; otherwise
+  the projected Newton start;
+* :data:`NEWTON_KERNEL` — one iteration of the projected Newton loop (its residual and
+  budget tests first; the command once it stops);
+* :data:`FINISH_KERNEL` — the command from the current iterate (a budget ran out).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from soibag.accel import Kernel
+
+__all__ = [
+    "CONTINUE",
+    "DONE_ITERATION_LIMIT",
+    "DONE_OPTIMAL",
+    "DONE_TIME_LIMIT",
+    "FINISH_KERNEL",
+    "I_HELD",
+    "I_ITER",
+    "I_PN_BUDGET",
+    "I_PN_ITER",
+    "NEWTON_KERNEL",
+    "NOT_FINITE",
+    "NOT_POSITIVE_DEFINITE",
+    "SOLVE_KERNEL",
+    "STATE_SIZE",
+    "S_COST",
+    "workspace_size",
+]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: Return codes: the solve is done (command written) with this status.
+DONE_OPTIMAL, DONE_ITERATION_LIMIT, DONE_TIME_LIMIT = 0, 2, 3
+#: Return code: the projected Newton phase goes on (call :data:`NEWTON_KERNEL` again).
+CONTINUE = 1
+#: Return codes: the inputs overflow (non-finite ``Ĝ`` or ``q``); a face solve of the
+#: projected Newton phase met a matrix that is not positive definite.
+NOT_FINITE, NOT_POSITIVE_DEFINITE = -1, -2
+
+#: Slots of the integer state ``ist``: size of the held set (−1: none yet), active-set
+#: iterations, projected Newton iterations and budget, a warm start exists, the
+#: projected Newton ``N`` table is built.
+I_HELD, I_ITER, I_PN_ITER, I_PN_BUDGET, I_HAS_PREV, I_NPN = 0, 1, 2, 3, 4, 5
+#: Length of the integer state.
+STATE_SIZE = 8
+
+#: Slots of the scalars at the head of the float workspace.
+S_QQ, S_COST, S_TOL2, S_EPS, S_MAXABS = 0, 1, 2, 3, 4
+_N_SCALARS = 8
+
+
+def workspace_size(h: int, n3: int) -> int:
+    """Length of the float workspace of the kernels.
+
+    Parameters
+    ----------
+    h : int
+        Horizon.
+    n3 : int
+        ``3 n_x``, the length of a flat rim.
+
+    Returns
+    -------
+    int
+        Scalars, ``Ĝ`` and its eigendecomposition, the ``(h, 12)`` tables and iterates,
+        two ``(12, 12, h)`` tables and the ``(h, 3 n_x)`` errors ``x_t − G_{t+i}``.
+    """
+    n = 12 * h
+    return _N_SCALARS + 3 * 144 + 12 + 9 * n + 2 * 144 * h + h * n3
+
+
+def _views(ws: FloatArray, h: int, n3: int) -> tuple[FloatArray, ...]:
+    """The named parts of the float workspace (views; the layout of workspace_size)."""
+    n = 12 * h
+    o = _N_SCALARS
+    G = ws[o : o + 144].reshape(12, 12)
+    Qg = ws[o + 144 : o + 288].reshape(12, 12)
+    QgT = ws[o + 288 : o + 432].reshape(12, 12)
+    o += 432
+    lg = ws[o : o + 12]
+    o += 12
+    Q = ws[o : o + n].reshape(h, 12)
+    inv = ws[o + n : o + 2 * n].reshape(h, 12)
+    inv_pn = ws[o + 2 * n : o + 3 * n].reshape(h, 12)
+    wq = ws[o + 3 * n : o + 4 * n].reshape(h, 12)
+    zs = ws[o + 4 * n : o + 5 * n].reshape(h, 12)
+    z = ws[o + 5 * n : o + 6 * n]
+    y = ws[o + 6 * n : o + 7 * n]
+    grad = ws[o + 7 * n : o + 8 * n]
+    bv = ws[o + 8 * n : o + 9 * n]
+    o += 9 * n
+    N = ws[o : o + 144 * h].reshape(12, 12, h)
+    Npn = ws[o + 144 * h : o + 288 * h].reshape(12, 12, h)
+    o += 288 * h
+    E = ws[o : o + h * n3].reshape(h, n3)
+    return G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E
+
+
+def _left(A: FloatArray, X: FloatArray, out: FloatArray) -> None:
+    """out = A X for A (h, h), X (h, 12)."""
+    m = X.shape[1]
+    for k in range(A.shape[0]):
+        for j in range(m):
+            out[k, j] = 0.0
+        for p in range(A.shape[1]):
+            c = A[k, p]
+            for j in range(m):
+                out[k, j] += c * X[p, j]
+
+
+def _right(X: FloatArray, B: FloatArray, out: FloatArray) -> None:
+    """out = X B for X (h, 12), B (12, 12)."""
+    m = B.shape[1]
+    for k in range(X.shape[0]):
+        for j in range(m):
+            out[k, j] = 0.0
+        for p in range(B.shape[0]):
+            c = X[k, p]
+            for j in range(m):
+                out[k, j] += c * B[p, j]
+
+
+def _two_sided(A: FloatArray, X: FloatArray, B: FloatArray, out: FloatArray, tmp: FloatArray) -> None:
+    """out = (A X) B."""
+    LEFT(A, X, tmp)
+    RIGHT(tmp, B, out)
+
+
+def _matvec(At: FloatArray, G: FloatArray, V: FloatArray, out: FloatArray, tmp: FloatArray) -> None:
+    """out = Ã V Ĝ + V: the scaled Hessian times V (h, 12)."""
+    LEFT(At, V, tmp)
+    RIGHT(tmp, G, out)
+    for k in range(V.shape[0]):
+        for j in range(V.shape[1]):
+            out[k, j] += V[k, j]
+
+
+def _n_table(Qg: FloatArray, iv: FloatArray, out: FloatArray) -> None:
+    """out[j, j', p] = Σ_l Qg[j, l] Qg[j', l] iv[p, l]."""
+    m, h = Qg.shape[0], iv.shape[0]
+    for j in range(m):
+        for jj in range(j, m):
+            for p in range(h):
+                out[j, jj, p] = 0.0
+            for col in range(m):
+                c = Qg[j, col] * Qg[jj, col]
+                for p in range(h):
+                    out[j, jj, p] += c * iv[p, col]
+            if jj != j:
+                for p in range(h):
+                    out[jj, j, p] = out[j, jj, p]
+
+
+def _schur(QQ: FloatArray, idx: IntArray, na: int, Nt: FloatArray, M: FloatArray) -> None:
+    """M = (H⁻¹)_AA for the flat indices idx[:na]: Σ_p QQ[k, k', p] N[j, j', p]."""
+    m = Nt.shape[0]
+    h = Nt.shape[2]
+    for a in range(na):
+        ka, ja = idx[a] // m, idx[a] % m
+        for b in range(a + 1):
+            kb, jb = idx[b] // m, idx[b] % m
+            s = 0.0
+            for p in range(h):
+                s += QQ[ka, kb, p] * Nt[ja, jb, p]
+            M[a, b] = s
+            M[b, a] = s
+
+
+def _chol_solve(M: FloatArray, r: FloatArray, na: int) -> bool:
+    """Solve M x = r in place (r becomes x) by Cholesky; False when M is not PD."""
+    # M = UᵀU with U in the upper triangle, right-looking (row updates, vectorisable)
+    for j in range(na):
+        d = M[j, j]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        M[j, j] = d
+        for i in range(j + 1, na):
+            M[j, i] /= d
+        for i in range(j + 1, na):
+            f = M[j, i]
+            for c in range(i, na):
+                M[i, c] -= f * M[j, c]
+    for i in range(na):  # Uᵀ t = r
+        s = r[i]
+        for p in range(i):
+            s -= M[p, i] * r[p]
+        r[i] = s / M[i, i]
+    for i in range(na - 1, -1, -1):  # U x = t
+        s = r[i]
+        for p in range(i + 1, na):
+            s -= M[i, p] * r[p]
+        r[i] = s / M[i, i]
+    return True
+
+
+def _face_hff(
+    At: FloatArray, G: FloatArray, free: IntArray, nf: int, rhs: FloatArray, out: FloatArray
+) -> bool:
+    """out[free] = H_FF⁻¹ rhs[:nf] with H_FF = Ã[k, k'] Ĝ[j, j'] + δ; False when not PD."""
+    m = G.shape[0]
+    Hff = np.empty((nf, nf))
+    for a in range(nf):
+        ka, ja = free[a] // m, free[a] % m
+        for b in range(nf):
+            kb, jb = free[b] // m, free[b] % m
+            Hff[a, b] = At[ka, kb] * G[ja, jb]
+        Hff[a, a] += 1.0
+    r = rhs[:nf].copy()
+    if not CHOL_SOLVE(Hff, r, nf):
+        return False
+    for a in range(nf):
+        out[free[a]] = r[a]
+    return True
+
+
+def _finish(
+    y: FloatArray,
+    sr: FloatArray,
+    J: FloatArray,
+    x: FloatArray,
+    E: FloatArray,
+    w: FloatArray,
+    ipar: IntArray,
+    fpar: FloatArray,
+    ws: FloatArray,
+    ist: IntArray,
+    prev: FloatArray,
+    U: FloatArray,
+    pred: FloatArray,
+) -> None:
+    """U = y / √ρ, the predicted rims and the cost (eq43, eq44); y becomes the warm start."""
+    h, m = U.shape
+    n3 = x.shape[0]
+    cost = 0.0
+    for k in range(h):
+        for j in range(m):
+            U[k, j] = y[k * m + j] / sr[k, j]
+            cost += y[k * m + j] * y[k * m + j]
+    cum = np.zeros(m)
+    sd = 0.0
+    for k in range(h):
+        for j in range(m):
+            cum[j] += U[k, j]
+        sk = 0.0
+        for r in range(n3):
+            s = 0.0
+            for j in range(m):
+                s += cum[j] * J[r, j]
+            pred[k, r] = s + x[r]
+            e = s + E[k, r]
+            sk += e * e
+        sd += sk if ipar[3] else w[k] * sk
+    ws[S_COST] = cost + (fpar[6] * sd if ipar[3] else sd)
+    for i in range(h * m):
+        prev[i] = y[i]
+    ist[I_HAS_PREV] = 1
+
+
+def _hold_from(y: FloatArray, hi: FloatArray, held: IntArray, bv: FloatArray, ist: IntArray) -> None:
+    """The bounds y holds (|y_i| ≥ hi_i) as the next solve's first guess."""
+    c = 0
+    for i in range(y.shape[0]):
+        if abs(y[i]) >= hi[i]:
+            held[c] = i
+            bv[c] = y[i]
+            c += 1
+    ist[I_HELD] = c
+
+
+LEFT = Kernel(_left)
+RIGHT = Kernel(_right)
+TWO_SIDED = Kernel(_two_sided)
+MATVEC = Kernel(_matvec)
+N_TABLE = Kernel(_n_table)
+SCHUR = Kernel(_schur)
+CHOL_SOLVE = Kernel(_chol_solve)
+FACE_HFF = Kernel(_face_hff)
+FINISH = Kernel(_finish)
+HOLD_FROM = Kernel(_hold_from)
+VIEWS = Kernel(_views)
+
+
+def _solve(
+    At: FloatArray,
+    Qa: FloatArray,
+    QaT: FloatArray,
+    QQ: FloatArray,
+    la: FloatArray,
+    la_inv: FloatArray,
+    C: FloatArray,
+    w: FloatArray,
+    sr: FloatArray,
+    hi: FloatArray,
+    ipar: IntArray,
+    fpar: FloatArray,
+    x: FloatArray,
+    J: FloatArray,
+    T: FloatArray,
+    ws: FloatArray,
+    ist: IntArray,
+    held: IntArray,
+    prev: FloatArray,
+    U: FloatArray,
+    pred: FloatArray,
+) -> int:
+    """Linear terms, ``Ĝ``'s eigendecomposition and the active-set phase (SOLVE_KERNEL).
+
+    Parameters
+    ----------
+    At, Qa, QaT : ndarray, shape (h, h)
+        ``Ã`` of the scaled Hessian, its eigenvectors and their transpose.
+    QQ : ndarray, shape (h, h, h)
+        ``Qa[k, p] Qa[k', p]``.
+    la, la_inv : ndarray, shape (h,)
+        Eigenvalues of ``Ã`` (clipped at 0) and their inverses (used when ``ipar[2]``).
+    C : ndarray, shape (h, h)
+        ``R^-½ Lᵀ W`` (``q = C E Ĵ``).
+    w : ndarray, shape (h,)
+        State weights ``w_i``.
+    sr : ndarray, shape (h, 12)
+        ``√ρ_i`` per entry (``u = y / sr``).
+    hi : ndarray, shape (12 h,)
+        The box of ``y``: ``|y| ≤ hi``.
+    ipar : ndarray of int64, shape (4,)
+        Active-set iterations, warm start, ``la_inv`` usable, uniform state weight.
+    fpar : ndarray of float64, shape (7,)
+        ``tol``, ``max |Ã|``, ``12 h · max hi``, ``max hi``, ``min (hi − lo)``, the input
+        limit of the overflow guard, the uniform state weight.
+    x : ndarray, shape (3 n_x,)
+        The rim, flat, metres.
+    J : ndarray, shape (3 n_x, 12)
+        ``Ĵ``.
+    T : ndarray, shape (h, 3 n_x)
+        The waypoints, flat, metres.
+    ws : ndarray
+        Float workspace (:func:`workspace_size`).
+    ist : ndarray of int64, shape (STATE_SIZE,)
+        Integer state, kept between solves.
+    held : ndarray of int64, shape (12 h,)
+        Flat indices of the held bounds (the first ``ist[I_HELD]``; their values are in
+        the workspace), kept between solves.
+    prev : ndarray, shape (12 h,)
+        The previous solution in ``y`` (the warm start).
+    U : ndarray, shape (h, 12)
+        Output: the commands.
+    pred : ndarray, shape (h, 3 n_x)
+        Output: the predicted rims, flat.
+
+    Returns
+    -------
+    int
+        :data:`DONE_OPTIMAL` (outputs written), :data:`CONTINUE` (projected Newton is
+        next) or :data:`NOT_FINITE`.
+    """
+    h = At.shape[0]
+    m = 12
+    n = m * h
+    n3 = x.shape[0]
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, n3)
+    zf = zs.reshape(n)
+    Qf = Q.reshape(n)
+    tmp = np.empty((h, m))
+    # --- linear terms: e_i = x_t − G_{t+i}, Ĝ = ĴᵀĴ, q = C E Ĵ; the overflow guard
+    s_in = 0.0
+    for r in range(n3):
+        s_in += x[r] * x[r]
+        for j in range(m):
+            s_in += J[r, j] * J[r, j]
+    for k in range(h):
+        for r in range(n3):
+            s_in += T[k, r] * T[k, r]
+            E[k, r] = x[r] - T[k, r]
+    for j in range(m):
+        for jj in range(m):
+            G[j, jj] = 0.0
+    for r in range(n3):
+        for j in range(m):
+            c = J[r, j]
+            for jj in range(j, m):
+                G[j, jj] += c * J[r, jj]
+    for j in range(m):
+        for jj in range(j + 1, m):
+            G[jj, j] = G[j, jj]
+    EJ = np.zeros((h, m))
+    for k in range(h):
+        for r in range(n3):
+            c = E[k, r]
+            for j in range(m):
+                EJ[k, j] += c * J[r, j]
+    LEFT(C, EJ, Q)
+    qq = 0.0
+    for i in range(n):
+        qq += Qf[i] * Qf[i]
+    ws[S_QQ] = qq
+    if not s_in <= fpar[5]:
+        tr = 0.0
+        for j in range(m):
+            tr += G[j, j]
+        if not math.isfinite(qq + tr):
+            return NOT_FINITE
+    # --- H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg
+    lgv, Qgv = np.linalg.eigh(G)
+    for j in range(m):
+        lg[j] = max(lgv[j], 0.0) if lgv[0] < 0.0 else lgv[j]  # Ĝ is PSD
+        for jj in range(m):
+            Qg[j, jj] = Qgv[j, jj]
+            QgT[jj, j] = Qgv[j, jj]
+    for k in range(h):
+        for j in range(m):
+            if ipar[2]:
+                inv[k, j] = la_inv[k] / (lg[j] + la_inv[k])
+            else:
+                inv[k, j] = 1.0 / (la[k] * lg[j] + 1.0)
+    TWO_SIDED(QaT, Q, Qg, wq, tmp)
+    for k in range(h):
+        for j in range(m):
+            wq[k, j] = -wq[k, j] * inv[k, j]
+    TWO_SIDED(Qa, wq, QgT, zs, tmp)  # the unconstrained minimiser
+    max_abs = fpar[1] * lg[m - 1] + 1.0
+    ws[S_MAXABS] = max_abs
+    scale = math.sqrt(qq) + max_abs * fpar[2]
+    tol2 = fpar[0] * max(scale, 1e-300)
+    tol2 *= tol2
+    # --- the primal–dual active-set phase from the previous held bounds
+    na = ist[I_HELD] if (ipar[1] and ist[I_HELD] >= 0) else 0
+    idx = held
+    n_ready = False
+    mark = np.zeros(n, dtype=np.bool_)
+    zc = np.empty(n)
+    lam = np.empty(n)
+    Lam = np.zeros((h, m))
+    Lf = Lam.reshape(n)
+    W = np.empty((h, m))
+    Wf = W.reshape(n)
+    Yc = np.empty((h, m))
+    Yf = Yc.reshape(n)
+    V = np.empty((h, m))
+    last = n + 1
+    converged = False
+    has_z = False
+    iterations = 0
+    for it in range(1, ipar[0] + 1):
+        iterations = it
+        if na == 0:
+            for i in range(n):
+                zc[i] = zf[i]
+        elif 2 * na <= n:
+            # the face z_A = b by the Schur complement: (H⁻¹)_AA λ = b − zs_A, λ = ∇f(z)_A,
+            # z = zs + H⁻¹ E_A λ
+            if not n_ready:
+                N_TABLE(Qg, inv, N)
+                n_ready = True
+            M = np.empty((na, na))
+            SCHUR(QQ, idx, na, N, M)
+            for a in range(na):
+                lam[a] = bv[a] - zf[idx[a]]
+            if not CHOL_SOLVE(M, lam, na):
+                break
+            for i in range(n):
+                Lf[i] = 0.0
+            for a in range(na):
+                Lf[idx[a]] = lam[a]
+            TWO_SIDED(QaT, Lam, Qg, W, tmp)
+            for k in range(h):
+                for j in range(m):
+                    W[k, j] = wq[k, j] + inv[k, j] * W[k, j]
+            TWO_SIDED(Qa, W, QgT, zc.reshape(h, m), tmp)
+            for a in range(na):
+                zc[idx[a]] = bv[a]  # exactly on the bounds
+        else:  # most bounds held: factor H_FF
+            for i in range(n):
+                zc[i] = 0.0
+                mark[i] = False
+            for a in range(na):
+                zc[idx[a]] = bv[a]
+                mark[idx[a]] = True
+            free = np.empty(n - na, dtype=np.int64)
+            nf = 0
+            for i in range(n):
+                if not mark[i]:
+                    free[nf] = i
+                    nf += 1
+            Z2 = zc.reshape(h, m)
+            if nf:
+                MATVEC(At, G, Z2, W, tmp)
+                rhs = np.empty(nf)
+                for a in range(nf):
+                    rhs[a] = -(Wf[free[a]] + Qf[free[a]])
+                zt = zc.copy()
+                if not FACE_HFF(At, G, free, nf, rhs, zt):
+                    break
+                for i in range(n):
+                    zc[i] = zt[i]
+            MATVEC(At, G, Z2, W, tmp)
+            for a in range(na):
+                lam[a] = Wf[idx[a]] + Qf[idx[a]]
+        has_z = True
+        for i in range(n):
+            z[i] = zc[i]
+        # accepted on the KKT test at the clipped iterate: y + clip(Ã Y Ĝ + q), box symmetric
+        for i in range(n):
+            Yf[i] = min(max(z[i], -hi[i]), hi[i])
+        LEFT(At, Yc, tmp)
+        RIGHT(tmp, G, V)
+        r2 = 0.0
+        for k in range(h):
+            for j in range(m):
+                bound = hi[k * m + j]
+                rr = min(max(V[k, j] + Q[k, j], -bound), bound) + Yc[k, j]
+                r2 += rr * rr
+        if r2 <= tol2:
+            converged = True
+            break
+        n_out = 0
+        for i in range(n):
+            if abs(z[i]) > hi[i]:
+                n_out += 1
+        n_keep = 0
+        for a in range(na):
+            if lam[a] * bv[a] < 0.0:
+                n_keep += 1
+        violations = n_out + na - n_keep
+        if violations == 0 or violations >= last:
+            break  # rounding, or not getting closer: projected Newton finishes
+        last = violations
+        if n_keep < na:  # release the held bounds of the wrong sign
+            cnt = 0
+            for a in range(na):
+                if lam[a] * bv[a] < 0.0:
+                    idx[cnt] = idx[a]
+                    bv[cnt] = bv[a]
+                    cnt += 1
+            na = cnt
+        for i in range(n):  # hold the free entries that left the box
+            if abs(z[i]) > hi[i]:
+                idx[na] = i
+                bv[na] = math.copysign(hi[i], z[i])
+                na += 1
+    ist[I_ITER] = iterations
+    if converged:
+        ist[I_HELD] = na
+        for i in range(n):
+            y[i] = Yf[i]
+        FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
+        return DONE_OPTIMAL
+    # --- the projected Newton start: the better of the iterate and the warm start
+    for k in range(h):
+        for j in range(m):
+            inv_pn[k, j] = 1.0 / (la[k] * lg[j] + 1.0)
+    ist[I_NPN] = 0
+    for i in range(n):
+        y[i] = min(max(z[i] if has_z else zf[i], -hi[i]), hi[i])
+    g2 = np.empty((h, m))
+    g2f = g2.reshape(n)
+    MATVEC(At, G, y.reshape(h, m), g2, tmp)
+    y0 = np.zeros(n)
+    if ipar[1] and ist[I_HAS_PREV]:
+        for i in range(n):
+            y0[i] = prev[i]
+    g0 = np.empty((h, m))
+    g0f = g0.reshape(n)
+    MATVEC(At, G, y0.reshape(h, m), g0, tmp)
+    v_y = 0.0
+    v_0 = 0.0
+    for i in range(n):
+        v_y += y[i] * ((g2f[i] + Qf[i]) + Qf[i])
+        v_0 += y0[i] * ((g0f[i] + Qf[i]) + Qf[i])
+    if v_0 < v_y:
+        for i in range(n):
+            y[i] = y0[i]
+        MATVEC(At, G, y.reshape(h, m), g2, tmp)
+    for i in range(n):
+        grad[i] = g2f[i] + Qf[i]
+    scale = math.sqrt(qq) + max_abs * n * fpar[3]
+    tol2 = fpar[0] * max(scale, 1e-300)
+    tol2 *= tol2
+    ws[S_TOL2] = tol2
+    ws[S_EPS] = 1e-3 * fpar[4]
+    ist[I_PN_ITER] = 0
+    return CONTINUE
+
+
+def _newton(
+    At: FloatArray,
+    Qa: FloatArray,
+    QaT: FloatArray,
+    QQ: FloatArray,
+    la: FloatArray,
+    la_inv: FloatArray,
+    C: FloatArray,
+    w: FloatArray,
+    sr: FloatArray,
+    hi: FloatArray,
+    ipar: IntArray,
+    fpar: FloatArray,
+    x: FloatArray,
+    J: FloatArray,
+    T: FloatArray,
+    ws: FloatArray,
+    ist: IntArray,
+    held: IntArray,
+    prev: FloatArray,
+    U: FloatArray,
+    pred: FloatArray,
+    time_ok: bool,
+) -> int:
+    """One projected Newton iteration (NEWTON_KERNEL; soibag.mpc's ``_projected_newton``).
+
+    Parameters
+    ----------
+    At, Qa, QaT, QQ, la, la_inv, C, w, sr, hi, ipar, fpar, x, J, T, ws, ist, held, prev, U, pred
+        As for :data:`SOLVE_KERNEL`, after it returned :data:`CONTINUE`.
+    time_ok : bool
+        The time budget is not exhausted.
+
+    Returns
+    -------
+    int
+        :data:`CONTINUE` after a step; else a ``DONE_*`` status (outputs written) or
+        :data:`NOT_POSITIVE_DEFINITE`.
+    """
+    h = At.shape[0]
+    m = 12
+    n = m * h
+    n3 = x.shape[0]
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, n3)
+    pg2 = 0.0
+    for i in range(n):
+        pgi = min(max(y[i] - grad[i], -hi[i]), hi[i]) - y[i]
+        pg2 += pgi * pgi
+    status = -1
+    if pg2 <= ws[S_TOL2]:
+        status = DONE_OPTIMAL
+    elif ist[I_PN_ITER] >= ist[I_PN_BUDGET]:
+        status = DONE_ITERATION_LIMIT
+    elif not time_ok:
+        status = DONE_TIME_LIMIT
+    if status >= 0:
+        HOLD_FROM(y, hi, held, bv, ist)
+        FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
+        return status
+    ist[I_PN_ITER] += 1
+    tmp = np.empty((h, m))
+    # the ε-active set: near a bound with the gradient pushing into it
+    eps = min(ws[S_EPS], math.sqrt(pg2))
+    active = np.zeros(n, dtype=np.bool_)
+    acts = np.empty(n, dtype=np.int64)
+    free = np.empty(n, dtype=np.int64)
+    na = 0
+    nf = 0
+    for i in range(n):
+        if (y[i] <= -hi[i] + eps and grad[i] > 0.0) or (y[i] >= hi[i] - eps and grad[i] < 0.0):
+            active[i] = True
+            acts[na] = i
+            na += 1
+        else:
+            free[nf] = i
+            nf += 1
+    # the face solve d_A = 0, (H d)_F = −∇f_F (_KroneckerQuadratic.face_solve)
+    d = np.zeros(n)
+    D2 = d.reshape(h, m)
+    R = np.empty((h, m))
+    Rf = R.reshape(n)
+    for i in range(n):
+        Rf[i] = -grad[i]
+    Wk = np.empty((h, m))
+    W2 = np.empty((h, m))
+    if na == 0:
+        TWO_SIDED(QaT, R, Qg, Wk, tmp)
+        for k in range(h):
+            for j in range(m):
+                Wk[k, j] *= inv_pn[k, j]
+        TWO_SIDED(Qa, Wk, QgT, D2, tmp)
+    elif nf == 0:
+        pass
+    elif na * na * n + na**3 / 3.0 < nf**3 / 3.0 + nf * nf:
+        # Schur: d = H⁻¹ (r − E_A μ) with (H⁻¹)_AA μ = (H⁻¹ r)_A
+        if ist[I_NPN] == 0:
+            N_TABLE(Qg, inv_pn, Npn)
+            ist[I_NPN] = 1
+        TWO_SIDED(QaT, R, Qg, Wk, tmp)
+        for k in range(h):
+            for j in range(m):
+                W2[k, j] = Wk[k, j] * inv_pn[k, j]
+        Hr = np.empty((h, m))
+        TWO_SIDED(Qa, W2, QgT, Hr, tmp)
+        Hrf = Hr.reshape(n)
+        M = np.empty((na, na))
+        SCHUR(QQ, acts, na, Npn, M)
+        mu = np.empty(na)
+        for a in range(na):
+            mu[a] = Hrf[acts[a]]
+        if not CHOL_SOLVE(M, mu, na):
+            return NOT_POSITIVE_DEFINITE
+        Mu = np.zeros((h, m))
+        Muf = Mu.reshape(n)
+        for a in range(na):
+            Muf[acts[a]] = mu[a]
+        TWO_SIDED(QaT, Mu, Qg, W2, tmp)
+        for k in range(h):
+            for j in range(m):
+                W2[k, j] = (Wk[k, j] - W2[k, j]) * inv_pn[k, j]
+        TWO_SIDED(Qa, W2, QgT, D2, tmp)
+        for a in range(na):
+            d[acts[a]] = 0.0
+    else:  # few free entries: factor H_FF
+        rhs = np.empty(nf)
+        for a in range(nf):
+            rhs[a] = Rf[free[a]]
+        if not FACE_HFF(At, G, free, nf, rhs, d):
+            return NOT_POSITIVE_DEFINITE
+    # steepest descent on the held bounds; Armijo along the projection arc
+    gg = 0.0
+    for i in range(n):
+        if active[i]:
+            d[i] -= grad[i]
+            gg += grad[i] * grad[i]
+    gd = 0.0
+    for i in range(n):
+        gd += grad[i] * d[i]
+    slope = -gd - gg
+    alpha = 1.0
+    accepted = False
+    s = np.empty((h, m))
+    sf = s.reshape(n)
+    Hs = np.empty((h, m))
+    Hsf = Hs.reshape(n)
+    for _ in range(60):
+        for i in range(n):
+            sf[i] = min(max(y[i] + alpha * d[i], -hi[i]), hi[i]) - y[i]
+        MATVEC(At, G, s, Hs, tmp)
+        gs = 0.0
+        sHs = 0.0
+        ga = 0.0
+        for i in range(n):
+            gs += grad[i] * sf[i]
+            sHs += sf[i] * Hsf[i]
+            if active[i]:
+                ga += grad[i] * sf[i]
+        if -gs - 0.5 * sHs >= 1e-4 * (alpha * slope - ga):
+            accepted = True
+            break
+        alpha *= 0.5
+    if not accepted:  # rounding only: no step improves the value any more
+        HOLD_FROM(y, hi, held, bv, ist)
+        FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
+        return DONE_ITERATION_LIMIT
+    for i in range(n):
+        y[i] = y[i] + sf[i]
+        grad[i] += Hsf[i]
+    return CONTINUE
+
+
+def _finish_now(
+    At: FloatArray,
+    Qa: FloatArray,
+    QaT: FloatArray,
+    QQ: FloatArray,
+    la: FloatArray,
+    la_inv: FloatArray,
+    C: FloatArray,
+    w: FloatArray,
+    sr: FloatArray,
+    hi: FloatArray,
+    ipar: IntArray,
+    fpar: FloatArray,
+    x: FloatArray,
+    J: FloatArray,
+    T: FloatArray,
+    ws: FloatArray,
+    ist: IntArray,
+    held: IntArray,
+    prev: FloatArray,
+    U: FloatArray,
+    pred: FloatArray,
+) -> int:
+    """The command from the projected Newton start (FINISH_KERNEL: a budget ran out).
+
+    Parameters
+    ----------
+    At, Qa, QaT, QQ, la, la_inv, C, w, sr, hi, ipar, fpar, x, J, T, ws, ist, held, prev, U, pred
+        As for :data:`SOLVE_KERNEL`, after it returned :data:`CONTINUE`.
+
+    Returns
+    -------
+    int
+        :data:`DONE_OPTIMAL` (the caller knows which budget ran out).
+    """
+    h = At.shape[0]
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, x.shape[0])
+    HOLD_FROM(y, hi, held, bv, ist)
+    FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
+    return DONE_OPTIMAL
+
+
+#: Linear terms, eigendecomposition, active-set phase (:func:`_solve`), compiled on first use.
+SOLVE_KERNEL = Kernel(_solve)
+#: One projected Newton iteration (:func:`_newton`), compiled on first use.
+NEWTON_KERNEL = Kernel(_newton)
+#: The command from the current iterate (:func:`_finish_now`), compiled on first use.
+FINISH_KERNEL = Kernel(_finish_now)
