@@ -11,7 +11,7 @@ same command, prediction and cost.  Only the order of the floating-point sums di
 (loops instead of BLAS) and the eigendecomposition is LAPACK's ``syevd`` instead of
 ``syev``, so both engines agree to rounding.
 
-``(H⁻¹)_AA`` is assembled entry by entry as ``Σ_p Qa[k,p] Qa[k',p] N[j,j',p]`` with
+``(H⁻¹)_AA`` is assembled entry by entry, for the rows being factored, as ``Σ_p Qa[k,p] Qa[k',p] N[j,j',p]`` with
 ``N[j,j',p] = Σ_l Qg[j,l] Qg[j',l] / (la_p lg_l + 1)`` (once per solve): ``h`` products
 per entry instead of the ``12 h`` of ``S D Sᵀ``.
 
@@ -69,8 +69,9 @@ NOT_FINITE, NOT_POSITIVE_DEFINITE = -1, -2
 #: Slots of the integer state ``ist``: size of the held set (−1: none yet), active-set
 #: iterations, projected Newton iterations and budget, a warm start exists, the
 #: projected Newton ``N`` table is built.
-I_HELD, I_ITER, I_PN_ITER, I_PN_BUDGET, I_HAS_PREV, I_NPN = 0, 1, 2, 3, 4, 5
-#: Length of the integer state.
+I_HELD, I_ITER, I_PN_ITER, I_PN_BUDGET, I_HAS_PREV, I_NPN, I_LVALID = 0, 1, 2, 3, 4, 5, 6
+#: Length of the integer state's header; the flat indices of the rows of the cached
+#: Cholesky factor of ``(H⁻¹)_AA`` follow it (``12 h`` slots).
 STATE_SIZE = 8
 
 #: Slots of the scalars at the head of the float workspace.
@@ -92,10 +93,11 @@ def workspace_size(h: int, n3: int) -> int:
     -------
     int
         Scalars, ``Ĝ`` and its eigendecomposition, the ``(h, 12)`` tables and iterates,
-        two ``(12, 12, h)`` tables and the ``(h, 3 n_x)`` errors ``x_t − G_{t+i}``.
+        the ``(12, 12, h)`` table of ``H⁻¹``'s entries, the ``(h, 3 n_x)`` errors ``x_t − G_{t+i}`` and a
+        ``(12 h, 12 h)`` Cholesky factor.
     """
     n = 12 * h
-    return _N_SCALARS + 3 * 144 + 12 + 9 * n + 2 * 144 * h + h * n3
+    return _N_SCALARS + 3 * 144 + 12 + 9 * n + 144 * h + h * n3 + n * n
 
 
 def _views(ws: FloatArray, h: int, n3: int) -> tuple[FloatArray, ...]:
@@ -118,81 +120,136 @@ def _views(ws: FloatArray, h: int, n3: int) -> tuple[FloatArray, ...]:
     grad = ws[o + 7 * n : o + 8 * n]
     bv = ws[o + 8 * n : o + 9 * n]
     o += 9 * n
-    N = ws[o : o + 144 * h].reshape(12, 12, h)
-    Npn = ws[o + 144 * h : o + 288 * h].reshape(12, 12, h)
-    o += 288 * h
+    K = ws[o : o + 144 * h].reshape(12, 12, h)
+    o += 144 * h
     E = ws[o : o + h * n3].reshape(h, n3)
-    return G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E
+    o += h * n3
+    L = ws[o : o + n * n].reshape(n, n)
+    return G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L
 
 
-def _left(A: FloatArray, X: FloatArray, out: FloatArray) -> None:
-    """out = A X for A (h, h), X (h, 12)."""
-    m = X.shape[1]
+def _mul12(A: FloatArray, X: FloatArray, out: FloatArray) -> None:
+    """out = A X for X with 12 columns (the 12 sums of a row kept in registers)."""
     for k in range(A.shape[0]):
-        for j in range(m):
-            out[k, j] = 0.0
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = s9 = s10 = s11 = 0.0
         for p in range(A.shape[1]):
             c = A[k, p]
-            for j in range(m):
-                out[k, j] += c * X[p, j]
-
-
-def _right(X: FloatArray, B: FloatArray, out: FloatArray) -> None:
-    """out = X B for X (h, 12), B (12, 12)."""
-    m = B.shape[1]
-    for k in range(X.shape[0]):
-        for j in range(m):
-            out[k, j] = 0.0
-        for p in range(B.shape[0]):
-            c = X[k, p]
-            for j in range(m):
-                out[k, j] += c * B[p, j]
+            s0 += c * X[p, 0]
+            s1 += c * X[p, 1]
+            s2 += c * X[p, 2]
+            s3 += c * X[p, 3]
+            s4 += c * X[p, 4]
+            s5 += c * X[p, 5]
+            s6 += c * X[p, 6]
+            s7 += c * X[p, 7]
+            s8 += c * X[p, 8]
+            s9 += c * X[p, 9]
+            s10 += c * X[p, 10]
+            s11 += c * X[p, 11]
+        out[k, 0] = s0
+        out[k, 1] = s1
+        out[k, 2] = s2
+        out[k, 3] = s3
+        out[k, 4] = s4
+        out[k, 5] = s5
+        out[k, 6] = s6
+        out[k, 7] = s7
+        out[k, 8] = s8
+        out[k, 9] = s9
+        out[k, 10] = s10
+        out[k, 11] = s11
 
 
 def _two_sided(A: FloatArray, X: FloatArray, B: FloatArray, out: FloatArray, tmp: FloatArray) -> None:
     """out = (A X) B."""
-    LEFT(A, X, tmp)
-    RIGHT(tmp, B, out)
+    MUL12(A, X, tmp)
+    MUL12(tmp, B, out)
 
 
 def _matvec(At: FloatArray, G: FloatArray, V: FloatArray, out: FloatArray, tmp: FloatArray) -> None:
     """out = Ã V Ĝ + V: the scaled Hessian times V (h, 12)."""
-    LEFT(At, V, tmp)
-    RIGHT(tmp, G, out)
+    MUL12(At, V, tmp)
+    MUL12(tmp, G, out)
     for k in range(V.shape[0]):
         for j in range(V.shape[1]):
             out[k, j] += V[k, j]
 
 
-def _n_table(Qg: FloatArray, iv: FloatArray, out: FloatArray) -> None:
-    """out[j, j', p] = Σ_l Qg[j, l] Qg[j', l] iv[p, l]."""
-    m, h = Qg.shape[0], iv.shape[0]
-    for j in range(m):
-        for jj in range(j, m):
-            for p in range(h):
-                out[j, jj, p] = 0.0
-            for col in range(m):
-                c = Qg[j, col] * Qg[jj, col]
-                for p in range(h):
-                    out[j, jj, p] += c * iv[p, col]
-            if jj != j:
-                for p in range(h):
-                    out[jj, j, p] = out[j, jj, p]
+def _n_table(Qg: FloatArray, QgT: FloatArray, iv: FloatArray, Nt: FloatArray) -> None:
+    """``Nt[j, j', p] = Σ_l Qg[j, l] Qg[j', l] iv[p, l]`` (``N_p = Qg diag(iv[p]) Qgᵀ``)."""
+    h = iv.shape[0]
+    S = np.empty((12, 12))
+    Np = np.empty((12, 12))
+    for p in range(h):
+        for j in range(12):
+            for col in range(12):
+                S[j, col] = Qg[j, col] * iv[p, col]
+        MUL12(S, QgT, Np)
+        for j in range(12):
+            for jj in range(12):
+                Nt[j, jj, p] = Np[j, jj]
 
 
-def _schur(QQ: FloatArray, idx: IntArray, na: int, Nt: FloatArray, M: FloatArray) -> None:
-    """M = (H⁻¹)_AA for the flat indices idx[:na]: Σ_p QQ[k, k', p] N[j, j', p]."""
-    m = Nt.shape[0]
+def _schur_solve(
+    QQ: FloatArray, Nt: FloatArray, idx: IntArray, na: int, L: FloatArray, ist: IntArray, r: FloatArray
+) -> bool:
+    """Solve ``(H⁻¹)_AA x = r`` in place (A = idx[:na]) by a Cholesky factor kept in ``L``.
+
+    ``(H⁻¹)[(k, j), (k', j')] = Σ_p QQ[k, k', p] Nt[j, j', p]`` (``QQ[k, k', p] = Qa[k, p]
+    Qa[k', p]``; ``Nt`` from _n_table), computed for the rows being factored only.
+
+    Row ``i`` of a row-by-row Cholesky factor depends on the rows before it only, so the
+    rows of the previous call that factor the same leading indices are kept (bit for
+    bit what refactoring would give): the active set usually changes by a few entries
+    at its end between face solves.  The rows' indices are in ``ist[STATE_SIZE:]``, their
+    count in ``ist[I_LVALID]`` (0 when ``Nt`` changes).  False when the matrix is
+    not numerically positive definite.
+    """
+    rows = ist[STATE_SIZE:]
     h = Nt.shape[2]
-    for a in range(na):
-        ka, ja = idx[a] // m, idx[a] % m
-        for b in range(a + 1):
-            kb, jb = idx[b] // m, idx[b] % m
-            s = 0.0
+    valid = min(ist[I_LVALID], na)
+    p0 = 0
+    while p0 < valid and rows[p0] == idx[p0]:
+        p0 += 1
+    for i in range(p0, na):
+        ki, ji = idx[i] // 12, idx[i] % 12
+        for j in range(i + 1):
+            kj, jj = idx[j] // 12, idx[j] % 12
+            s0 = 0.0
             for p in range(h):
-                s += QQ[ka, kb, p] * Nt[ja, jb, p]
-            M[a, b] = s
-            M[b, a] = s
+                s0 += QQ[ki, kj, p] * Nt[ji, jj, p]
+            s1 = s2 = s3 = 0.0
+            q = 0
+            while q + 4 <= j:
+                s0 -= L[i, q] * L[j, q]
+                s1 -= L[i, q + 1] * L[j, q + 1]
+                s2 -= L[i, q + 2] * L[j, q + 2]
+                s3 -= L[i, q + 3] * L[j, q + 3]
+                q += 4
+            while q < j:
+                s0 -= L[i, q] * L[j, q]
+                q += 1
+            sv = (s0 + s1) + (s2 + s3)
+            if j < i:
+                L[i, j] = sv / L[j, j]
+            elif sv > 0.0:
+                L[i, i] = math.sqrt(sv)
+            else:
+                ist[I_LVALID] = i
+                return False
+        rows[i] = idx[i]
+    ist[I_LVALID] = na
+    for i in range(na):  # L t = r
+        sv = r[i]
+        for q in range(i):
+            sv -= L[i, q] * r[q]
+        r[i] = sv / L[i, i]
+    for i in range(na - 1, -1, -1):  # Lᵀ x = t
+        sv = r[i]
+        for q in range(i + 1, na):
+            sv -= L[q, i] * r[q]
+        r[i] = sv / L[i, i]
+    return True
 
 
 def _chol_solve(M: FloatArray, r: FloatArray, na: int) -> bool:
@@ -297,13 +354,12 @@ def _hold_from(y: FloatArray, hi: FloatArray, held: IntArray, bv: FloatArray, is
     ist[I_HELD] = c
 
 
-LEFT = Kernel(_left)
-RIGHT = Kernel(_right)
+MUL12 = Kernel(_mul12)
 TWO_SIDED = Kernel(_two_sided)
 MATVEC = Kernel(_matvec)
 N_TABLE = Kernel(_n_table)
-SCHUR = Kernel(_schur)
 CHOL_SOLVE = Kernel(_chol_solve)
+SCHUR_SOLVE = Kernel(_schur_solve)
 FACE_HFF = Kernel(_face_hff)
 FINISH = Kernel(_finish)
 HOLD_FROM = Kernel(_hold_from)
@@ -386,7 +442,7 @@ def _solve(
     m = 12
     n = m * h
     n3 = x.shape[0]
-    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, n3)
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L = VIEWS(ws, h, n3)
     zf = zs.reshape(n)
     Qf = Q.reshape(n)
     tmp = np.empty((h, m))
@@ -417,7 +473,7 @@ def _solve(
             c = E[k, r]
             for j in range(m):
                 EJ[k, j] += c * J[r, j]
-    LEFT(C, EJ, Q)
+    MUL12(C, EJ, Q)
     qq = 0.0
     for i in range(n):
         qq += Qf[i] * Qf[i]
@@ -452,6 +508,7 @@ def _solve(
     tol2 = fpar[0] * max(scale, 1e-300)
     tol2 *= tol2
     # --- the primal–dual active-set phase from the previous held bounds
+    ist[I_LVALID] = 0  # (a new H⁻¹: no factor rows to keep)
     na = ist[I_HELD] if (ipar[1] and ist[I_HELD] >= 0) else 0
     idx = held
     n_ready = False
@@ -478,13 +535,11 @@ def _solve(
             # the face z_A = b by the Schur complement: (H⁻¹)_AA λ = b − zs_A, λ = ∇f(z)_A,
             # z = zs + H⁻¹ E_A λ
             if not n_ready:
-                N_TABLE(Qg, inv, N)
+                N_TABLE(Qg, QgT, inv, K)
                 n_ready = True
-            M = np.empty((na, na))
-            SCHUR(QQ, idx, na, N, M)
             for a in range(na):
                 lam[a] = bv[a] - zf[idx[a]]
-            if not CHOL_SOLVE(M, lam, na):
+            if not SCHUR_SOLVE(QQ, K, idx, na, L, ist, lam):
                 break
             for i in range(n):
                 Lf[i] = 0.0
@@ -530,8 +585,8 @@ def _solve(
         # accepted on the KKT test at the clipped iterate: y + clip(Ã Y Ĝ + q), box symmetric
         for i in range(n):
             Yf[i] = min(max(z[i], -hi[i]), hi[i])
-        LEFT(At, Yc, tmp)
-        RIGHT(tmp, G, V)
+        MUL12(At, Yc, tmp)
+        MUL12(tmp, G, V)
         r2 = 0.0
         for k in range(h):
             for j in range(m):
@@ -577,7 +632,7 @@ def _solve(
     for k in range(h):
         for j in range(m):
             inv_pn[k, j] = 1.0 / (la[k] * lg[j] + 1.0)
-    ist[I_NPN] = 0
+    ist[I_NPN] = 1 if n_ready else 0
     for i in range(n):
         y[i] = min(max(z[i] if has_z else zf[i], -hi[i]), hi[i])
     g2 = np.empty((h, m))
@@ -653,7 +708,7 @@ def _newton(
     m = 12
     n = m * h
     n3 = x.shape[0]
-    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, n3)
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L = VIEWS(ws, h, n3)
     pg2 = 0.0
     for i in range(n):
         pgi = min(max(y[i] - grad[i], -hi[i]), hi[i]) - y[i]
@@ -705,8 +760,8 @@ def _newton(
         pass
     elif na * na * n + na**3 / 3.0 < nf**3 / 3.0 + nf * nf:
         # Schur: d = H⁻¹ (r − E_A μ) with (H⁻¹)_AA μ = (H⁻¹ r)_A
-        if ist[I_NPN] == 0:
-            N_TABLE(Qg, inv_pn, Npn)
+        if ist[I_NPN] == 0:  # (H⁻¹'s table, shared with the active-set phase)
+            N_TABLE(Qg, QgT, inv, K)
             ist[I_NPN] = 1
         TWO_SIDED(QaT, R, Qg, Wk, tmp)
         for k in range(h):
@@ -715,12 +770,10 @@ def _newton(
         Hr = np.empty((h, m))
         TWO_SIDED(Qa, W2, QgT, Hr, tmp)
         Hrf = Hr.reshape(n)
-        M = np.empty((na, na))
-        SCHUR(QQ, acts, na, Npn, M)
         mu = np.empty(na)
         for a in range(na):
             mu[a] = Hrf[acts[a]]
-        if not CHOL_SOLVE(M, mu, na):
+        if not SCHUR_SOLVE(QQ, K, acts, na, L, ist, mu):
             return NOT_POSITIVE_DEFINITE
         Mu = np.zeros((h, m))
         Muf = Mu.reshape(n)
@@ -817,7 +870,7 @@ def _finish_now(
         :data:`DONE_OPTIMAL` (the caller knows which budget ran out).
     """
     h = At.shape[0]
-    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, N, Npn, E = VIEWS(ws, h, x.shape[0])
+    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L = VIEWS(ws, h, x.shape[0])
     HOLD_FROM(y, hi, held, bv, ist)
     FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
     return DONE_OPTIMAL

@@ -762,7 +762,7 @@ class _CompiledState:
             ),
         )
         self.ws = np.zeros(kernel.workspace_size(h, 3 * mpc.n_x))
-        self.ist = np.zeros(kernel.STATE_SIZE, dtype=np.int64)
+        self.ist = np.zeros(kernel.STATE_SIZE + n, dtype=np.int64)
         self.held = np.zeros(n, dtype=np.int64)
         self.prev = np.zeros(n)
         self.reset()
