@@ -190,28 +190,88 @@ def _n_table(Qg: FloatArray, QgT: FloatArray, iv: FloatArray, Nt: FloatArray) ->
                 Nt[j, jj, p] = Np[j, jj]
 
 
+def _drop_row(L: FloatArray, rows: IntArray, v: int, r: int) -> None:
+    """Remove row and column ``r`` of the matrix whose Cholesky factor is ``L[:v, :v]``.
+
+    The rows below move up and the trailing block takes the rank-one update by the
+    removed column (``L33' L33'ᵀ = L33 L33ᵀ + l32 l32ᵀ``), O(v²).
+    """
+    m = v - r - 1
+    x = np.empty(m)
+    for t in range(m):
+        x[t] = L[r + 1 + t, r]
+    for i in range(r + 1, v):
+        for j in range(r):
+            L[i - 1, j] = L[i, j]
+        for j in range(r + 1, i + 1):
+            L[i - 1, j - 1] = L[i, j]
+        rows[i - 1] = rows[i]
+    for k in range(m):
+        kk = r + k
+        lkk = L[kk, kk]
+        rr = math.sqrt(lkk * lkk + x[k] * x[k])
+        c = rr / lkk
+        sn = x[k] / lkk
+        L[kk, kk] = rr
+        for i in range(k + 1, m):
+            ii = r + i
+            L[ii, kk] = (L[ii, kk] + sn * x[i]) / c
+            x[i] = c * x[i] - sn * L[ii, kk]
+
+
 def _schur_solve(
-    QQ: FloatArray, Nt: FloatArray, idx: IntArray, na: int, L: FloatArray, ist: IntArray, r: FloatArray
+    QQ: FloatArray,
+    Nt: FloatArray,
+    idx: IntArray,
+    na: int,
+    L: FloatArray,
+    ist: IntArray,
+    r: FloatArray,
+    aux: FloatArray,
 ) -> bool:
     """Solve ``(H⁻¹)_AA x = r`` in place (A = idx[:na]) by a Cholesky factor kept in ``L``.
 
     ``(H⁻¹)[(k, j), (k', j')] = Σ_p QQ[k, k', p] Nt[j, j', p]`` (``QQ[k, k', p] = Qa[k, p]
     Qa[k', p]``; ``Nt`` from _n_table), computed for the rows being factored only.
 
-    Row ``i`` of a row-by-row Cholesky factor depends on the rows before it only, so the
-    rows of the previous call that factor the same leading indices are kept (bit for
-    bit what refactoring would give): the active set usually changes by a few entries
-    at its end between face solves.  The rows' indices are in ``ist[STATE_SIZE:]``, their
-    count in ``ist[I_LVALID]`` (0 when ``Nt`` changes).  False when the matrix is
-    not numerically positive definite.
+    The factor of the previous call is updated rather than recomputed: the active set
+    changes by a few entries between face solves.  Its rows that left the set are
+    dropped (a rank-one update each, :func:`_drop_row`), ``idx`` is reordered to list
+    the kept rows first (``r`` and ``aux`` along with it: the face minimiser does not
+    depend on the order), and only the new rows are factored, by forward substitution.
+    The rows' indices are in ``ist[STATE_SIZE:]``, their count in ``ist[I_LVALID]`` (0
+    when ``Nt`` changes).  False when the matrix is not numerically positive definite.
     """
     rows = ist[STATE_SIZE:]
     h = Nt.shape[2]
-    valid = min(ist[I_LVALID], na)
-    p0 = 0
-    while p0 < valid and rows[p0] == idx[p0]:
-        p0 += 1
-    for i in range(p0, na):
+    n = 12 * h
+    pos = np.full(n, -1, dtype=np.int64)
+    for a in range(na):
+        pos[idx[a]] = a
+    v = ist[I_LVALID]
+    for i in range(v - 1, -1, -1):
+        if pos[rows[i]] < 0:
+            DROP_ROW(L, rows, v, i)
+            v -= 1
+    if v > 0:  # the kept rows first, in the factor's order
+        order = np.empty(na, dtype=np.int64)
+        used = np.zeros(na, dtype=np.bool_)
+        for i in range(v):
+            order[i] = pos[rows[i]]
+            used[order[i]] = True
+        c = v
+        for a in range(na):
+            if not used[a]:
+                order[c] = a
+                c += 1
+        i2 = idx[:na].copy()
+        r2 = r[:na].copy()
+        a2 = aux[:na].copy()
+        for a in range(na):
+            idx[a] = i2[order[a]]
+            r[a] = r2[order[a]]
+            aux[a] = a2[order[a]]
+    for i in range(v, na):
         ki, ji = idx[i] // 12, idx[i] % 12
         for j in range(i + 1):
             kj, jj = idx[j] // 12, idx[j] % 12
@@ -360,6 +420,7 @@ MATVEC = Kernel(_matvec)
 N_TABLE = Kernel(_n_table)
 CHOL_SOLVE = Kernel(_chol_solve)
 SCHUR_SOLVE = Kernel(_schur_solve)
+DROP_ROW = Kernel(_drop_row)
 FACE_HFF = Kernel(_face_hff)
 FINISH = Kernel(_finish)
 HOLD_FROM = Kernel(_hold_from)
@@ -456,23 +517,9 @@ def _solve(
         for r in range(n3):
             s_in += T[k, r] * T[k, r]
             E[k, r] = x[r] - T[k, r]
-    for j in range(m):
-        for jj in range(m):
-            G[j, jj] = 0.0
-    for r in range(n3):
-        for j in range(m):
-            c = J[r, j]
-            for jj in range(j, m):
-                G[j, jj] += c * J[r, jj]
-    for j in range(m):
-        for jj in range(j + 1, m):
-            G[jj, j] = G[j, jj]
-    EJ = np.zeros((h, m))
-    for k in range(h):
-        for r in range(n3):
-            c = E[k, r]
-            for j in range(m):
-                EJ[k, j] += c * J[r, j]
+    MUL12(J.T, J, G)  # (exactly symmetric: the same products summed in the same order)
+    EJ = np.empty((h, m))
+    MUL12(E, J, EJ)
     MUL12(C, EJ, Q)
     qq = 0.0
     for i in range(n):
@@ -539,7 +586,7 @@ def _solve(
                 n_ready = True
             for a in range(na):
                 lam[a] = bv[a] - zf[idx[a]]
-            if not SCHUR_SOLVE(QQ, K, idx, na, L, ist, lam):
+            if not SCHUR_SOLVE(QQ, K, idx, na, L, ist, lam, bv):
                 break
             for i in range(n):
                 Lf[i] = 0.0
@@ -773,7 +820,7 @@ def _newton(
         mu = np.empty(na)
         for a in range(na):
             mu[a] = Hrf[acts[a]]
-        if not SCHUR_SOLVE(QQ, K, acts, na, L, ist, mu):
+        if not SCHUR_SOLVE(QQ, K, acts, na, L, ist, mu, np.empty(na)):
             return NOT_POSITIVE_DEFINITE
         Mu = np.zeros((h, m))
         Muf = Mu.reshape(n)

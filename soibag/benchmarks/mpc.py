@@ -18,11 +18,14 @@ Both backends solve the same sequence in the same order: the fast one warm-start
 reference built once (cvxpy Parameters, DPP) and re-solved by Clarabel with its default
 settings.  Reported: both median times, the ratio, the largest ``|Δu|`` over the
 horizon, the largest relative cost difference (eq44 evaluated the same way for both),
-the fraction of the command entries at a bound, and the fast solver's iterations.
+the fraction of the command entries at a bound, and the fast solver's iterations —
+for each engine of the fast backend (``"numpy"``, and ``"numba"`` when numba is
+installed), with the largest difference between the two engines' commands.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import statistics
 import time
@@ -32,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._validate import as_rng, check_int
+from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table
 from soibag.control import MPCSolution, target_window
 from soibag.mpc import MPCConfig, ShapeMPC, mpc_cost
@@ -241,9 +245,9 @@ def run(quick: bool = False) -> str:
     Notes
     -----
     Each sequence runs ``rounds`` times through each backend, in alternating passes
-    (fast, reference, fast, …) so that both see the same drift of the machine's load; the
-    fast backend is reset at the start of each pass, so its warm starts are the closed
-    loop's.  Each problem's time is its median over the rounds.  Both the wall clock and
+    (numpy engine, numba engine, reference, numpy engine, …) so that all see the same
+    drift of the machine's load; each is reset at the start of its pass, so the fast
+    backend's warm starts are the closed loop's.  Each problem's time is its median over the rounds.  Both the wall clock and
     the CPU time of the calling thread are reported: on a loaded machine the wall clock
     of a 20 ms solve includes other processes' time slices, which flatters the fast
     backend; the CPU-time ratio is the fair one.  The recorded set is the harder one:
@@ -272,25 +276,29 @@ def run(quick: bool = False) -> str:
 
 
 def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str) -> str:
-    """Both backends on ``problems`` in order: the table and the summary line."""
+    """Both fast engines and the reference on ``problems`` in order: the table and summary."""
     n_x = problems[0].x.shape[0]
     h = cfg.horizon
     n_problems = len(problems)
-    fast = ShapeMPC(n_x, cfg)
-    ref = ShapeMPC(n_x, cfg, backend="cvxpy")
-    ref.solve(problems[0].x, problems[0].J, problems[0].targets)  # compile once
-    # wall-clock and CPU time (this thread's; both backends run single-threaded) per
+    engines = ["numpy", "numba"] if numba_available() else ["numpy"]
+    ctrls: dict[str, ShapeMPC] = {
+        e: ShapeMPC(n_x, dataclasses.replace(cfg, backend="fast", engine=e)) for e in engines
+    }
+    ctrls["ref"] = ShapeMPC(n_x, dataclasses.replace(cfg, backend="cvxpy"))
+    for ctrl in ctrls.values():  # compile once (the cvxpy problem; the numba kernels)
+        ctrl.solve(problems[0].x, problems[0].J, problems[0].targets)
+    # wall-clock and CPU time (this thread's; every backend runs single-threaded) per
     # solve: on a shared machine the wall clock of the 20 ms reference also counts the
     # time the scheduler gives other processes, the CPU time does not
-    wall = {"fast": np.zeros((rounds, n_problems)), "ref": np.zeros((rounds, n_problems))}
-    cpu = {"fast": np.zeros((rounds, n_problems)), "ref": np.zeros((rounds, n_problems))}
-    u_seq: dict[str, list[FloatArray]] = {"fast": [], "ref": []}
-    iters: list[int] = []
+    wall = {name: np.zeros((rounds, n_problems)) for name in ctrls}
+    cpu = {name: np.zeros((rounds, n_problems)) for name in ctrls}
+    u_seq: dict[str, list[FloatArray]] = {name: [] for name in ctrls}
+    iters: dict[str, list[int]] = {name: [] for name in ctrls}
     for k in range(rounds):
         # whole passes, alternating, so each backend runs warm (its own data in the
-        # caches) and both see the same drift of the machine's load
-        fast.reset()
-        for name, ctrl in (("fast", fast), ("ref", ref)):
+        # caches) and all see the same drift of the machine's load
+        for name, ctrl in ctrls.items():
+            ctrl.reset()
             for i, p in enumerate(problems):
                 t0, c0 = time.perf_counter(), time.thread_time()
                 sol = ctrl.solve(p.x, p.J, p.targets)
@@ -298,51 +306,79 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
                 wall[name][k, i] = time.perf_counter() - t0
                 if k == 0:
                     u_seq[name].append(sol.u_seq)
-                    if name == "fast":
-                        iters.append(sol.iterations)
-    u_fast, u_ref = u_seq["fast"], u_seq["ref"]
-    du = max(float(np.max(np.abs(a - b))) for a, b in zip(u_fast, u_ref, strict=True))
-    rel = []
-    active = []
+                    iters[name].append(sol.iterations)
     bound = cfg.u_bound
-    for p, a, b in zip(problems, u_fast, u_ref, strict=True):
-        ca = mpc_cost(p.x, p.J, p.targets, a, cfg)
-        cb = mpc_cost(p.x, p.J, p.targets, b, cfg)
-        rel.append((ca - cb) / abs(cb))
-        active.append(float(np.mean(np.isclose(np.abs(a), bound[None], rtol=0, atol=1e-12))))
+    ref_cost = [mpc_cost(p.x, p.J, p.targets, u, cfg) for p, u in zip(problems, u_seq["ref"])]
+    active = [
+        float(np.mean(np.isclose(np.abs(a), bound[None], rtol=0, atol=1e-12)))
+        for a in u_seq["numpy"]
+    ]
     # each problem's median over the rounds, then the median over the problems
     med = {
         (clock, name): float(np.median(np.median(table[name], axis=0)))
         for clock, table in (("wall", wall), ("cpu", cpu))
-        for name in ("fast", "ref")
+        for name in ctrls
     }
-    rows = [
-        [
-            "fast (active set + projected Newton, warm)",
-            f"{1e3 * med['wall', 'fast']:.3f}",
-            f"{1e3 * med['cpu', 'fast']:.3f}",
-            f"{statistics.median(iters):.0f} / {max(iters)}",
-        ],
-        [
-            "cvxpy + Clarabel (DPP, built once)",
-            f"{1e3 * med['wall', 'ref']:.3f}",
-            f"{1e3 * med['cpu', 'ref']:.3f}",
-            "-",
-        ],
-    ]
+    labels = {
+        "numpy": "fast, engine numpy (active set + projected Newton, warm)",
+        "numba": "fast, engine numba (the same, compiled loops)",
+        "ref": "cvxpy + Clarabel (DPP, built once)",
+    }
+    rows = []
+    for name in ctrls:
+        if name == "ref":
+            rows.append(
+                [labels[name], f"{1e3 * med['wall', name]:.3f}", f"{1e3 * med['cpu', name]:.3f}"]
+                + ["1", "1", "-", "-", "-"]
+            )
+            continue
+        du = max(
+            float(np.max(np.abs(a - b))) for a, b in zip(u_seq[name], u_seq["ref"], strict=True)
+        )
+        rel = [
+            (mpc_cost(p.x, p.J, p.targets, u, cfg) - c) / abs(c)
+            for p, u, c in zip(problems, u_seq[name], ref_cost, strict=True)
+        ]
+        worst = max(rel, key=abs)
+        rows.append(
+            [
+                labels[name],
+                f"{1e3 * med['wall', name]:.3f}",
+                f"{1e3 * med['cpu', name]:.3f}",
+                f"{med['wall', 'ref'] / med['wall', name]:.0f}x",
+                f"{med['cpu', 'ref'] / med['cpu', name]:.0f}x",
+                f"{du:.1e}",
+                f"{worst:.1e} (lower on {sum(r < 0 for r in rel)})",
+                f"{statistics.median(iters[name]):.0f} / {max(iters[name])}",
+            ]
+        )
     head = (
         f"ShapeMPC.solve, n_x = {n_x}, h = {h}, {what} "
         f"(12h = {12 * h} variables, {100 * statistics.mean(active):.0f} % of the command "
         "entries at a bound)"
     )
     table = format_table(
-        ["backend", "median wall ms", "median CPU ms", "iterations median / max"], rows
+        [
+            "backend",
+            "median wall ms",
+            "median CPU ms",
+            "ratio wall",
+            "ratio CPU",
+            "max |du| vs ref",
+            "max rel. cost diff vs ref",
+            "iterations median / max",
+        ],
+        rows,
     )
-    worst = max(rel, key=abs)
+    if "numba" not in ctrls:
+        return head + "\n" + table + "\nengine numba: not run (numba is not installed)"
+    agree = max(
+        float(np.max(np.abs(a - b)))
+        for a, b in zip(u_seq["numba"], u_seq["numpy"], strict=True)
+    )
+    same = sum(a == b for a, b in zip(iters["numba"], iters["numpy"], strict=True))
     summary = (
-        f"ratio: {med['wall', 'ref'] / med['wall', 'fast']:.0f}x wall clock, "
-        f"{med['cpu', 'ref'] / med['cpu', 'fast']:.0f}x CPU time; max |du| {du:.2e}; "
-        f"max relative cost difference (fast - ref) / ref {worst:.2e} "
-        f"(fast lower on {sum(r < 0 for r in rel)} of {len(rel)})"
+        f"engines numba vs numpy: max |du| {agree:.1e} over the horizon, iterations identical "
+        f"on {same} of {n_problems} problems"
     )
     return head + "\n" + table + "\n" + summary
