@@ -11,9 +11,11 @@ same command, prediction and cost.  Only the order of the floating-point sums di
 (loops instead of BLAS) and the eigendecomposition is LAPACK's ``syevd`` instead of
 ``syev``, so both engines agree to rounding.
 
-``(H⁻¹)_AA`` is assembled entry by entry, for the rows being factored, as ``Σ_p Qa[k,p] Qa[k',p] N[j,j',p]`` with
-``N[j,j',p] = Σ_l Qg[j,l] Qg[j',l] / (la_p lg_l + 1)`` (once per solve): ``h`` products
-per entry instead of the ``12 h`` of ``S D Sᵀ``.
+``(H⁻¹)_AA`` is assembled entry by entry, for the rows being factored only, as
+``Σ_p Qa[k,p] Qa[k',p] N[j,j',p]`` with ``N[j,j',p] = Σ_l Qg[j,l] Qg[j',l] / (la_p lg_l +
+1)`` (once per solve): ``h`` products per entry instead of the ``12 h`` of ``S D Sᵀ``.
+Its Cholesky factor is kept and updated from one face solve to the next (rows dropped
+by rank-one updates, new rows added by substitution) instead of refactored.
 
 The kernels keep no state: the caller (:class:`soibag.mpc.ShapeMPC`) owns every array.
 numba cannot read a clock, so the time budget is checked by the caller between calls:
@@ -93,8 +95,8 @@ def workspace_size(h: int, n3: int) -> int:
     -------
     int
         Scalars, ``Ĝ`` and its eigendecomposition, the ``(h, 12)`` tables and iterates,
-        the ``(12, 12, h)`` table of ``H⁻¹``'s entries, the ``(h, 3 n_x)`` errors ``x_t − G_{t+i}`` and a
-        ``(12 h, 12 h)`` Cholesky factor.
+        the ``(12, 12, h)`` table of ``H⁻¹``'s entries, the ``(h, 3 n_x)`` errors
+        ``x_t − G_{t+i}`` and a ``(12 h, 12 h)`` Cholesky factor.
     """
     n = 12 * h
     return _N_SCALARS + 3 * 144 + 12 + 9 * n + 144 * h + h * n3 + n * n
@@ -160,7 +162,9 @@ def _mul12(A: FloatArray, X: FloatArray, out: FloatArray) -> None:
         out[k, 11] = s11
 
 
-def _two_sided(A: FloatArray, X: FloatArray, B: FloatArray, out: FloatArray, tmp: FloatArray) -> None:
+def _two_sided(
+    A: FloatArray, X: FloatArray, B: FloatArray, out: FloatArray, tmp: FloatArray
+) -> None:
     """out = (A X) B."""
     MUL12(A, X, tmp)
     MUL12(tmp, B, out)
@@ -403,7 +407,9 @@ def _finish(
     ist[I_HAS_PREV] = 1
 
 
-def _hold_from(y: FloatArray, hi: FloatArray, held: IntArray, bv: FloatArray, ist: IntArray) -> None:
+def _hold_from(
+    y: FloatArray, hi: FloatArray, held: IntArray, bv: FloatArray, ist: IntArray
+) -> None:
     """The bounds y holds (|y_i| ≥ hi_i) as the next solve's first guess."""
     c = 0
     for i in range(y.shape[0]):
@@ -755,7 +761,7 @@ def _newton(
     m = 12
     n = m * h
     n3 = x.shape[0]
-    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L = VIEWS(ws, h, n3)
+    G, Qg, QgT, _lg, _Q, inv, inv_pn, _wq, _zs, _z, y, grad, bv, K, E, L = VIEWS(ws, h, n3)
     pg2 = 0.0
     for i in range(n):
         pgi = min(max(y[i] - grad[i], -hi[i]), hi[i]) - y[i]
@@ -917,7 +923,8 @@ def _finish_now(
         :data:`DONE_OPTIMAL` (the caller knows which budget ran out).
     """
     h = At.shape[0]
-    G, Qg, QgT, lg, Q, inv, inv_pn, wq, zs, z, y, grad, bv, K, E, L = VIEWS(ws, h, x.shape[0])
+    views = VIEWS(ws, h, x.shape[0])
+    y, bv, E = views[10], views[12], views[14]
     HOLD_FROM(y, hi, held, bv, ist)
     FINISH(y, sr, J, x, E, w, ipar, fpar, ws, ist, prev, U, pred)
     return DONE_OPTIMAL

@@ -204,7 +204,10 @@ def recorded_loop_problems(
         Catalogue objects; each is bagged once from the ``closed_loop`` kernel's first
         hard start (``bagging_start(obj, 1000)``, camera and loop seed 0).
     config : MPCConfig, optional
-        The loop's MPC (default ``MPCConfig()``).
+        The loop's MPC (default ``MPCConfig(engine="numpy")``: the loop is chaotic — the
+        two engines agree to rounding, yet over ~50 steps a bag's trajectory can part
+        from the other engine's — and one fixed engine keeps the set the same on every
+        machine, with numba installed or not).
 
     Returns
     -------
@@ -216,7 +219,7 @@ def recorded_loop_problems(
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
-    cfg = MPCConfig() if config is None else config
+    cfg = MPCConfig(engine="numpy") if config is None else config
     out: list[MPCProblem] = []
     for name in objects:
         obj = catalogue()[name]
@@ -247,7 +250,8 @@ def run(quick: bool = False) -> str:
     Each sequence runs ``rounds`` times through each backend, in alternating passes
     (numpy engine, numba engine, reference, numpy engine, …) so that all see the same
     drift of the machine's load; each is reset at the start of its pass, so the fast
-    backend's warm starts are the closed loop's.  Each problem's time is its median over the rounds.  Both the wall clock and
+    backend's warm starts are the closed loop's.  Each problem's time is its median over
+    the rounds.  Both the wall clock and
     the CPU time of the calling thread are reported: on a loaded machine the wall clock
     of a 20 ms solve includes other processes' time slices, which flatters the fast
     backend; the CPU-time ratio is the fair one.  The recorded set is the harder one:
@@ -308,7 +312,10 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
                     u_seq[name].append(sol.u_seq)
                     iters[name].append(sol.iterations)
     bound = cfg.u_bound
-    ref_cost = [mpc_cost(p.x, p.J, p.targets, u, cfg) for p, u in zip(problems, u_seq["ref"])]
+    ref_cost = [
+        mpc_cost(p.x, p.J, p.targets, u, cfg)
+        for p, u in zip(problems, u_seq["ref"], strict=True)
+    ]
     active = [
         float(np.mean(np.isclose(np.abs(a), bound[None], rtol=0, atol=1e-12)))
         for a in u_seq["numpy"]
@@ -327,10 +334,8 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
     rows = []
     for name in ctrls:
         if name == "ref":
-            rows.append(
-                [labels[name], f"{1e3 * med['wall', name]:.3f}", f"{1e3 * med['cpu', name]:.3f}"]
-                + ["1", "1", "-", "-", "-"]
-            )
+            wall_ms, cpu_ms = f"{1e3 * med['wall', name]:.3f}", f"{1e3 * med['cpu', name]:.3f}"
+            rows.append([labels[name], wall_ms, cpu_ms, "1", "1", "-", "-", "-"])
             continue
         du = max(
             float(np.max(np.abs(a - b))) for a, b in zip(u_seq[name], u_seq["ref"], strict=True)
