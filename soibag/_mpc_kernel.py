@@ -194,33 +194,34 @@ def _n_table(Qg: FloatArray, QgT: FloatArray, iv: FloatArray, Nt: FloatArray) ->
                 Nt[j, jj, p] = Np[j, jj]
 
 
-def _drop_row(L: FloatArray, rows: IntArray, v: int, r: int) -> None:
-    """Remove row and column ``r`` of the matrix whose Cholesky factor is ``L[:v, :v]``.
+def _drop_row(U: FloatArray, rows: IntArray, v: int, r: int) -> None:
+    """Remove row and column ``r`` of the matrix ``UᵀU`` (``U = U[:v, :v]`` upper).
 
-    The rows below move up and the trailing block takes the rank-one update by the
-    removed column (``L33' L33'ᵀ = L33 L33ᵀ + l32 l32ᵀ``), O(v²).
+    The rows and columns after ``r`` move up and left, and the trailing block takes the
+    rank-one update by the removed row (``U33'ᵀU33' = U33ᵀU33 + u23 u23ᵀ``), O(v²).
     """
     m = v - r - 1
     x = np.empty(m)
     for t in range(m):
-        x[t] = L[r + 1 + t, r]
-    for i in range(r + 1, v):
-        for j in range(r):
-            L[i - 1, j] = L[i, j]
-        for j in range(r + 1, i + 1):
-            L[i - 1, j - 1] = L[i, j]
+        x[t] = U[r, r + 1 + t]
+    for i in range(r):  # rows above: drop column r
+        for j in range(r + 1, v):
+            U[i, j - 1] = U[i, j]
+    for i in range(r + 1, v):  # rows below: up one, left one
+        for j in range(i, v):
+            U[i - 1, j - 1] = U[i, j]
         rows[i - 1] = rows[i]
     for k in range(m):
         kk = r + k
-        lkk = L[kk, kk]
-        rr = math.sqrt(lkk * lkk + x[k] * x[k])
-        c = rr / lkk
-        sn = x[k] / lkk
-        L[kk, kk] = rr
+        ukk = U[kk, kk]
+        rr = math.sqrt(ukk * ukk + x[k] * x[k])
+        c = rr / ukk
+        sn = x[k] / ukk
+        U[kk, kk] = rr
         for i in range(k + 1, m):
-            ii = r + i
-            L[ii, kk] = (L[ii, kk] + sn * x[i]) / c
-            x[i] = c * x[i] - sn * L[ii, kk]
+            ui = (U[kk, r + i] + sn * x[i]) / c
+            U[kk, r + i] = ui
+            x[i] = c * x[i] - sn * ui
 
 
 def _schur_solve(
@@ -228,23 +229,24 @@ def _schur_solve(
     Nt: FloatArray,
     idx: IntArray,
     na: int,
-    L: FloatArray,
+    U: FloatArray,
     ist: IntArray,
     r: FloatArray,
     aux: FloatArray,
 ) -> bool:
-    """Solve ``(H⁻¹)_AA x = r`` in place (A = idx[:na]) by a Cholesky factor kept in ``L``.
+    """Solve ``(H⁻¹)_AA x = r`` in place (A = idx[:na]) by a Cholesky factor kept in ``U``.
 
     ``(H⁻¹)[(k, j), (k', j')] = Σ_p QQ[k, k', p] Nt[j, j', p]`` (``QQ[k, k', p] = Qa[k, p]
     Qa[k', p]``; ``Nt`` from _n_table), computed for the rows being factored only.
 
-    The factor of the previous call is updated rather than recomputed: the active set
-    changes by a few entries between face solves.  Its rows that left the set are
-    dropped (a rank-one update each, :func:`_drop_row`), ``idx`` is reordered to list
-    the kept rows first (``r`` and ``aux`` along with it: the face minimiser does not
-    depend on the order), and only the new rows are factored, by forward substitution.
-    The rows' indices are in ``ist[STATE_SIZE:]``, their count in ``ist[I_LVALID]`` (0
-    when ``Nt`` changes).  False when the matrix is not numerically positive definite.
+    The factor ``(H⁻¹)_AA = UᵀU`` (``U`` upper, so that the columns of ``Uᵀ`` are
+    contiguous rows) of the previous call is updated rather than recomputed: the active
+    set changes by a few entries between face solves.  Its rows that left the set are
+    dropped (a rank-one update each, :func:`_drop_row`), ``idx`` is reordered to list the
+    kept rows first (``r`` and ``aux`` along with it: the face minimiser does not depend
+    on the order), and only the new rows are factored, by substitution.  The rows'
+    indices are in ``ist[STATE_SIZE:]``, their count in ``ist[I_LVALID]`` (0 when ``Nt``
+    changes).  False when the matrix is not numerically positive definite.
     """
     rows = ist[STATE_SIZE:]
     h = Nt.shape[2]
@@ -255,7 +257,7 @@ def _schur_solve(
     v = ist[I_LVALID]
     for i in range(v - 1, -1, -1):
         if pos[rows[i]] < 0:
-            DROP_ROW(L, rows, v, i)
+            DROP_ROW(U, rows, v, i)
             v -= 1
     if v > 0:  # the kept rows first, in the factor's order
         order = np.empty(na, dtype=np.int64)
@@ -275,44 +277,38 @@ def _schur_solve(
             idx[a] = i2[order[a]]
             r[a] = r2[order[a]]
             aux[a] = a2[order[a]]
-    for i in range(v, na):
+    t = np.empty(n)
+    for i in range(v, na):  # new column i of U: Uᵀ U[:i, i] = M[:i, i]
         ki, ji = idx[i] // 12, idx[i] % 12
         for j in range(i + 1):
             kj, jj = idx[j] // 12, idx[j] % 12
             s0 = 0.0
             for p in range(h):
                 s0 += QQ[ki, kj, p] * Nt[ji, jj, p]
-            s1 = s2 = s3 = 0.0
-            q = 0
-            while q + 4 <= j:
-                s0 -= L[i, q] * L[j, q]
-                s1 -= L[i, q + 1] * L[j, q + 1]
-                s2 -= L[i, q + 2] * L[j, q + 2]
-                s3 -= L[i, q + 3] * L[j, q + 3]
-                q += 4
-            while q < j:
-                s0 -= L[i, q] * L[j, q]
-                q += 1
-            sv = (s0 + s1) + (s2 + s3)
-            if j < i:
-                L[i, j] = sv / L[j, j]
-            elif sv > 0.0:
-                L[i, i] = math.sqrt(sv)
-            else:
-                ist[I_LVALID] = i
-                return False
+            t[j] = s0
+        d = t[i]
+        for j in range(i):  # forward substitution, column-wise (contiguous rows of U)
+            u = t[j] / U[j, j]
+            U[j, i] = u
+            d -= u * u
+            for q in range(j + 1, i):
+                t[q] -= u * U[j, q]
+        if not d > 0.0:
+            ist[I_LVALID] = i
+            return False
+        U[i, i] = math.sqrt(d)
         rows[i] = idx[i]
     ist[I_LVALID] = na
-    for i in range(na):  # L t = r
-        sv = r[i]
-        for q in range(i):
-            sv -= L[i, q] * r[q]
-        r[i] = sv / L[i, i]
-    for i in range(na - 1, -1, -1):  # Lᵀ x = t
+    for j in range(na):  # Uᵀ t = r, column-wise
+        rj = r[j] / U[j, j]
+        r[j] = rj
+        for q in range(j + 1, na):
+            r[q] -= rj * U[j, q]
+    for i in range(na - 1, -1, -1):  # U x = t
         sv = r[i]
         for q in range(i + 1, na):
-            sv -= L[q, i] * r[q]
-        r[i] = sv / L[i, i]
+            sv -= U[i, q] * r[q]
+        r[i] = sv / U[i, i]
     return True
 
 

@@ -47,6 +47,23 @@ solution.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is formed on the way (
 ``H_FF`` when few entries are free).  At 120 variables a solve costs its ~60 numpy
 calls, not its flops, and is written for that.
 
+**Engines** of the fast backend (``MPCConfig.engine``, see :mod:`soibag.accel`):
+``"numpy"`` is the implementation above; ``"numba"`` (the default ``"auto"`` when numba,
+the ``fast`` extra, is installed) runs the same algorithm as loops compiled by numba
+(:mod:`soibag._mpc_kernel`): the same warm start, active-set iterations and decisions,
+KKT test and projected Newton fallback, so both give the same ``u`` to rounding (within
+~1e-12 on the closed loop's problems) with the same iteration counts.  Loops let it skip
+what the vectorised form must do wholesale: the entries of ``(H⁻¹)_AA`` come from a
+per-solve ``(12, 12, h)`` table, ``h`` products each, and only for the rows a face
+solve adds; its Cholesky factor is updated from one face solve to the next (a rank-one
+update per released bound, a substitution per new one) rather than refactored.  numba
+cannot read a clock, so the active-set phase (at most four face solves, bounded work) is
+one call and the time budget is checked before the projected Newton phase and between
+its iterations.  The kernels are compiled on the first solve (about 20–40 s once, then
+cached on disk by numba).  On the ``mpc`` benchmark the numba engine is about 4× faster
+than the numpy one on the closed loop's problems and 2–3× on the linear plant's (see
+``docs/api/mpc.md`` for the measured figures).
+
 ``"cvxpy"`` is the reference: the problem written literally with cvxpy Parameters (DPP,
 built once) and solved by Clarabel; it is the one to extend with constraints of your own
 (the ``constraints`` argument of :class:`ShapeMPC`).  Both give the same solution (see the

@@ -19,6 +19,13 @@ def _loop_sum(a: np.ndarray) -> float:
 _SUM = Kernel(_loop_sum)
 
 
+def _loop_sum_twice(a: np.ndarray) -> float:
+    return float(_SUM(a) + _SUM(a))  # another kernel, called by its module-level name
+
+
+_TWICE = Kernel(_loop_sum_twice)
+
+
 def test_engine_names() -> None:
     assert ENGINES == ("auto", "numpy", "numba")
     assert resolve_engine("numpy") == "numpy"
@@ -61,3 +68,12 @@ def test_compiled_kernel_matches_python() -> None:
     assert _SUM(x) == pytest.approx(_SUM.py_func(x), rel=1e-14)
     assert "compiled" in repr(_SUM) and "not" not in repr(_SUM)
     assert _SUM.compiled is _SUM.compiled  # compiled once
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba (the fast extra) is not installed")
+def test_kernel_calls_another_kernel_compiled() -> None:
+    x = np.random.default_rng(1).normal(size=31)
+    assert _TWICE(x) == pytest.approx(2.0 * _SUM.py_func(x), rel=1e-14)
+    assert _TWICE.py_func(x) == pytest.approx(_TWICE(x), rel=1e-15)
+    assert "compiled" in repr(_SUM) and "not" not in repr(_SUM)  # compiled on the way
+    assert _TWICE.py_func.__globals__["_SUM"] is _SUM  # the module itself is left alone
