@@ -72,6 +72,10 @@ NOT_FINITE, NOT_POSITIVE_DEFINITE = -1, -2
 #: iterations, projected Newton iterations and budget, a warm start exists, the
 #: projected Newton ``N`` table is built.
 I_HELD, I_ITER, I_PN_ITER, I_PN_BUDGET, I_HAS_PREV, I_NPN, I_LVALID = 0, 1, 2, 3, 4, 5, 6
+#: Slot of the kind of matrix the cached factor is of (:data:`SCHUR` or :data:`H_FF`).
+I_LKIND = 7
+#: The face matrices :func:`_face_solve` factors: ``(H⁻¹)_AA`` and ``H_FF``.
+SCHUR, H_FF = 0, 1
 #: Length of the integer state's header; the flat indices of the rows of the cached
 #: Cholesky factor of ``(H⁻¹)_AA`` follow it (``12 h`` slots).
 STATE_SIZE = 8
@@ -224,9 +228,12 @@ def _drop_row(U: FloatArray, rows: IntArray, v: int, r: int) -> None:
             x[i] = c * x[i] - sn * ui
 
 
-def _schur_solve(
+def _face_solve(
+    kind: int,
     QQ: FloatArray,
     Nt: FloatArray,
+    At: FloatArray,
+    G: FloatArray,
     idx: IntArray,
     na: int,
     U: FloatArray,
@@ -234,18 +241,21 @@ def _schur_solve(
     r: FloatArray,
     aux: FloatArray,
 ) -> bool:
-    """Solve ``(H⁻¹)_AA x = r`` in place (A = idx[:na]) by a Cholesky factor kept in ``U``.
+    """Solve ``M x = r`` in place for a face matrix M on idx[:na], by a kept Cholesky factor.
 
-    ``(H⁻¹)[(k, j), (k', j')] = Σ_p QQ[k, k', p] Nt[j, j', p]`` (``QQ[k, k', p] = Qa[k, p]
-    Qa[k', p]``; ``Nt`` from _n_table), computed for the rows being factored only.
+    ``kind`` :data:`SCHUR`: ``M = (H⁻¹)_AA`` with ``(H⁻¹)[(k, j), (k', j')] = Σ_p QQ[k,
+    k', p] Nt[j, j', p]`` (``QQ[k, k', p] = Qa[k, p] Qa[k', p]``; ``Nt`` from
+    _n_table); :data:`H_FF`: ``M = H_FF`` with entries ``Ã[k, k'] Ĝ[j, j'] + δ``.  Entries
+    are computed for the rows being factored only.
 
-    The factor ``(H⁻¹)_AA = UᵀU`` (``U`` upper, so that the columns of ``Uᵀ`` are
-    contiguous rows) of the previous call is updated rather than recomputed: the active
-    set changes by a few entries between face solves.  Its rows that left the set are
-    dropped (a rank-one update each, :func:`_drop_row`), ``idx`` is reordered to list the
+    The factor ``M = UᵀU`` (``U`` upper, so that the columns of ``Uᵀ`` are contiguous
+    rows) of the previous call is updated rather than recomputed when it is of the same
+    kind: the set changes by a few entries between face solves.  Its rows that left the
+    set are dropped (a rank-one update each, :func:`_drop_row`; or, when that costs
+    more, the rows from the first of them on are refactored), ``idx`` is reordered to list the
     kept rows first (``r`` and ``aux`` along with it: the face minimiser does not depend
     on the order), and only the new rows are factored, by substitution.  The rows'
-    indices are in ``ist[STATE_SIZE:]``, their count in ``ist[I_LVALID]`` (0 when ``Nt``
+    indices are in ``ist[STATE_SIZE:]``, their count in ``ist[I_LVALID]`` (0 when ``Ĝ``
     changes).  False when the matrix is not numerically positive definite.
     """
     rows = ist[STATE_SIZE:]
@@ -254,11 +264,25 @@ def _schur_solve(
     pos = np.full(n, -1, dtype=np.int64)
     for a in range(na):
         pos[idx[a]] = a
-    v = ist[I_LVALID]
+    v = ist[I_LVALID] if ist[I_LKIND] == kind else 0
+    ist[I_LKIND] = kind
+    # drop the rows that left (O(v²) each) unless refactoring the rows after the first of
+    # them (the prefix before it stays) costs less
+    cost_drop = 0.0
+    first = v
+    kept = v
     for i in range(v - 1, -1, -1):
         if pos[rows[i]] < 0:
-            DROP_ROW(U, rows, v, i)
-            v -= 1
+            cost_drop += float(kept - i - 1) ** 2
+            kept -= 1
+            first = i
+    if cost_drop * 12.0 <= float(kept) ** 3 - float(first) ** 3:
+        for i in range(v - 1, -1, -1):
+            if pos[rows[i]] < 0:
+                DROP_ROW(U, rows, v, i)
+                v -= 1
+    else:
+        v = first
     if v > 0:  # the kept rows first, in the factor's order
         order = np.empty(na, dtype=np.int64)
         used = np.zeros(na, dtype=np.bool_)
@@ -280,12 +304,17 @@ def _schur_solve(
     t = np.empty(n)
     for i in range(v, na):  # new column i of U: Uᵀ U[:i, i] = M[:i, i]
         ki, ji = idx[i] // 12, idx[i] % 12
-        for j in range(i + 1):
-            kj, jj = idx[j] // 12, idx[j] % 12
-            s0 = 0.0
-            for p in range(h):
-                s0 += QQ[ki, kj, p] * Nt[ji, jj, p]
-            t[j] = s0
+        if kind == SCHUR:
+            for j in range(i + 1):
+                kj, jj = idx[j] // 12, idx[j] % 12
+                s0 = 0.0
+                for p in range(h):
+                    s0 += QQ[ki, kj, p] * Nt[ji, jj, p]
+                t[j] = s0
+        else:
+            for j in range(i + 1):
+                t[j] = At[ki, idx[j] // 12] * G[ji, idx[j] % 12]
+            t[i] += 1.0
         d = t[i]
         for j in range(i):  # forward substitution, column-wise (contiguous rows of U)
             u = t[j] / U[j, j]
@@ -309,54 +338,6 @@ def _schur_solve(
         for q in range(i + 1, na):
             sv -= U[i, q] * r[q]
         r[i] = sv / U[i, i]
-    return True
-
-
-def _chol_solve(M: FloatArray, r: FloatArray, na: int) -> bool:
-    """Solve M x = r in place (r becomes x) by Cholesky; False when M is not PD."""
-    # M = UᵀU with U in the upper triangle, right-looking (row updates, vectorisable)
-    for j in range(na):
-        d = M[j, j]
-        if not d > 0.0:
-            return False
-        d = math.sqrt(d)
-        M[j, j] = d
-        for i in range(j + 1, na):
-            M[j, i] /= d
-        for i in range(j + 1, na):
-            f = M[j, i]
-            for c in range(i, na):
-                M[i, c] -= f * M[j, c]
-    for i in range(na):  # Uᵀ t = r
-        s = r[i]
-        for p in range(i):
-            s -= M[p, i] * r[p]
-        r[i] = s / M[i, i]
-    for i in range(na - 1, -1, -1):  # U x = t
-        s = r[i]
-        for p in range(i + 1, na):
-            s -= M[i, p] * r[p]
-        r[i] = s / M[i, i]
-    return True
-
-
-def _face_hff(
-    At: FloatArray, G: FloatArray, free: IntArray, nf: int, rhs: FloatArray, out: FloatArray
-) -> bool:
-    """out[free] = H_FF⁻¹ rhs[:nf] with H_FF = Ã[k, k'] Ĝ[j, j'] + δ; False when not PD."""
-    m = G.shape[0]
-    Hff = np.empty((nf, nf))
-    for a in range(nf):
-        ka, ja = free[a] // m, free[a] % m
-        for b in range(nf):
-            kb, jb = free[b] // m, free[b] % m
-            Hff[a, b] = At[ka, kb] * G[ja, jb]
-        Hff[a, a] += 1.0
-    r = rhs[:nf].copy()
-    if not CHOL_SOLVE(Hff, r, nf):
-        return False
-    for a in range(nf):
-        out[free[a]] = r[a]
     return True
 
 
@@ -420,10 +401,8 @@ MUL12 = Kernel(_mul12)
 TWO_SIDED = Kernel(_two_sided)
 MATVEC = Kernel(_matvec)
 N_TABLE = Kernel(_n_table)
-CHOL_SOLVE = Kernel(_chol_solve)
-SCHUR_SOLVE = Kernel(_schur_solve)
+FACE_SOLVE = Kernel(_face_solve)
 DROP_ROW = Kernel(_drop_row)
-FACE_HFF = Kernel(_face_hff)
 FINISH = Kernel(_finish)
 HOLD_FROM = Kernel(_hold_from)
 VIEWS = Kernel(_views)
@@ -557,7 +536,7 @@ def _solve(
     tol2 = fpar[0] * max(scale, 1e-300)
     tol2 *= tol2
     # --- the primal–dual active-set phase from the previous held bounds
-    ist[I_LVALID] = 0  # (a new H⁻¹: no factor rows to keep)
+    ist[I_LVALID] = 0  # (a new Ĝ: no factor rows to keep)
     na = ist[I_HELD] if (ipar[1] and ist[I_HELD] >= 0) else 0
     idx = held
     n_ready = False
@@ -588,7 +567,7 @@ def _solve(
                 n_ready = True
             for a in range(na):
                 lam[a] = bv[a] - zf[idx[a]]
-            if not SCHUR_SOLVE(QQ, K, idx, na, L, ist, lam, bv):
+            if not FACE_SOLVE(SCHUR, QQ, K, At, G, idx, na, L, ist, lam, bv):
                 break
             for i in range(n):
                 Lf[i] = 0.0
@@ -620,11 +599,10 @@ def _solve(
                 rhs = np.empty(nf)
                 for a in range(nf):
                     rhs[a] = -(Wf[free[a]] + Qf[free[a]])
-                zt = zc.copy()
-                if not FACE_HFF(At, G, free, nf, rhs, zt):
+                if not FACE_SOLVE(H_FF, QQ, K, At, G, free, nf, L, ist, rhs, np.empty(nf)):
                     break
-                for i in range(n):
-                    zc[i] = zt[i]
+                for a in range(nf):
+                    zc[free[a]] = rhs[a]
             MATVEC(At, G, Z2, W, tmp)
             for a in range(na):
                 lam[a] = Wf[idx[a]] + Qf[idx[a]]
@@ -822,7 +800,7 @@ def _newton(
         mu = np.empty(na)
         for a in range(na):
             mu[a] = Hrf[acts[a]]
-        if not SCHUR_SOLVE(QQ, K, acts, na, L, ist, mu, np.empty(na)):
+        if not FACE_SOLVE(SCHUR, QQ, K, At, G, acts, na, L, ist, mu, np.empty(na)):
             return NOT_POSITIVE_DEFINITE
         Mu = np.zeros((h, m))
         Muf = Mu.reshape(n)
@@ -839,8 +817,10 @@ def _newton(
         rhs = np.empty(nf)
         for a in range(nf):
             rhs[a] = Rf[free[a]]
-        if not FACE_HFF(At, G, free, nf, rhs, d):
+        if not FACE_SOLVE(H_FF, QQ, K, At, G, free, nf, L, ist, rhs, np.empty(nf)):
             return NOT_POSITIVE_DEFINITE
+        for a in range(nf):
+            d[free[a]] = rhs[a]
     # steepest descent on the held bounds; Armijo along the projection arc
     gg = 0.0
     for i in range(n):
