@@ -6,11 +6,12 @@ robot's computer must do per frame once the camera has delivered it: perception,
 the Jacobian update and the controller (the simulated camera's render and the simulator's
 step are reported beside it but are the plant, not the controller).  The reference beside
 it is the same loop with the MPC solved by its cvxpy/Clarabel reference backend, which a
-user would otherwise write.
+user would otherwise write; the fast backend runs on both its engines (numba, numpy).
 """
 
 from __future__ import annotations
 
+from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table
 from soibag.objects import catalogue
 from soibag.pipeline import BaggingReport, BaggingTask, run_bagging
@@ -23,7 +24,7 @@ BUDGET_MS = 8.0
 _STAGES = ("perception", "tracking", "jacobian", "control")
 
 
-def _run(name: str, seed: int, backend: str) -> BaggingReport:
+def _run(name: str, seed: int, backend: str, engine: str = "auto") -> BaggingReport:
     obj = catalogue()[name]
     sim = BagRimSim(**bagging_start(obj, 1000 + seed))
     return run_bagging(
@@ -31,7 +32,7 @@ def _run(name: str, seed: int, backend: str) -> BaggingReport:
         SimDepthCamera(sim, rng=seed),
         BaggingTask(obj, 0.68),
         controller="mpc",
-        controller_options={"backend": backend},
+        controller_options={"backend": backend, "engine": engine},
         rng=seed,
     )
 
@@ -48,14 +49,19 @@ def run(quick: bool = False) -> str:
     -------
     str
         A Markdown table of the median and 95th-percentile time of each stage and of the
-        cycle (perception + tracking + Jacobian + control), in ms, and the ratio.
+        cycle (perception + tracking + Jacobian + control), in ms, and the ratio, for
+        the fast MPC backend on each engine (numba first when installed, then numpy) and
+        the reference.  The runs are separate closed loops: the engines agree to
+        rounding, but the loop is chaotic, so their step counts may differ.
     """
     names = ("coffee_box",) if quick else ("coffee_box", "grapefruit")
     rows = []
+    engines = ["numba", "numpy"] if numba_available() else ["numpy"]
     for name in names:
-        fast = _run(name, 0, "fast")
-        ref = _run(name, 0, "cvxpy")
-        for label, rep in (("fast", fast), ("cvxpy", ref)):
+        runs = [(f"fast, {e}", _run(name, 0, "fast", e)) for e in engines]
+        fast = runs[0][1]
+        ref = _run(name, 0, "cvxpy", "numpy")
+        for label, rep in (*runs, ("cvxpy", ref)):
             t, p = rep.timings, rep.timings_p95
             cyc, cyc95 = t["cycle"], p["cycle"]
             rows.append(
@@ -72,7 +78,8 @@ def run(quick: bool = False) -> str:
                 ]
             )
         ratio = ref.timings["cycle"] / fast.timings["cycle"]
-        rows.append([name, "ratio cvxpy/fast", "", "", "", "", "", f"{ratio:.1f}", "", "", "", ""])
+        label = f"ratio cvxpy / fast, {engines[0]}"
+        rows.append([name, label, "", "", "", "", "", f"{ratio:.1f}", "", "", "", ""])
     head = (
         "full cycle per frame (median ms; p95 of the cycle; budget 8 ms = one CR5 feedback "
         "period); render/sim: the simulated camera and plant, not part of the cycle"
