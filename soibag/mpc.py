@@ -1229,11 +1229,19 @@ class ShapeMPC:
         st = self._compiled
         if st is None:
             st = self._compiled = _CompiledState(self)
-        if not J.flags.c_contiguous:
-            J = np.ascontiguousarray(J)
+        # one memory layout for the kernels (C order, writable): numba compiles a kernel
+        # anew for each layout it meets, which must not happen inside a timed solve
+        flags = J.flags
+        if not (flags.c_contiguous and flags.writeable):
+            J = np.array(J, order="C")
+        xf, Tf = x.reshape(-1), T.reshape(h, -1)
+        if not xf.flags.writeable:
+            xf = xf.copy()
+        if not Tf.flags.writeable:
+            Tf = Tf.copy()
         U = np.empty((h, 12))
         pred = np.empty((h, 3 * self.n_x))
-        args = (*st.tables, x.reshape(-1), J, T.reshape(h, -1), st.ws, st.ist, st.held, st.prev)
+        args = (*st.tables, xf, J, Tf, st.ws, st.ist, st.held, st.prev)
         t_end = time.perf_counter() + cfg.time_limit
         code = kernel.SOLVE_KERNEL(*args, U, pred)
         if code == kernel.NOT_FINITE:
