@@ -61,8 +61,8 @@ cannot read a clock, so the active-set phase (at most four face solves, bounded 
 one call and the time budget is checked before the projected Newton phase and between
 its iterations.  The kernels are compiled on the first solve (about 20–40 s once, then
 cached on disk by numba).  On the ``mpc`` benchmark the numba engine is about 4× faster
-than the numpy one on the closed loop's problems and 2–3× on the linear plant's (see
-``docs/api/mpc.md`` for the measured figures).
+than the numpy one on the closed loop's problems and 2× on the linear plant's, where a
+solve is mostly fixed costs (see ``docs/api/mpc.md`` for the measured figures).
 
 ``"cvxpy"`` is the reference: the problem written literally with cvxpy Parameters (DPP,
 built once) and solved by Clarabel; it is the one to extend with constraints of your own

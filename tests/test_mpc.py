@@ -728,6 +728,18 @@ def test_numba_engine_takes_any_memory_layout_and_keeps_its_budgets() -> None:
     got = ShapeMPC(n_x, cfg, engine="numba").solve(x, wide[:, ::2], targets)
     np.testing.assert_allclose(got.u_seq, want.u_seq, rtol=0, atol=1e-12)
     assert want.iterations > 1  # the case needs more than the first face solve
+    # read-only inputs (the loop's Jacobian is one) run the kernels compiled for the
+    # writable layout: no compile inside a timed solve, so no spent time budget
+    from soibag import _mpc_kernel
+
+    frozen = [a.copy() for a in (x, J, targets)]
+    for a in frozen:
+        a.flags.writeable = False
+    n_sigs = len(_mpc_kernel.SOLVE_KERNEL.compiled.signatures)
+    got = ShapeMPC(n_x, cfg, engine="numba").solve(*frozen)
+    assert got.status == "optimal" and got.iterations == want.iterations
+    np.testing.assert_allclose(got.u_seq, want.u_seq, rtol=0, atol=1e-12)
+    assert len(_mpc_kernel.SOLVE_KERNEL.compiled.signatures) == n_sigs
     slow = ShapeMPC(n_x, cfg, engine="numba", time_limit=1e-9, warm_start=False)
     sol = slow.solve(x, J, targets)
     assert sol.status == "time_limit" and not sol.success
