@@ -226,7 +226,8 @@ class MPCConfig:
         object.__setattr__(self, "tol", tol)
         if not isinstance(self.warm_start, bool):
             raise TypeError(f"warm_start must be a bool, got {type(self.warm_start).__name__}")
-        resolve_engine(self.engine, "engine")
+        if self.engine != "auto":  # ("auto" is resolved by ShapeMPC: no numba import here)
+            resolve_engine(self.engine, "engine")
 
     def _bound(self) -> FloatArray:
         return as_command_bound(self.u_max)
