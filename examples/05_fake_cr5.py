@@ -45,10 +45,9 @@ from soibag.hardware.cr5 import CR5Client, DualCR5
 from soibag.hardware.cr5_server import FakeCR5Server
 from soibag.hardware.safety import SafetyLimits
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, run_bagging
+from soibag.pipeline import BaggingTask, prepare_engines, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
-from soibag.pipeline import prepare_engines
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:

@@ -109,6 +109,7 @@ __all__ = [
     "ShapeMPC",
     "box_qp",
     "mpc_cost",
+    "prepare_engine",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -899,9 +900,12 @@ class ShapeMPC:
         self._prev: FloatArray | None = None
         self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
-        # the compiled engine's tables and state (built on its first solve)
+        # the compiled engine's tables and state, built (and its kernels compiled or loaded
+        # from numba's cache) here rather than inside the first, timed solve
         self._engine = resolve_engine(config.engine, "engine")
         self._compiled: _CompiledState | None = None
+        if config.backend == "fast" and self._engine == "numba":
+            self._compiled = _CompiledState(self)
 
     def _overflow_free_limit(self) -> float:
         """The ``s = ‖x‖² + ‖Ĵ‖²_F + ‖targets‖²`` below which the fast solve cannot overflow.
@@ -1349,3 +1353,36 @@ class ShapeMPC:
         # the interior-point answer sits within ~1e-9 of the box: clip so it holds exactly
         U = np.clip(np.asarray(p.u.value, dtype=np.float64), -self._umax, self._umax)
         return U, status, iterations
+
+
+def prepare_engine(engine: str = "auto") -> float:
+    """Compile (or load from numba's disk cache) the fast backend's numba kernels now.
+
+    A :class:`ShapeMPC` on the numba engine does this when it is built; call this earlier
+    when the delay would hurt — numba holds Python's GIL while it compiles (tens of seconds
+    on the very first use) or loads its cache (under a second), which a thread with a
+    deadline (a robot's feedback reader) sees as a stall.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}, optional
+        As :attr:`MPCConfig.engine`; nothing is done (and numba is not imported) when it
+        resolves to ``"numpy"``.
+
+    Returns
+    -------
+    float
+        Seconds spent (0 when there was nothing to do).
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
+    ModuleNotFoundError
+        ``engine="numba"`` and numba is not installed.
+    """
+    if resolve_engine(engine, "engine") != "numba":
+        return 0.0
+    t0 = time.perf_counter()
+    ShapeMPC(3, MPCConfig(horizon=1, engine="numba"))
+    return time.perf_counter() - t0

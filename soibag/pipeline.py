@@ -54,11 +54,14 @@ from soibag.frames import align_ring, ring_alignment
 from soibag.geometry import points_in_polygon
 from soibag.hardware.protocols import DepthCamera, DualArm, RGBDFrame
 from soibag.hardware.safety import SafetyLimits, saturate
+from soibag.mpc import prepare_engine as prepare_mpc
 from soibag.objects import BaggableObject
 from soibag.perception import DEFAULT_TUBE_RADIUS, rim_cloud
 from soibag.planning import PlannerConfig, SOIPlan, plan_soi_path
 from soibag.scene import Scene
-from soibag.spr_gmm import SPRTracker
+from soibag.spr_gmm import SPRConfig, SPRTracker
+from soibag.spr_gmm import prepare_engine as prepare_tracker
+from soibag.stable_projection import prepare_engine as prepare_projection
 
 __all__ = [
     "STAGES",
@@ -74,6 +77,7 @@ __all__ = [
     "keep_tools_clear",
     "points_in_polygon",
     "polygon_distance",
+    "prepare_engines",
     "rim_penetration",
     "rim_stretch",
     "run_bagging",
@@ -163,6 +167,37 @@ class BaggingTask:
         """The scene the planner avoids: ``scene``, or ``Scene(obj)``."""
         return self.scene if self.scene is not None else Scene(self.obj)
 
+
+
+def prepare_engines(engine: str = "auto") -> float:
+    """Compile (or load from numba's disk cache) every compiled kernel the loop uses, now.
+
+    The loop's projection (planner), tracker and MPC have numba engines (the ``fast``
+    extra, :mod:`soibag.accel`).  Each compiles its kernels before its own time budget
+    starts (a :class:`BaggingController` readies all three when it is built), but numba
+    holds Python's GIL while it compiles (tens of seconds on the very first use, once;
+    cached on disk after that) or loads the cache (about a second): a thread with a
+    deadline in the same process — a robot's feedback reader, the drivers' watchdog —
+    sees that as a stall.  A robot stack calls this before it connects the arms.
+
+    Parameters
+    ----------
+    engine : {"auto", "numpy", "numba"}, optional
+        Which engine to ready (``"numpy"``: nothing to do, numba is not imported).
+
+    Returns
+    -------
+    float
+        Seconds spent.
+
+    Raises
+    ------
+    ValueError
+        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
+    ModuleNotFoundError
+        ``engine="numba"`` and numba is not installed.
+    """
+    return prepare_projection(engine) + prepare_tracker(engine) + prepare_mpc(engine)
 
 @dataclass(frozen=True, repr=False)
 class LoopConfig:
@@ -273,6 +308,9 @@ class LoopConfig:
         ``plan_soi_path``'s planner.
     planner_config : PlannerConfig, optional
         ``plan_soi_path``'s settings.
+    tracker_config : SPRConfig, optional
+        The rim tracker's settings (:class:`~soibag.spr_gmm.SPRTracker`), among them its
+        engine (``"auto"``: compiled by numba when installed).
     """
 
     limits: SafetyLimits | None = None
@@ -302,6 +340,7 @@ class LoopConfig:
     realign_targets: bool = True
     planner: str = "cbirrt"
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
+    tracker_config: SPRConfig = field(default_factory=SPRConfig)
 
     __repr__ = summary_repr
 
@@ -311,6 +350,10 @@ class LoopConfig:
         if not isinstance(self.planner_config, PlannerConfig):
             raise TypeError(
                 f"planner_config must be a PlannerConfig, got {type(self.planner_config).__name__}"
+            )
+        if not isinstance(self.tracker_config, SPRConfig):
+            raise TypeError(
+                f"tracker_config must be an SPRConfig, got {type(self.tracker_config).__name__}"
             )
         for name in (
             "waypoint_tol",
@@ -853,7 +896,11 @@ class BaggingController:
         self.horizon = _horizon(self.controller)
         self.follows_path = bool(getattr(self.controller, "follows_path", True))
         self._rng = as_rng(rng)
-        self.tracker = SPRTracker(task.n_x, perimeter=task.perimeter)
+        self.tracker = SPRTracker(
+            task.n_x, self.config.tracker_config, perimeter=task.perimeter
+        )
+        # the planner's compiled engine too is readied here, before any frame is taken
+        prepare_projection(self.config.planner_config.projection.engine)
         self.jacobian: BroydenJacobian | None = None
         self.soi: BaggingSOI | None = None
         self.plan_result: SOIPlan | None = None

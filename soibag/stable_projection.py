@@ -1651,7 +1651,7 @@ class _Solved:
     message: str
 
 
-def prepare_engine(engine: str = "auto") -> str:
+def prepare_engine(engine: str = "auto") -> float:
     """Resolve :func:`project_stable`'s engine and get the numba engine's kernels ready.
 
     The first use of ``engine="numba"`` in a process compiles its kernels (a few tens of
@@ -1669,8 +1669,9 @@ def prepare_engine(engine: str = "auto") -> str:
 
     Returns
     -------
-    str
-        The engine that runs: ``"numpy"`` or ``"numba"``.
+    float
+        Seconds spent (0 when there was nothing to do: the engine resolves to
+        ``"numpy"``, or it is prepared already).
 
     Raises
     ------
@@ -1679,10 +1680,11 @@ def prepare_engine(engine: str = "auto") -> str:
     ModuleNotFoundError
         ``engine="numba"`` without numba installed.
     """
-    eng = resolve_engine(engine)
-    if eng == "numba":
-        _compile_numba_engine()
-    return eng
+    if resolve_engine(engine) != "numba":
+        return 0.0
+    t0 = time.perf_counter()
+    _compile_numba_engine()
+    return time.perf_counter() - t0
 
 
 @functools.cache
@@ -1853,7 +1855,9 @@ def project_stable(
     ModuleNotFoundError
         ``engine="numba"`` without numba installed.
     """
-    eng = prepare_engine(engine)  # (compiles once per process, before the clock starts)
+    eng = resolve_engine(engine)
+    if eng == "numba":
+        _compile_numba_engine()  # (once per process, before the clock starts)
     t_start = time.perf_counter()
     if check:
         xa = check_ring(x, "x", min_points=3)

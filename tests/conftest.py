@@ -13,7 +13,7 @@ def _compiled_engines_ready() -> None:
     a deadline (hypothesis) or a timed loop that would count against the test.
     """
     from soibag.accel import numba_available
-    from soibag.stable_projection import prepare_engine
+    from soibag.pipeline import prepare_engines
 
     if numba_available():
-        prepare_engine("numba")
+        prepare_engines("numba")
