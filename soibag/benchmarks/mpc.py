@@ -204,10 +204,10 @@ def recorded_loop_problems(
         Catalogue objects; each is bagged once from the ``closed_loop`` kernel's first
         hard start (``bagging_start(obj, 1000)``, camera and loop seed 0).
     config : MPCConfig, optional
-        The loop's MPC (default ``MPCConfig(engine="numpy")``: the loop is chaotic — the
-        two engines agree to rounding, yet over ~50 steps a bag's trajectory can part
-        from the other engine's — and one fixed engine keeps the set the same on every
-        machine, with numba installed or not).
+        The loop's MPC (default ``MPCConfig(engine="numpy")``).  The loop's projection
+        and tracker run on their numpy engines too: the loop is chaotic — engines that
+        agree to rounding still part the trajectories of a bag after some tens of steps —
+        and fixed engines keep the set the same on every machine, numba installed or not.
 
     Returns
     -------
@@ -215,18 +215,26 @@ def recorded_loop_problems(
         Every solve of every run, in order (``n_x = 32``, the task's default).
     """
     from soibag.objects import catalogue
-    from soibag.pipeline import BaggingTask, run_bagging
+    from soibag.pipeline import BaggingTask, LoopConfig, run_bagging
+    from soibag.planning import PlannerConfig, ProjectionConfig
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
+    from soibag.spr_gmm import SPRConfig
 
     cfg = MPCConfig(engine="numpy") if config is None else config
+    numpy_loop = LoopConfig(
+        planner_config=PlannerConfig(projection=ProjectionConfig(engine="numpy")),
+        tracker_config=SPRConfig(engine="numpy"),
+    )
     out: list[MPCProblem] = []
     for name in objects:
         obj = catalogue()[name]
         task = BaggingTask(obj, PERIMETER)
         rec = _RecordingMPC(task.n_x, cfg)
         sim = BagRimSim(**bagging_start(obj, 1000))
-        run_bagging(sim, SimDepthCamera(sim, rng=0), task, controller=rec, rng=0)
+        run_bagging(
+            sim, SimDepthCamera(sim, rng=0), task, controller=rec, config=numpy_loop, rng=0
+        )
         out.extend(rec.problems)
     return out
 
