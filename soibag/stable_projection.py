@@ -117,7 +117,11 @@ moved between 119 and 223 ms with the load; the numpy engine 92–140×), with t
 iterations and the same ``J2`` (at most 1.0021× the better reference's, median 1.0007×)
 and no C4/C5 failure.  In the run at 0.271 ms (823×): 0.287 ms on the realistic rims of
 32 keypoints and 0.413 ms at 64; 0.26 ms warm-started and 0.21 ms cold on the planner's
-1 cm steps.  What is left is Python around the kernels (validation, the eigenproblem,
+1 cm steps.  On the machine alone (load average below 1, after the helpers had stopped),
+one run: numba 0.170 ms median at ``n_x = 30`` against the numpy engine's 0.872 ms and
+SLSQP's 101.6 ms — 599× (1859× the converged SLSQP), ``J2`` at most 1.0021× the better
+reference's; 0.161 ms at 32 realistic keypoints, 0.304 ms at 64.  What is left is Python
+around the kernels (validation, the eigenproblem,
 about five kernel calls, the ``Ellipse3D`` and the result object) and the kernels' own
 work (~10 µs for the start, ~15 µs per iteration under that load).
 """
