@@ -1232,8 +1232,8 @@ class ShapeMPC:
         cfg = self._config
         h = cfg.horizon
         st = self._compiled
-        if st is None:
-            st = self._compiled = _CompiledState(self)
+        if st is None:  # (built in __init__ for the fast backend on the numba engine)
+            raise RuntimeError("the compiled engine's state was not built")
         # one memory layout for the kernels (C order, writable): numba compiles a kernel
         # anew for each layout it meets, which must not happen inside a timed solve
         flags = J.flags
