@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
-from soibag._validate import as_rng, check_int, check_positive, check_vector
+from soibag._validate import as_rng, check_int, check_points, check_positive, check_vector
 from soibag.broyden import BroydenJacobian, probe_jacobian
 from soibag.control import ShapeController, make_controller
 from soibag.ellipse_fit import BaggingSOI, bagging_soi
@@ -241,6 +241,12 @@ class LoopConfig:
     max_stretch : float, optional
         Largest rim stretch ``L/ω − 1`` of the tracked polygon allowed at any step
         (see :func:`rim_stretch` and :func:`judge_bagging`).
+    path_step : float, optional
+        Spacing, m (mean keypoint distance), of the targets a path-following controller
+        gets along ``G`` (:func:`paced_targets`): what one command should move the rim.
+        Keep it below what one command can (the MPC's default ``u_max`` is 5 mm per
+        axis): a path that runs ahead of the commands' bound is chased with the other
+        degrees of freedom.
     encircle_fraction : float or None, optional
         The rim may rise past the pre-bagging stage's end ``x†`` (the object's bottom
         plane) only once its horizontal projection encircles the bottom outline with
@@ -263,6 +269,16 @@ class LoopConfig:
         ``None`` turns the gate off.
     encircle_clearance : float, optional
         See ``encircle_fraction``.
+    max_gate_closures : int, optional
+        Times the gate may close again (a vertex left the rim after it had opened) before
+        the rim stops being asked for ``x†``'s shape above the gate: from then on every
+        waypoint past the gate's ceiling, ``x*`` among them, is the rim as it was tracked
+        when the gate last opened (its shape and horizontal place, which encircled the
+        outline), moved vertically to that waypoint's mean height.  A planned ellipse the
+        held rim cannot take is matched in the least-squares sense, and around an outline
+        with a sharp vertex that compromise can pull the grasps apart and narrow the rim
+        past the vertex at every release: a limit cycle on the gate that neither rises nor
+        stalls.  After as many closures again the run ends.
     max_reprobes : int, optional
         Times in a run the Jacobian estimate may be re-learned by probing
         (:func:`~soibag.broyden.probe_jacobian` again, from the current pose) when it has
@@ -324,8 +340,10 @@ class LoopConfig:
     penetration_tol: float = 0.005
     tool_clearance: float = 0.01
     max_stretch: float = 0.10
+    path_step: float = 0.004
     encircle_fraction: float | None = 0.1
     encircle_clearance: float = 0.01
+    max_gate_closures: int = 3
     max_reprobes: int = 3
     min_agreement: float = 0.25
     enclose_margin: float = 0.003
@@ -357,6 +375,7 @@ class LoopConfig:
             )
         for name in (
             "waypoint_tol",
+            "path_step",
             "replan_distance",
             "goal_tol",
             "stall_improvement",
@@ -393,7 +412,7 @@ class LoopConfig:
         gain = check_positive(self.broyden_gain, "broyden_gain")
         if gain > 1.0:
             raise ValueError(f"broyden_gain must be in (0, 1], got {gain}")
-        for name in ("lookahead", "stall_steps"):
+        for name in ("lookahead", "stall_steps", "max_gate_closures"):
             object.__setattr__(self, name, check_int(getattr(self, name), name, minimum=1))
         for name in ("max_replans", "max_reprobes"):
             object.__setattr__(self, name, check_int(getattr(self, name), name, minimum=0))
@@ -805,6 +824,68 @@ def keep_tools_clear(
     return du
 
 
+def paced_targets(path: ArrayLike, x: ArrayLike, step: float, horizon: int) -> FloatArray:
+    """The next ``horizon`` targets along a path of rim shapes, ``step`` apart.
+
+    The path is the polyline through its shapes, each segment interpolated keypoint by
+    keypoint, its length measured as the mean keypoint distance.  The targets start from
+    the rim's place on the path (the point of the polyline nearest ``x`` in the sum of
+    squared keypoint distances) and lie ``step, 2 step, …`` further along; past the end
+    they are the last shape.  A path whose shapes lie further apart than a command can
+    move the rim asks for more than the bounded commands can give at every step of the
+    horizon, and the controller then spends its other degrees of freedom on the deficit
+    (a rim raised no faster than its bound is also stretched to lift its sagging parts).
+
+    Parameters
+    ----------
+    path : array_like, shape (K, n_x, 3)
+        Rim shapes in order, the first the current waypoint, m (``K >= 1``).
+    x : array_like, shape (n_x, 3)
+        The tracked rim, m.
+    step : float
+        Spacing of the targets along the path, m (mean keypoint distance, > 0).
+    horizon : int
+        Number of targets (>= 1).
+
+    Returns
+    -------
+    ndarray, shape (horizon, n_x, 3)
+        The targets, m.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, non-finite values, a non-positive ``step`` or ``horizon``.
+    """
+    P = np.asarray(path, dtype=np.float64)
+    if P.ndim != 3 or P.shape[0] < 1 or P.shape[2] != 3:
+        raise ValueError(f"path must have shape (K, n_x, 3) with K >= 1, got {P.shape}")
+    xr = check_points(x, "x")
+    if xr.shape != P.shape[1:]:
+        raise ValueError(f"x must have shape {P.shape[1:]}, got {xr.shape}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError("path holds NaN or infinite values")
+    step = check_positive(step, "step")
+    horizon = check_int(horizon, "horizon", minimum=1)
+    if P.shape[0] == 1:
+        return np.repeat(P, horizon, axis=0)
+    seg = np.diff(P, axis=0)  # (K-1, n, 3)
+    length = np.linalg.norm(seg, axis=2).mean(axis=1)  # (K-1,)
+    s_end = np.concatenate([[0.0], np.cumsum(length)])
+    # the nearest point of each segment to x, then the nearest of those
+    D = seg.reshape(seg.shape[0], -1)
+    R = (xr[None] - P[:-1]).reshape(seg.shape[0], -1)
+    nn = np.einsum("ij,ij->i", D, D)
+    t = np.clip(np.einsum("ij,ij->i", R, D) / np.where(nn > 0.0, nn, 1.0), 0.0, 1.0)
+    gap = np.einsum("ij,ij->i", R, R) - 2.0 * t * np.einsum("ij,ij->i", R, D) + t * t * nn
+    i0 = int(np.argmin(gap))
+    s = np.minimum(s_end[i0] + t[i0] * length[i0] + step * np.arange(1, horizon + 1), s_end[-1])
+    j = np.clip(np.searchsorted(s_end, s, side="right") - 1, 0, P.shape[0] - 2)
+    frac = np.where(length[j] > 0.0, (s - s_end[j]) / np.where(length[j] > 0, length[j], 1.0), 1.0)
+    out: FloatArray = P[j] + np.clip(frac, 0.0, 1.0)[:, None, None] * seg[j]
+    return out
+
+
 def _horizon(ctrl: object) -> int:
     for holder in (ctrl, getattr(ctrl, "config", None)):
         h = getattr(holder, "horizon", None)
@@ -931,6 +1012,11 @@ class BaggingController:
         self._placing = False
         self._offset = np.zeros(3)  # horizontal shift of G once the rim was placed, m
         self.encircles = False
+        self.gate_closures = 0
+        self._released: FloatArray | None = None  # the rim when the gate last opened
+        self.holding = False
+        self._centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
+        self._n_centred = 0
         self.wants_probe = False
         self.n_reprobes = 0
         # per step: (error the model predicted after the command, the error it started
@@ -1139,6 +1225,8 @@ class BaggingController:
             return True
         if self._gate_since >= 2 * cfg.stall_steps:
             return True  # held below, the rim never came to encircle the outline: give up
+        if self.gate_closures >= 2 * cfg.max_gate_closures:
+            return True  # it keeps losing the outline as it rises, even holding its shape
         if not self._at_last_stage():
             return False
         v = self.verdict
@@ -1249,7 +1337,7 @@ class BaggingController:
             raise ControlFault("no plan")
         cfg = self.config
         ceiling = self._ceiling(x)
-        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
+        G = self._path(plan, x, ceiling)
         K = G.shape[0]
         remaining = _mean_distance(x, G[self.index :])
         if float(remaining.min()) > cfg.replan_distance:
@@ -1261,7 +1349,7 @@ class BaggingController:
             self.n_replans += 1
             logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
             plan = self.plan(x)
-            G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
+            G = self._path(plan, x, ceiling)
             K = G.shape[0]
             remaining = _mean_distance(x, G)
         near = int(np.argmin(remaining[: cfg.lookahead + 1]))
@@ -1273,7 +1361,7 @@ class BaggingController:
         # the rim may come up to the object's bottom only once it encircles the outline:
         # until then it is held below, its highest point (its tracked spread above its
         # mean height) encircle_clearance under the bottom, and asked for x† there
-        self.encircles = self._encircles(x)
+        self._gate_transition(x, self._encircles(x))
         low_goal: FloatArray | None = None
         cap = K - 1
         if cfg.encircle_fraction is not None and not self.encircles:
@@ -1301,24 +1389,26 @@ class BaggingController:
                 self._gate_since += 1
         else:
             self._gate_best, self._gate_since = math.inf, 0
-        lifted = G[-1] + np.array([0.0, 0.0, self.lift])
+        lifted = self._goal(G)
         self.goal_error = float(_mean_distance(x, lifted[None])[0])
         if self.follows_path:
             self.error = err
             if self._at_last_stage():
                 self._judge(x)
                 self._track_progress(self.goal_error)
-                self._maybe_lift()
-                lifted = G[-1] + np.array([0.0, 0.0, self.lift])
-            idx = np.arange(self.index + 1, self.index + 1 + self.horizon)
+                if self._maybe_lift() or self._maybe_centre(x):
+                    lifted = self._goal(G)
+                    self.goal_error = float(_mean_distance(x, lifted[None])[0])
             if low_goal is not None:
                 if self.index >= cap:
                     return np.repeat(low_goal[None], self.horizon, axis=0)
-                idx = np.minimum(idx, cap)
-            out: FloatArray = np.where(
-                (idx >= K - 1)[:, None, None], lifted[None], G[np.minimum(idx, K - 1)]
-            )
-            return out
+            else:
+                cap = K - 1
+            # from the waypoint before the current one: a rim lagging the current waypoint
+            # is paced from where it is, not from a waypoint it has not reached
+            start = min(max(self.index - 1, 0), cap)
+            ahead = np.concatenate([G[start:cap], (lifted if cap == K - 1 else G[cap])[None]])
+            return paced_targets(ahead, x, cfg.path_step, self.horizon)
         goal = G[plan.pre_bagging.shape[0] - 1] if self.stage == 0 else lifted
         if self.stage == 0 and low_goal is not None:
             goal = low_goal
@@ -1334,9 +1424,110 @@ class BaggingController:
             goal = lifted
         elif self.stage == 1:
             self._judge(x)
-            self._maybe_lift()
-            goal = G[-1] + np.array([0.0, 0.0, self.lift])
+            moved = self._maybe_lift() or self._maybe_centre(x)
+            goal = self._goal(G)
+            if moved:
+                self.goal_error = float(_mean_distance(x, goal[None])[0])
         return np.repeat(goal[None], self.horizon, axis=0)
+
+    def _goal(self, G: FloatArray) -> FloatArray:
+        """The goal now: ``x*`` (or the rim re-centred there) raised by the extra lift."""
+        if self._centred is None:
+            return G[-1] + np.array([0.0, 0.0, self.lift])
+        shape, lift0 = self._centred
+        return shape + np.array([0.0, 0.0, self.lift - lift0])
+
+    def _maybe_centre(self, x: FloatArray) -> bool:
+        """At the goal with the outline inside the rim by less than the margin: re-centre.
+
+        The rim holds the shape two grasps leave it, not ``x*``'s; matching ``x*`` in the
+        least-squares sense can leave a pointed outline's vertex just inside it.  A rim
+        that has stopped improving there (or is within ``goal_tol``) with every vertex
+        inside but by less than ``enclose_margin`` gets as its goal its own tracked shape
+        moved by the horizontal shift and rotation of :func:`encircle_placement`, when
+        that gains at least ``stall_improvement`` of clearance; at most twice a run.
+        """
+        cfg = self.config
+        v = self.verdict
+        if (
+            v is None
+            or v.enclosed
+            or v.penetration > cfg.penetration_tol
+            or self._n_centred >= 2
+            or not (self._since_best >= cfg.stall_steps or self.goal_error < cfg.goal_tol)
+        ):
+            return False
+        outline = self._bottom[:, :2]
+        now = signed_clearance(outline, x[:, :2])
+        if now < 0.0:
+            return False  # a vertex outside: moving sideways would drag the rim across it
+        shift, angle, best = encircle_placement(x[:, :2], outline)
+        if best < now + cfg.stall_improvement:
+            return False
+        c = x[:, :2].mean(axis=0)
+        cs, sn = math.cos(angle), math.sin(angle)
+        goal = x.copy()
+        goal[:, :2] = (x[:, :2] - c) @ np.array([[cs, sn], [-sn, cs]]) + c + shift
+        self._centred = (goal, self.lift)
+        self._n_centred += 1
+        self._best, self._since_best = math.inf, 0
+        logger.info(
+            "the outline is %.1f mm inside the rim at the goal: re-centring it for %.1f mm",
+            now * 1e3,
+            best * 1e3,
+        )
+        return True
+
+    def _path(self, plan: SOIPlan, x: FloatArray, ceiling: float) -> FloatArray:
+        """The waypoints the rim follows now: ``G`` aligned, placed, risen, held."""
+        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
+        return self._held_rise(G, plan, x, ceiling)
+
+    def _gate_transition(self, x: FloatArray, encircles: bool) -> None:
+        """Count the gate's re-closures and keep the rim it last opened on."""
+        if encircles and not self.encircles:
+            self._released = x.copy()
+        elif self.encircles and not encircles:
+            self.gate_closures += 1
+            if not self.holding and self.gate_closures >= self.config.max_gate_closures:
+                self.holding = self._released is not None
+                logger.info(
+                    "the gate closed %d times: the rim rises holding the shape it opened on",
+                    self.gate_closures,
+                )
+                # rising and falling with the gate, the grasps' motions came in collinear
+                # pairs the Broyden update cannot tell apart: learn the estimate afresh
+                if self.n_reprobes < self.config.max_reprobes:
+                    self.wants_probe = True
+                    self.n_reprobes += 1
+        self.encircles = encircles
+
+    def _held_rise(
+        self, G: FloatArray, plan: SOIPlan, x: FloatArray, ceiling: float
+    ) -> FloatArray:
+        """``G`` past the gate's ceiling replaced by the released rim at each height.
+
+        Only once :attr:`holding` (``LoopConfig.max_gate_closures``): every waypoint from
+        ``x†`` on and every pre-bagging waypoint above the ceiling becomes the rim as it
+        was tracked when the gate last opened, moved vertically to the waypoint's mean
+        height (the lift at the goal, ``LoopConfig.max_extra_lift``, makes up for a held
+        rim's deeper sag).
+        """
+        held = self._released
+        if not self.holding or held is None:
+            return G
+        shift, rev = ring_alignment(held, x)  # (the tracked nodes slide along the rim)
+        if shift and not rev:
+            held = np.roll(held, -shift, axis=0)
+        heights = G[:, :, 2].mean(axis=1)
+        rows = np.nonzero(
+            (heights > ceiling) | (np.arange(G.shape[0]) >= plan.pre_bagging.shape[0] - 1)
+        )[0]
+        out = G.copy()
+        out[rows] = held[None] + np.array([0.0, 0.0, 1.0]) * (
+            heights[rows] - float(held[:, 2].mean())
+        )[:, None, None]
+        return out
 
     def _ceiling(self, x: FloatArray) -> float:
         """Mean height at which the rim's highest point is encircle_clearance under the bottom."""
@@ -1454,8 +1645,9 @@ class BaggingController:
     def _clearance_goal(self) -> float:
         return 0.5 * self.task.gamma + self.config.clearance_margin
 
-    def _maybe_lift(self) -> None:
-        # stalled at the goal with the rim's sag below γ/2 only: raise the goal a step
+    def _maybe_lift(self) -> bool:
+        # at the goal (stalled there, or within goal_tol of it) with the rim's sag below
+        # γ/2 only: raise the goal a step (True when it did)
         cfg = self.config
         v = self.verdict
         if (
@@ -1463,12 +1655,14 @@ class BaggingController:
             and v.enclosed
             and v.penetration <= cfg.penetration_tol
             and v.clearance < self._clearance_goal
-            and self._since_best >= cfg.stall_steps
+            and (self._since_best >= cfg.stall_steps or self.goal_error < cfg.goal_tol)
             and self.lift + cfg.lift_step <= cfg.max_extra_lift + 1e-12
         ):
             self.lift += cfg.lift_step
             self._best, self._since_best = math.inf, 0
             logger.info("rim sags below gamma/2 at the goal: raising it to +%.3f m", self.lift)
+            return True
+        return False
 
     def _track_progress(self, e: float) -> None:
         if e < self._best - self.config.stall_improvement:
