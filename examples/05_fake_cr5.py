@@ -45,7 +45,7 @@ from soibag.hardware.cr5 import CR5Client, DualCR5
 from soibag.hardware.cr5_server import FakeCR5Server
 from soibag.hardware.safety import SafetyLimits
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, prepare_engines, run_bagging
+from soibag.pipeline import BaggingTask, LoopConfig, prepare_engines, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -217,7 +217,8 @@ def bagging_on_fakes(args: argparse.Namespace) -> int:
         print(f"bagging {obj.name} through two fake CR5s and a simulated bag "
               f"(arms at the simulator's grasps within {gap * 1e3:.3f} mm)")
         report = run_bagging(TwinArm(driver, sim), SimDepthCamera(sim, rng=args.seed),
-                             BaggingTask(obj, 0.68), rng=args.seed)
+                             BaggingTask(obj, 0.68), rng=args.seed,
+                             config=LoopConfig(held_points=sim.held_offsets()))
         print(report)
         drift = float(np.abs(driver.poses() - sim.poses()).max())
         print(f"{'SUCCESS' if report.success else 'FAILED'}: {report.reason} after "

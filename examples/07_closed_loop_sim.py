@@ -29,7 +29,7 @@ import tempfile
 from pathlib import Path
 
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, RunRecorder, run_bagging
+from soibag.pipeline import BaggingTask, LoopConfig, RunRecorder, run_bagging
 from soibag.plot import plot_bagging_run
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
@@ -59,7 +59,9 @@ def main(argv: list[str]) -> int:
     camera = SimDepthCamera(sim, rng=args.seed)
     task = BaggingTask(obj, PERIMETER)
     with RunRecorder(out / "run.jsonl") as recorder:
-        report = run_bagging(sim, camera, task, controller=args.controller,
+        # the grippers' geometry: the rim nodes each one clamps, in its tool frame
+        config = LoopConfig(held_points=sim.held_offsets())
+        report = run_bagging(sim, camera, task, controller=args.controller, config=config,
                              max_steps=args.max_steps, rng=args.seed, recorder=recorder)
     print(report)
     print(f"success={report.success} ({report.reason}); {report.steps} steps, "

@@ -116,7 +116,7 @@ def _add_demo_parser(sub: Any, verbose: argparse.ArgumentParser) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from soibag.pipeline import STAGES, BaggingTask, RunRecorder, run_bagging
+    from soibag.pipeline import STAGES, BaggingTask, LoopConfig, RunRecorder, run_bagging
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -146,6 +146,7 @@ def _demo(args: argparse.Namespace) -> int:
             camera,
             BaggingTask(obj, 0.68),
             controller=args.controller,
+            config=LoopConfig(held_points=sim.held_offsets()),  # as the benchmark's
             max_steps=args.max_steps,
             rng=args.seed,
             recorder=recorder,

@@ -43,9 +43,16 @@ from typing import IO, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 from soibag._format import summary_repr
-from soibag._validate import as_rng, check_int, check_points, check_positive, check_vector
+from soibag._validate import (
+    as_rng,
+    check_int,
+    check_points,
+    check_positive,
+    check_vector,
+)
 from soibag.broyden import BroydenJacobian, probe_jacobian
 from soibag.control import ShapeController, make_controller
 from soibag.ellipse_fit import BaggingSOI, bagging_soi
@@ -238,6 +245,14 @@ class LoopConfig:
         that would bring a tool point closer is taken out, its slide along the surface
         kept; a tool point already closer may only move away (see
         :meth:`BaggingController.step`).
+    held_points : array_like of shape (2, k, 3), or None, optional
+        The points of the rim each gripper holds (left, then right), in its tool frame at
+        zero rotation, m: the part of the bag the gripper carries rigidly (a real
+        gripper holds the rim some way from its tool point).  They are kept
+        ``tool_clearance`` from the object and the obstacles like the tool points
+        (:func:`keep_tools_clear`).  ``None``: the tool points only.  The tracked rim is
+        no substitute: next to a gripper it is partly hidden, and its keypoints were seen
+        1–2 cm from the rim actually held.
     max_stretch : float, optional
         Largest rim stretch ``L/ω − 1`` of the tracked polygon allowed at any step
         (see :func:`rim_stretch` and :func:`judge_bagging`).
@@ -269,16 +284,6 @@ class LoopConfig:
         ``None`` turns the gate off.
     encircle_clearance : float, optional
         See ``encircle_fraction``.
-    max_gate_closures : int, optional
-        Times the gate may close again (a vertex left the rim after it had opened) before
-        the rim stops being asked for ``x†``'s shape above the gate: from then on every
-        waypoint past the gate's ceiling, ``x*`` among them, is the rim as it was tracked
-        when the gate last opened (its shape and horizontal place, which encircled the
-        outline), moved vertically to that waypoint's mean height.  A planned ellipse the
-        held rim cannot take is matched in the least-squares sense, and around an outline
-        with a sharp vertex that compromise can pull the grasps apart and narrow the rim
-        past the vertex at every release: a limit cycle on the gate that neither rises nor
-        stalls.  After as many closures again the run ends.
     max_reprobes : int, optional
         Times in a run the Jacobian estimate may be re-learned by probing
         (:func:`~soibag.broyden.probe_jacobian` again, from the current pose) when it has
@@ -297,12 +302,16 @@ class LoopConfig:
         The success test's margin (:func:`judge_bagging`): at the end every vertex of the
         outline must be this far inside the tracked rim, m.  The tracked ring has been
         seen lying ~5 mm outside the true rim around a box (mean node error 7 mm), so a
-        camera-side "enclosed" needs the tracker's error to spare.
+        camera-side "enclosed" needs the tracker's error to spare.  A rim at the goal
+        (stalled, or within ``goal_tol``) with every vertex inside but one by less than
+        this is re-centred: its goal becomes its own tracked shape moved by the shift and
+        turn of :func:`encircle_placement`, when that gains ``stall_improvement``; at
+        most twice a run.
     max_extra_lift, lift_step : float, optional
         A held rim sags between the grasps, so matching ``x*`` on average can leave its
-        lowest point below ``γ/2``: when the rim has stalled at the goal and
-        :func:`judge_bagging` fails only for that, the goal is raised by ``lift_step``,
-        up to ``max_extra_lift`` in all.
+        lowest point below ``γ/2``: when the rim has stalled at the goal (or is within
+        ``goal_tol`` of it) and :func:`judge_bagging` fails only for that, the goal is
+        raised by ``lift_step``, up to ``max_extra_lift`` in all.
     clearance_margin : float, optional
         The loop stops at the goal once the rim's lowest point is this much above the
         ``γ/2`` of the success test (the estimate carries a few mm of noise).
@@ -339,11 +348,11 @@ class LoopConfig:
     stall_improvement: float = 0.001
     penetration_tol: float = 0.005
     tool_clearance: float = 0.01
+    held_points: ArrayLike | None = None
     max_stretch: float = 0.10
     path_step: float = 0.004
     encircle_fraction: float | None = 0.1
     encircle_clearance: float = 0.01
-    max_gate_closures: int = 3
     max_reprobes: int = 3
     min_agreement: float = 0.25
     enclose_margin: float = 0.003
@@ -368,6 +377,15 @@ class LoopConfig:
         if not isinstance(self.planner_config, PlannerConfig):
             raise TypeError(
                 f"planner_config must be a PlannerConfig, got {type(self.planner_config).__name__}"
+            )
+        if self.held_points is not None:
+            h = np.asarray(self.held_points, dtype=np.float64)
+            if h.ndim != 3 or h.shape[0] != 2 or h.shape[1] < 1 or h.shape[2] != 3:
+                raise ValueError(f"held_points must have shape (2, k, 3), got {h.shape}")
+            if not np.all(np.isfinite(h)):
+                raise ValueError("held_points must be finite")
+            object.__setattr__(
+                self, "held_points", tuple(tuple(tuple(map(float, q)) for q in g) for g in h)
             )
         if not isinstance(self.tracker_config, SPRConfig):
             raise TypeError(
@@ -412,7 +430,7 @@ class LoopConfig:
         gain = check_positive(self.broyden_gain, "broyden_gain")
         if gain > 1.0:
             raise ValueError(f"broyden_gain must be in (0, 1], got {gain}")
-        for name in ("lookahead", "stall_steps", "max_gate_closures"):
+        for name in ("lookahead", "stall_steps"):
             object.__setattr__(self, name, check_int(getattr(self, name), name, minimum=1))
         for name in ("max_replans", "max_reprobes"):
             object.__setattr__(self, name, check_int(getattr(self, name), name, minimum=0))
@@ -758,17 +776,24 @@ def keep_tools_clear(
     poses: ArrayLike,
     surface: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
     clearance: float,
+    *,
+    held: ArrayLike | None = None,
 ) -> FloatArray:
-    """Take out of ``u`` the motion that would bring a tool point within ``clearance``.
+    """Take out of ``u`` the motion that would bring a gripper within ``clearance``.
 
-    For each arm whose tool point would end closer than ``f = min(clearance, d0)`` to
-    the nearest obstacle (``d0`` its distance now), the inward part of its translation
-    along the outward normal ``n0`` at its current point is cut to ``d0 − f``; the slide
-    along the surface is kept.  For a convex obstacle (the catalogue's objects, boxes)
-    the supporting plane at the nearest point bounds the distance from below, so the
-    tool point ends at least ``f`` away; should a non-convex one still come closer, that
-    arm's translation is dropped (staying put keeps ``d0``).  Rotations are untouched:
-    they do not move the tool point.
+    Each arm's guarded points are its tool point and, with ``held``, the points of the
+    rim it holds, carried rigidly with the gripper: a command moves a point ``q`` of arm
+    ``g`` to ``p_g + Δp_g + R(φ_g + Δφ_g) R(φ_g)ᵀ (q − p_g)`` (the pose update of eq4,
+    rotation vectors added).  For each point that would end closer than
+    ``f = min(clearance, d0)`` to the nearest obstacle (``d0`` its distance now), the
+    inward part of its displacement along the outward normal ``n0`` at its current point
+    is cut to ``d0 − f`` by changing the arm's translation along ``n0`` (its slide along
+    the surface and its rotation are kept).  For a convex obstacle (the catalogue's
+    objects, boxes) the supporting plane at the nearest point bounds the distance from
+    below, so the point ends at least ``f`` away; should a point still come closer (a
+    non-convex obstacle, two points of one arm pulling different ways), that arm stands
+    still — its translation, and with ``held`` its rotation too — which keeps every
+    ``d0``.
 
     Parameters
     ----------
@@ -777,10 +802,14 @@ def keep_tools_clear(
     poses : array_like, shape (12,)
         Current pose ``r``; the tool points are ``r[0:3]`` and ``r[6:9]``, m.
     surface : callable
-        ``surface(points (2, 3)) -> (distance (2,), outward unit normal (2, 3))`` to the
-        nearest obstacle, m (for example :meth:`BaggableObject.signed_distance_and_normal`).
+        ``surface(points (m, 3)) -> (distance (m,), outward unit normal (m, 3))`` to the
+        nearest obstacle, m (for example :meth:`soibag.scene.Scene.signed_distance_and_normal`).
     clearance : float
         Least distance to keep, m (>= 0).
+    held : array_like, shape (2, k, 3) or (2, 3), optional
+        The rim points each gripper holds (left, then right), in the world now, m
+        (:attr:`LoopConfig.held_points` carried to the pose).  ``None`` guards the tool
+        points only.
 
     Returns
     -------
@@ -790,37 +819,72 @@ def keep_tools_clear(
     Raises
     ------
     ValueError
-        ``u`` or ``poses`` not 12 finite numbers, a negative ``clearance``, or a
-        ``surface`` that returns the wrong shapes or NaN.
+        ``u`` or ``poses`` not 12 finite numbers, ``held`` not finite of shape (2, k, 3)
+        or (2, 3), a negative ``clearance``, or a ``surface`` that returns the wrong
+        shapes or NaN.
     """
     du = check_vector(u, "u", 12).copy()
     r = check_vector(poses, "poses", 12)
     clearance = check_positive(clearance, "clearance", allow_zero=True)
-    p0 = np.stack([r[0:3], r[6:9]])
-    step = np.stack([du[0:3], du[6:9]])
+    tools = np.stack([r[0:3], r[6:9]])
+    if held is None:
+        pts0, arm = tools, np.array([0, 1])
+    else:
+        h = np.asarray(held, dtype=np.float64)
+        if h.ndim == 2:
+            h = h[:, None, :]
+        if h.ndim != 3 or h.shape[0] != 2 or h.shape[2] != 3 or not np.all(np.isfinite(h)):
+            raise ValueError(f"held must be finite with shape (2, 3) or (2, k, 3), got {h.shape}")
+        k = h.shape[1]
+        pts0 = np.concatenate([tools, h.reshape(-1, 3)])
+        arm = np.concatenate([[0, 1], np.repeat([0, 1], k)])
+    lever = pts0 - tools[arm]  # (zero for the tool points)
+    m = pts0.shape[0]
 
     def query(pts: FloatArray) -> tuple[FloatArray, FloatArray]:
         d, n = surface(pts)
         d_arr, n_arr = np.asarray(d, dtype=np.float64), np.asarray(n, dtype=np.float64)
-        if d_arr.shape != (2,) or n_arr.shape != (2, 3):
-            raise ValueError(f"surface must return shapes (2,), (2, 3), got {d_arr.shape}")
+        if d_arr.shape != (m,) or n_arr.shape != (m, 3):
+            raise ValueError(
+                f"surface must return shapes ({m},), ({m}, 3), got {d_arr.shape}, {n_arr.shape}"
+            )
         if not (np.all(np.isfinite(d_arr)) and np.all(np.isfinite(n_arr))):
             raise ValueError("surface returned a non-finite distance or normal")
         return d_arr, n_arr
 
-    d_new, _ = query(p0 + step)
+    # a held point turns with its gripper exactly as the pose does (r_t = r_{t-1} + u_t,
+    # rotation vectors added); the turn is never cut, so its share of the motion is fixed
+    turned = np.zeros_like(pts0)
+    if held is not None:
+        phi = np.stack([r[3:6], r[9:12]])
+        r_old = Rotation.from_rotvec(phi).as_matrix()
+        r_new = Rotation.from_rotvec(phi + np.stack([du[3:6], du[9:12]])).as_matrix()
+        body = np.einsum("kji,kj->ki", r_old[arm], lever)  # R_oldᵀ (q − p)
+        turned = np.einsum("kij,kj->ki", r_new[arm], body) - lever
+
+    def moved(cmd: FloatArray) -> FloatArray:
+        step = np.stack([cmd[0:3], cmd[6:9]])
+        out: FloatArray = pts0 + step[arm] + turned
+        return out
+
+    d_new, _ = query(moved(du))
     if bool(np.all(d_new >= clearance)):
         return du
-    d0, n0 = query(p0)
+    d0, n0 = query(pts0)
     floor = np.minimum(clearance, d0)
-    for g in np.nonzero(d_new < floor)[0]:
+    disp = moved(du) - pts0
+    for k in np.nonzero(d_new < floor)[0]:
         # the inward normal component may use only the room d0 − floor
-        inward = float(step[g] @ n0[g])
-        cut = min(0.0, inward + float(d0[g] - floor[g]))
-        step[g] = step[g] - cut * n0[g]
-    d_cut, _ = query(p0 + step)
-    step[d_cut < floor - 1e-12] = 0.0  # (non-convex) stand still instead
-    du[0:3], du[6:9] = step[0], step[1]
+        inward = float(disp[k] @ n0[k])
+        cut = min(0.0, inward + float(d0[k] - floor[k]))
+        g = int(arm[k])
+        du[6 * g : 6 * g + 3] -= cut * n0[k]
+        disp = moved(du) - pts0
+    d_cut, _ = query(moved(du))
+    # stand still instead (the rotation too when it carries a held point)
+    span = 3 if held is None else 6
+    for g in np.unique(arm[d_cut < floor - 1e-12]):
+        du[6 * int(g) : 6 * int(g) + span] = 0.0
     return du
 
 
@@ -839,7 +903,9 @@ def paced_targets(path: ArrayLike, x: ArrayLike, step: float, horizon: int) -> F
     Parameters
     ----------
     path : array_like, shape (K, n_x, 3)
-        Rim shapes in order, the first the current waypoint, m (``K >= 1``).
+        Rim shapes in order, m (``K >= 1``); the controller passes ``G`` from the
+        waypoint before the current one (a rim that lags the current waypoint is paced
+        from where it is) to the end, or to the gate's cap.
     x : array_like, shape (n_x, 3)
         The tracked rim, m.
     step : float
@@ -999,6 +1065,11 @@ class BaggingController:
         self.max_stretch = -math.inf
         self._bottom = task.obj.bottom_vertices()
         # what the tool points keep clear of: the task's object and the scene's boxes
+        self._held_offsets = (
+            None if cfg.held_points is None else np.asarray(cfg.held_points, dtype=np.float64)
+        )
+        k_held = 0 if self._held_offsets is None else self._held_offsets.shape[1]
+        self._guarded_arm = np.concatenate([[0, 1], np.repeat([0, 1], k_held)]).astype(np.intp)
         self._tool_surface = Scene(
             task.obj, obstacles=() if task.scene is None else task.scene.obstacles
         ).signed_distance_and_normal
@@ -1012,9 +1083,6 @@ class BaggingController:
         self._placing = False
         self._offset = np.zeros(3)  # horizontal shift of G once the rim was placed, m
         self.encircles = False
-        self.gate_closures = 0
-        self._released: FloatArray | None = None  # the rim when the gate last opened
-        self.holding = False
         self._centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
         self._n_centred = 0
         self.wants_probe = False
@@ -1217,16 +1285,15 @@ class BaggingController:
 
         True once the rim is at the last stage (the last waypoint of ``G``, or ``x*`` for
         a static-target controller) and either :attr:`verdict` succeeds, or it is within
-        ``goal_tol`` of the goal, or it has stopped improving with no lift left to try;
-        or once the commands have been zero for ``stall_steps`` steps.
+        ``goal_tol`` of the goal, or it has stopped improving — a lift or a re-centring
+        of the goal there (``LoopConfig.max_extra_lift``, ``enclose_margin``) starts it
+        afresh; or once the commands have been zero for ``stall_steps`` steps.
         """
         cfg = self.config
         if self._quiet >= cfg.stall_steps:
             return True
         if self._gate_since >= 2 * cfg.stall_steps:
             return True  # held below, the rim never came to encircle the outline: give up
-        if self.gate_closures >= 2 * cfg.max_gate_closures:
-            return True  # it keeps losing the outline as it rises, even holding its shape
         if not self._at_last_stage():
             return False
         v = self.verdict
@@ -1317,19 +1384,42 @@ class BaggingController:
         return u
 
     def _keep_tools_clear(self, u: FloatArray, r: FloatArray) -> FloatArray:
-        """``u`` (already saturated) with no tool point driven within tool_clearance."""
+        """``u`` (already saturated) with no gripper driven within tool_clearance.
+
+        Guarded: the tool points and, carried with each gripper, its
+        ``LoopConfig.held_points``.
+        """
         clearance = self.config.tool_clearance
-        v = keep_tools_clear(u, r, self._tool_surface, clearance)
+        held = None if self._held_offsets is None else self._held_points(r)
+        v = keep_tools_clear(u, r, self._tool_surface, clearance, held=held)
         if np.array_equal(v, u):
             return u
         v = saturate(v, self.limits, r)  # (the cut may leave the workspace or grasp range)
-        tools0, tools = np.stack([r[0:3], r[6:9]]), np.stack([r[0:3] + v[0:3], r[6:9] + v[6:9]])
-        floor = np.minimum(clearance, self._tool_surface(tools0)[0])
-        if not bool(np.all(self._tool_surface(tools)[0] >= floor - 1e-12)):
-            v[0:3] = 0.0  # saturate's clip bent the cut back in: stand still instead
-            v[6:9] = 0.0
-        logger.debug("command cut to keep the tool points %.0f mm clear", clearance * 1e3)
+        # saturate's clip may have bent the cut back in: that arm stands still instead
+        floor = np.minimum(clearance, self._tool_surface(self._guarded(r))[0])
+        bad = self._tool_surface(self._guarded(r + v))[0] < floor - 1e-12
+        for g in np.unique(self._guarded_arm[bad]):
+            v[6 * int(g) : 6 * int(g) + 6] = 0.0
+        logger.debug("command cut to keep the grippers %.0f mm clear", clearance * 1e3)
         return v
+
+    def _held_points(self, r: FloatArray) -> FloatArray:
+        """``LoopConfig.held_points`` in the world at pose ``r``: shape (2, k, 3), m."""
+        offsets = self._held_offsets
+        if offsets is None:  # pragma: no cover - callers check
+            raise ControlFault("no held points configured")
+        rot = Rotation.from_rotvec(np.stack([r[3:6], r[9:12]])).as_matrix()
+        out: FloatArray = np.stack([r[0:3], r[6:9]])[:, None, :] + np.einsum(
+            "gij,gkj->gki", rot, offsets
+        )
+        return out
+
+    def _guarded(self, r: FloatArray) -> FloatArray:
+        """The points kept clear at pose ``r``: the tool points, then the held ones."""
+        tools = np.stack([r[0:3], r[6:9]])
+        if self._held_offsets is None:
+            return tools
+        return np.concatenate([tools, self._held_points(r).reshape(-1, 3)])
 
     def _targets(self, x: FloatArray) -> FloatArray:
         plan = self.plan_result
@@ -1361,7 +1451,7 @@ class BaggingController:
         # the rim may come up to the object's bottom only once it encircles the outline:
         # until then it is held below, its highest point (its tracked spread above its
         # mean height) encircle_clearance under the bottom, and asked for x† there
-        self._gate_transition(x, self._encircles(x))
+        self.encircles = self._encircles(x)
         low_goal: FloatArray | None = None
         cap = K - 1
         if cfg.encircle_fraction is not None and not self.encircles:
@@ -1433,9 +1523,11 @@ class BaggingController:
     def _goal(self, G: FloatArray) -> FloatArray:
         """The goal now: ``x*`` (or the rim re-centred there) raised by the extra lift."""
         if self._centred is None:
-            return G[-1] + np.array([0.0, 0.0, self.lift])
+            out: FloatArray = G[-1] + np.array([0.0, 0.0, self.lift])
+            return out
         shape, lift0 = self._centred
-        return shape + np.array([0.0, 0.0, self.lift - lift0])
+        moved: FloatArray = shape + np.array([0.0, 0.0, self.lift - lift0])
+        return moved
 
     def _maybe_centre(self, x: FloatArray) -> bool:
         """At the goal with the outline inside the rim by less than the margin: re-centre.
@@ -1479,55 +1571,8 @@ class BaggingController:
         return True
 
     def _path(self, plan: SOIPlan, x: FloatArray, ceiling: float) -> FloatArray:
-        """The waypoints the rim follows now: ``G`` aligned, placed, risen, held."""
-        G = self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
-        return self._held_rise(G, plan, x, ceiling)
-
-    def _gate_transition(self, x: FloatArray, encircles: bool) -> None:
-        """Count the gate's re-closures and keep the rim it last opened on."""
-        if encircles and not self.encircles:
-            self._released = x.copy()
-        elif self.encircles and not encircles:
-            self.gate_closures += 1
-            if not self.holding and self.gate_closures >= self.config.max_gate_closures:
-                self.holding = self._released is not None
-                logger.info(
-                    "the gate closed %d times: the rim rises holding the shape it opened on",
-                    self.gate_closures,
-                )
-                # rising and falling with the gate, the grasps' motions came in collinear
-                # pairs the Broyden update cannot tell apart: learn the estimate afresh
-                if self.n_reprobes < self.config.max_reprobes:
-                    self.wants_probe = True
-                    self.n_reprobes += 1
-        self.encircles = encircles
-
-    def _held_rise(
-        self, G: FloatArray, plan: SOIPlan, x: FloatArray, ceiling: float
-    ) -> FloatArray:
-        """``G`` past the gate's ceiling replaced by the released rim at each height.
-
-        Only once :attr:`holding` (``LoopConfig.max_gate_closures``): every waypoint from
-        ``x†`` on and every pre-bagging waypoint above the ceiling becomes the rim as it
-        was tracked when the gate last opened, moved vertically to the waypoint's mean
-        height (the lift at the goal, ``LoopConfig.max_extra_lift``, makes up for a held
-        rim's deeper sag).
-        """
-        held = self._released
-        if not self.holding or held is None:
-            return G
-        shift, rev = ring_alignment(held, x)  # (the tracked nodes slide along the rim)
-        if shift and not rev:
-            held = np.roll(held, -shift, axis=0)
-        heights = G[:, :, 2].mean(axis=1)
-        rows = np.nonzero(
-            (heights > ceiling) | (np.arange(G.shape[0]) >= plan.pre_bagging.shape[0] - 1)
-        )[0]
-        out = G.copy()
-        out[rows] = held[None] + np.array([0.0, 0.0, 1.0]) * (
-            heights[rows] - float(held[:, 2].mean())
-        )[:, None, None]
-        return out
+        """The waypoints the rim follows now: ``G`` aligned, placed and risen."""
+        return self._vertical_rise(self._aligned(plan.waypoints, x) + self._offset, ceiling)
 
     def _ceiling(self, x: FloatArray) -> float:
         """Mean height at which the rim's highest point is encircle_clearance under the bottom."""

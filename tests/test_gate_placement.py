@@ -21,6 +21,7 @@ from soibag.pipeline import (
     LoopConfig,
     encircle_placement,
     judge_bagging,
+    paced_targets,
     points_in_polygon,
     polygon_distance,
     signed_clearance,
@@ -205,14 +206,19 @@ def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
     xd = plan.pre_bagging[-1]
     n_pre = plan.pre_bagging.shape[0]
     expected = []
-    for i in range(bc.index + 1, bc.index + 1 + targets.shape[0]):
-        i = min(i, W.shape[0] - 1)
+    for i in range(W.shape[0]):
         h = float(W[i, :, 2].mean())
         if i < n_pre - 1 and h > ceiling:
             expected.append(xd + np.array([0.0, 0.0, h - zb]))
         else:
             expected.append(W[i])
-    np.testing.assert_allclose(targets, np.stack(expected), atol=1e-12)
+    G = np.stack(expected)
+    np.testing.assert_allclose(bc._path(plan, x, bc._ceiling(x)), G, atol=1e-12)
+    # the targets are that path paced from where the rim is (the waypoint before on)
+    start = max(bc.index - 1, 0)
+    np.testing.assert_allclose(
+        targets, paced_targets(G[start:], x, cfg.path_step, targets.shape[0]), atol=1e-12
+    )
     # the test bites: some target is in the rise, and its planned waypoint is off-centre
     # by more than the clearance a gate opens with
     rise = [
@@ -228,8 +234,10 @@ def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
     bc2.plan_result = plan
     bc2.index = 9
     got = bc2._targets(x)
-    idx = np.minimum(np.arange(bc2.index + 1, bc2.index + 1 + got.shape[0]), W.shape[0] - 1)
-    np.testing.assert_allclose(got, W[idx], atol=1e-12)
+    start = max(bc2.index - 1, 0)
+    np.testing.assert_allclose(
+        got, paced_targets(W[start:], x, cfg.path_step, got.shape[0]), atol=1e-12
+    )
     # a static-goal baseline is never sent those waypoints: its path is left as planned
     ibvs = BaggingController(BaggingTask(BOX, 0.68), controller="ibvs", config=cfg)
     ibvs.plan_result = plan

@@ -151,8 +151,61 @@ def test_the_controller_keeps_tools_off_the_object_and_the_obstacles() -> None:
     u = np.zeros(12)
     u[0:3] = -0.008 * n[0]  # into the sphere
     u[6:9] = [0.008, 0.0, 0.0]  # into the box
-    out = bc._keep_tools_clear(u, r)
+    out = bc._keep_tools_clear(u, r)  # (no held points configured: the tool points only)
     np.testing.assert_allclose(out[0:3], -0.002 * n[0], atol=1e-9)
     np.testing.assert_allclose(out[6:9], [0.002, 0.0, 0.0], atol=1e-12)
     ends = np.stack([left + out[0:3], right + out[6:9]])
     assert np.all(bc._tool_surface(ends)[0] >= 0.01 - 1e-9)
+
+
+def test_a_held_point_is_kept_clear_by_hand() -> None:
+    # the left gripper's tool point 5 cm from the sphere, the rim it holds 3 cm nearer
+    # (2 cm from the surface); the arm moves 2 cm straight in: the tool point would keep
+    # 3 cm, the held point would touch the sphere, so the translation is cut to the held
+    # point's 1 cm of room
+    r = pose(np.array([RADIUS + 0.05, 0.0, 0.0]), FAR)
+    held = np.array([[RADIUS + 0.02, 0.0, 0.0], [0.0, 0.1, 1.0]])
+    u = np.zeros(12)
+    u[0:3] = [-0.02, 0.005, 0.0]
+    out = keep_tools_clear(u, r, sphere, 0.01, held=held)
+    np.testing.assert_allclose(out[0:3], [-0.01, 0.005, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(keep_tools_clear(u, r, sphere, 0.01), u)  # tools only
+    # a turn of the gripper carries the held point: 0.02 rad about +y with the lever
+    # (−0.03, 0, 0) moves it by 0.03·(1 − cos 0.02, 0, sin 0.02), outward: allowed
+    u = np.zeros(12)
+    u[3:6] = [0.0, 0.02, 0.0]
+    np.testing.assert_array_equal(keep_tools_clear(u, r, sphere, 0.01, held=held), u)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_no_random_command_brings_a_held_point_closer_than_allowed(seed: int) -> None:
+    # brute force: tools 1–6 cm off the sphere, each holding a rim point 3 cm away in a
+    # random direction, random translations and turns; the held points move as the plant
+    # moves them, p + Δp + R(φ + Δφ) R(φ)ᵀ (q − p), here from φ = 0
+    rng = np.random.default_rng(100 + seed)
+    for _ in range(300):
+        dirs = rng.normal(size=(2, 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        tools = dirs * rng.uniform(RADIUS + 0.01, RADIUS + 0.06, size=(2, 1))
+        lever = rng.normal(size=(2, 3))
+        lever *= 0.03 / np.linalg.norm(lever, axis=1, keepdims=True)
+        held = tools + lever
+        if np.any(sphere(held)[0] < 0.0):
+            continue
+        r = pose(tools[0], tools[1])
+        u = np.concatenate([rng.normal(scale=0.01, size=3), rng.normal(scale=0.05, size=3),
+                            rng.normal(scale=0.01, size=3), rng.normal(scale=0.05, size=3)])
+        out = keep_tools_clear(u, r, sphere, 0.01, held=held)
+        pts0 = np.concatenate([tools, held])
+        turn = Rotation.from_rotvec(np.stack([out[3:6], out[9:12]])).as_matrix()
+        moved_held = tools + np.stack([out[0:3], out[6:9]]) + np.einsum("gij,gj->gi", turn, lever)
+        pts = np.concatenate([tools + np.stack([out[0:3], out[6:9]]), moved_held])
+        assert np.all(sphere(pts)[0] >= np.minimum(0.01, sphere(pts0)[0]) - 1e-12)
+
+
+def test_held_bad_input() -> None:
+    r = pose(np.array([0.3, 0.0, 0.0]), FAR)
+    with pytest.raises(ValueError, match="held"):
+        keep_tools_clear(np.zeros(12), r, sphere, 0.01, held=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="held"):
+        keep_tools_clear(np.zeros(12), r, sphere, 0.01, held=np.full((2, 3), np.nan))

@@ -25,7 +25,7 @@ from soibag._format import summary_repr
 from soibag.benchmarks.report import format_table
 from soibag.control import MPCSolution
 from soibag.objects import BaggableObject, catalogue
-from soibag.pipeline import BaggingTask, judge_bagging, run_bagging
+from soibag.pipeline import BaggingTask, LoopConfig, judge_bagging, run_bagging
 from soibag.scenarios import PAPER_OBJECTS, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -172,7 +172,11 @@ def closed_loop_trial(
     sim = BagRimSim(**bagging_start(obj, seed if start_seed is None else start_seed))
     camera = SimDepthCamera(sim, rng=seed)
     ctrl: Any = StraightRaise(32) if controller == "raise" else controller
-    rep = run_bagging(sim, camera, BaggingTask(obj, 0.68), controller=ctrl, rng=seed)
+    # the loop is told the grippers' geometry, as a user states theirs
+    config = LoopConfig(held_points=sim.held_offsets())
+    rep = run_bagging(
+        sim, camera, BaggingTask(obj, 0.68), controller=ctrl, config=config, rng=seed
+    )
     return ClosedLoopOutcome(
         success=bool(rep.success),
         truth=ground_truth_verdict(sim, obj, 0.05),

@@ -74,6 +74,7 @@ def _run(
         task,
         controller="mpc",
         controller_options={"backend": backend},
+        config=LoopConfig(held_points=sim.held_offsets()),  # as closed_loop_trial
         rng=seed,
     )
     return report, camera.clouds, task

@@ -232,9 +232,8 @@ def recorded_loop_problems(
         task = BaggingTask(obj, PERIMETER)
         rec = _RecordingMPC(task.n_x, cfg)
         sim = BagRimSim(**bagging_start(obj, 1000))
-        run_bagging(
-            sim, SimDepthCamera(sim, rng=0), task, controller=rec, config=numpy_loop, rng=0
-        )
+        loop = dataclasses.replace(numpy_loop, held_points=sim.held_offsets())
+        run_bagging(sim, SimDepthCamera(sim, rng=0), task, controller=rec, config=loop, rng=0)
         out.extend(rec.problems)
     return out
 

@@ -512,6 +512,15 @@ class BagRimSim:
         """Rim nodes held by the grippers, shape (2, clamp_nodes, 3), m."""
         return self._x[self.clamped].copy()
 
+    def held_offsets(self) -> FloatArray:
+        """The clamped nodes in each gripper's frame at zero rotation, (2, clamp_nodes, 3), m.
+
+        A clamped node of grasp ``g`` is at ``p_g + R(φ_g) o`` for the pose
+        ``[p_L, φ_L, p_R, φ_R]``: what :class:`~soibag.pipeline.LoopConfig`'s
+        ``held_points`` states for a real gripper.
+        """
+        return self._offsets.copy()
+
     def energy(self) -> float:
         """Total energy of the current state (without the step's friction), J."""
         prob = self._problem(friction=False)
