@@ -66,8 +66,9 @@ def test_targets_agree_with_a_brute_force_walk_along_a_bent_path() -> None:
     # each segment densely and reads off the point at each arc length
     rng = np.random.default_rng(0)
     base = ring(n=6) + rng.normal(scale=0.002, size=(6, 3))
-    P = np.stack([base, base + [0, 0, 0.03], 0.8 * base + [0.03, 0, 0.03]])
-    x = P[0] + [0.0, 0.0, 0.011]
+    up, side = np.array([0.0, 0.0, 0.03]), np.array([0.03, 0.0, 0.03])
+    P = np.stack([base, base + up, 0.8 * base + side])
+    x = P[0] + np.array([0.0, 0.0, 0.011])
     out = paced_targets(P, x, 0.005, 12)
     dense = np.concatenate(
         [P[i] + np.linspace(0, 1, 20001)[:, None, None] * (P[i + 1] - P[i]) for i in range(2)]
@@ -200,7 +201,7 @@ def test_a_rim_just_around_the_outline_at_the_goal_is_recentred() -> None:
     assert bc.verdict is not None and not bc.verdict.enclosed
     assert bc._maybe_centre(x)
     goal = bc._goal(bc.plan_result.waypoints)  # type: ignore[union-attr]
-    shift, angle, best = encircle_placement(x[:, :2], v[:, :2])
+    _, _, best = encircle_placement(x[:, :2], v[:, :2])
     # the goal is the rim's own shape moved rigidly to the best placement
     np.testing.assert_allclose(signed_clearance(v[:, :2], goal[:, :2]), best, atol=1e-12)
     assert best >= now + bc.config.stall_improvement
@@ -241,4 +242,4 @@ def test_within_goal_tol_a_sagging_rim_is_lifted_not_finished() -> None:
     assert bc.verdict.clearance < bc._clearance_goal
     assert bc._maybe_lift()
     assert bc.lift == pytest.approx(bc.config.lift_step)
-    np.testing.assert_allclose(bc._goal(x[None]), x + [0, 0, bc.config.lift_step])
+    np.testing.assert_allclose(bc._goal(x[None]), x + np.array([0.0, 0.0, bc.config.lift_step]))
