@@ -233,7 +233,10 @@ class LoopConfig:
     stall_steps : int, optional
         ... or once it has not improved by ``stall_improvement`` for this many steps
         (the rim cannot match ``x*`` better); also the number of consecutive frames
-        without a new camera stamp after which the camera counts as stopped.
+        without a new camera stamp after which the camera counts as stopped, and the
+        steps without progress along ``G`` (neither the index advanced nor the distance
+        to the current waypoint improved by ``stall_improvement``) after which that
+        waypoint is skipped.
     stall_improvement : float, optional
         See ``stall_steps``.
     penetration_tol : float, optional
@@ -1084,6 +1087,9 @@ class BaggingController:
         self._offset = np.zeros(3)  # horizontal shift of G once the rim was placed, m
         self.encircles = False
         self._centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
+        # progress along G: the index and best distance to its waypoint, steps without
+        self._path_index, self._path_best, self._path_since = -1, math.inf, 0
+        self.n_skips = 0
         self._n_centred = 0
         self.wants_probe = False
         self.n_reprobes = 0
@@ -1479,6 +1485,8 @@ class BaggingController:
                 self._gate_since += 1
         else:
             self._gate_best, self._gate_since = math.inf, 0
+        if self.follows_path and self.index < (cap if low_goal is not None else K - 1):
+            err = self._skip_if_stuck(x, G, err)
         lifted = self._goal(G)
         self.goal_error = float(_mean_distance(x, lifted[None])[0])
         if self.follows_path:
@@ -1519,6 +1527,32 @@ class BaggingController:
             if moved:
                 self.goal_error = float(_mean_distance(x, goal[None])[0])
         return np.repeat(goal[None], self.horizon, axis=0)
+
+    def _skip_if_stuck(self, x: FloatArray, G: FloatArray, err: float) -> float:
+        """Skip the current waypoint when the rim has made no progress along ``G``.
+
+        On the path (not held at the gate, not at the goal): when for ``stall_steps``
+        steps neither the path index advanced nor the distance to the current waypoint
+        improved by ``stall_improvement``, the index moves on by one.  A waypoint the
+        held rim cannot take holds paced targets that barely move (the rim's nearest point
+        on the polyline stays put), and the MPC then trades the little they ask against the
+        shape it cannot make: a recorded run stood still under the box for 230 steps
+        with the gate open (coffee box, start 2007, numpy engines).  Returns the distance
+        to the current waypoint (after a skip, to the next one).
+        """
+        cfg = self.config
+        if self.index > self._path_index or err < self._path_best - cfg.stall_improvement:
+            self._path_index, self._path_best, self._path_since = self.index, err, 0
+            return err
+        self._path_since += 1
+        if self._path_since < cfg.stall_steps:
+            return err
+        self.index += 1
+        self.n_skips += 1
+        logger.info("no progress along the path for %d steps: skipping a waypoint", cfg.stall_steps)
+        err = float(_mean_distance(x, G[self.index : self.index + 1])[0])
+        self._path_index, self._path_best, self._path_since = self.index, err, 0
+        return err
 
     def _goal(self, G: FloatArray) -> FloatArray:
         """The goal now: ``x*`` (or the rim re-centred there) raised by the extra lift."""

@@ -243,3 +243,30 @@ def test_within_goal_tol_a_sagging_rim_is_lifted_not_finished() -> None:
     assert bc._maybe_lift()
     assert bc.lift == pytest.approx(bc.config.lift_step)
     np.testing.assert_allclose(bc._goal(x[None]), x + np.array([0.0, 0.0, bc.config.lift_step]))
+
+
+# ------------------------------------------------------------------ no progress along G
+
+
+def test_a_waypoint_the_rim_cannot_reach_is_skipped_after_the_stall() -> None:
+    # a rim 2 cm off waypoint 3 of a 10-waypoint path that never gets closer: after
+    # stall_steps steps without the index advancing or the distance improving by
+    # stall_improvement, the index moves on by one (then the count starts again)
+    P = rising_path(10, 0.008)
+    bc = stalled_at_goal(P[-1])
+    cfg = bc.config
+    x = P[3] + np.array([0.02, 0.0, 0.0])
+    bc.index = 3
+    err = float(np.linalg.norm(x - P[3], axis=1).mean())
+    for _ in range(cfg.stall_steps):
+        assert bc._skip_if_stuck(x, P, err) == err
+        assert bc.index == 3
+    nxt = bc._skip_if_stuck(x, P, err)
+    assert bc.index == 4 and bc.n_skips == 1
+    assert nxt == pytest.approx(float(np.linalg.norm(x - P[4], axis=1).mean()))
+    # progress (a better distance) resets the count: no skip
+    bc2 = stalled_at_goal(P[-1])
+    bc2.index = 3
+    for k in range(3 * cfg.stall_steps):
+        bc2._skip_if_stuck(x, P, err - 2 * cfg.stall_improvement * (k + 1))
+    assert bc2.index == 3 and bc2.n_skips == 0
