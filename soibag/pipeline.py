@@ -1091,6 +1091,7 @@ class BaggingController:
         self._path_index, self._path_best, self._path_since = -1, math.inf, 0
         self.n_skips = 0
         self._n_centred = 0
+        self._centre_wait = 0  # frames before the next re-centring search
         self.wants_probe = False
         self.n_reprobes = 0
         # per step: (error the model predicted after the command, the error it started
@@ -1571,10 +1572,14 @@ class BaggingController:
         that has stopped improving there (or is within ``goal_tol``) with every vertex
         inside but by less than ``enclose_margin`` gets as its goal its own tracked shape
         moved by the horizontal shift and rotation of :func:`encircle_placement`, when
-        that gains at least ``stall_improvement`` of clearance; at most twice a run.
+        that gains at least ``stall_improvement`` of clearance; at most twice a run, and
+        after a search that found no such gain, not again for ``stall_steps`` frames.
         """
         cfg = self.config
         v = self.verdict
+        if self._centre_wait > 0:
+            self._centre_wait -= 1
+            return False
         if (
             v is None
             or v.enclosed
@@ -1587,8 +1592,11 @@ class BaggingController:
         now = signed_clearance(outline, x[:, :2])
         if now < 0.0:
             return False  # a vertex outside: moving sideways would drag the rim across it
+        # the search costs milliseconds (~11 ms on a 48-vertex outline): after one that
+        # found nothing, the next waits stall_steps frames
         shift, angle, best = encircle_placement(x[:, :2], outline)
         if best < now + cfg.stall_improvement:
+            self._centre_wait = cfg.stall_steps
             return False
         c = x[:, :2].mean(axis=0)
         cs, sn = math.cos(angle), math.sin(angle)

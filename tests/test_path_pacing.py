@@ -270,3 +270,27 @@ def test_a_waypoint_the_rim_cannot_reach_is_skipped_after_the_stall() -> None:
     for k in range(3 * cfg.stall_steps):
         bc2._skip_if_stuck(x, P, err - 2 * cfg.stall_improvement * (k + 1))
     assert bc2.index == 3 and bc2.n_skips == 0
+
+
+def test_a_fruitless_recentring_search_waits(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a rim whose best placement gains nothing: one search, then stall_steps frames of none
+    import soibag.pipeline as pl
+
+    obj = catalogue()["triangular_prism"]
+    v = obj.bottom_vertices()
+    x = lens(v, 0.5, float(v[:, 2].min()) + 0.05)
+    bc = stalled_at_goal(x)
+    bc._since_best = bc.config.stall_steps
+    bc._judge(x)
+    calls = []
+
+    def no_gain(ring: np.ndarray, outline: np.ndarray, **kw: object) -> tuple:
+        calls.append(1)
+        return np.zeros(2), 0.0, signed_clearance(outline, ring)
+
+    monkeypatch.setattr(pl, "encircle_placement", no_gain)
+    for _ in range(bc.config.stall_steps + 1):
+        assert not bc._maybe_centre(x)
+    assert len(calls) == 1
+    assert not bc._maybe_centre(x)
+    assert len(calls) == 2
