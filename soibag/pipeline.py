@@ -309,7 +309,8 @@ class LoopConfig:
         (stalled, or within ``goal_tol``) with every vertex inside but one by less than
         this is re-centred: its goal becomes its own tracked shape moved by the shift and
         turn of :func:`encircle_placement`, when that gains ``stall_improvement``; at
-        most twice a run.
+        most twice a run (a search that finds no such gain is not repeated for
+        ``stall_steps`` frames: it costs milliseconds).
     max_extra_lift, lift_step : float, optional
         A held rim sags between the grasps, so matching ``x*`` on average can leave its
         lowest point below ``γ/2``: when the rim has stalled at the goal (or is within
