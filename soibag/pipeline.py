@@ -1398,13 +1398,14 @@ class BaggingController:
         ``LoopConfig.held_points``.
         """
         clearance = self.config.tool_clearance
-        held = None if self._held_offsets is None else self._held_points(r)
+        pts0 = self._guarded(r)  # the tool points, then the held points (2 k)
+        held = None if self._held_offsets is None else pts0[2:].reshape(2, -1, 3)
         v = keep_tools_clear(u, r, self._tool_surface, clearance, held=held)
         if np.array_equal(v, u):
             return u
         v = saturate(v, self.limits, r)  # (the cut may leave the workspace or grasp range)
         # saturate's clip may have bent the cut back in: that arm stands still instead
-        floor = np.minimum(clearance, self._tool_surface(self._guarded(r))[0])
+        floor = np.minimum(clearance, self._tool_surface(pts0)[0])
         bad = self._tool_surface(self._guarded(r + v))[0] < floor - 1e-12
         for g in np.unique(self._guarded_arm[bad]):
             v[6 * int(g) : 6 * int(g) + 6] = 0.0
@@ -1487,7 +1488,7 @@ class BaggingController:
                 self._gate_since += 1
         else:
             self._gate_best, self._gate_since = math.inf, 0
-        if self.follows_path and self.index < (cap if low_goal is not None else K - 1):
+        if self.follows_path and self.index < cap:  # (cap is K − 1 with the gate open)
             err = self._skip_if_stuck(x, G, err)
         lifted = self._goal(G)
         self.goal_error = float(_mean_distance(x, lifted[None])[0])
@@ -1499,11 +1500,8 @@ class BaggingController:
                 if self._maybe_lift() or self._maybe_centre(x):
                     lifted = self._goal(G)
                     self.goal_error = float(_mean_distance(x, lifted[None])[0])
-            if low_goal is not None:
-                if self.index >= cap:
-                    return np.repeat(low_goal[None], self.horizon, axis=0)
-            else:
-                cap = K - 1
+            if low_goal is not None and self.index >= cap:
+                return np.repeat(low_goal[None], self.horizon, axis=0)
             # from the waypoint before the current one: a rim lagging the current waypoint
             # is paced from where it is, not from a waypoint it has not reached
             start = min(max(self.index - 1, 0), cap)
