@@ -61,14 +61,11 @@ from soibag.frames import align_ring, ring_alignment
 from soibag.geometry import points_in_polygon
 from soibag.hardware.protocols import DepthCamera, DualArm, RGBDFrame
 from soibag.hardware.safety import SafetyLimits, saturate
-from soibag.mpc import prepare_engine as prepare_mpc
 from soibag.objects import BaggableObject
 from soibag.perception import DEFAULT_TUBE_RADIUS, rim_cloud
 from soibag.planning import PlannerConfig, SOIPlan, plan_soi_path
 from soibag.scene import Scene
 from soibag.spr_gmm import SPRConfig, SPRTracker
-from soibag.spr_gmm import prepare_engine as prepare_tracker
-from soibag.stable_projection import prepare_engine as prepare_projection
 
 __all__ = [
     "STAGES",
@@ -84,7 +81,6 @@ __all__ = [
     "keep_tools_clear",
     "points_in_polygon",
     "polygon_distance",
-    "prepare_engines",
     "rim_penetration",
     "rim_stretch",
     "run_bagging",
@@ -175,36 +171,6 @@ class BaggingTask:
         return self.scene if self.scene is not None else Scene(self.obj)
 
 
-
-def prepare_engines(engine: str = "auto") -> float:
-    """Compile (or load from numba's disk cache) every compiled kernel the loop uses, now.
-
-    The loop's projection (planner), tracker and MPC have numba engines (the ``fast``
-    extra, :mod:`soibag.accel`).  Each compiles its kernels before its own time budget
-    starts (a :class:`BaggingController` readies all three when it is built), but numba
-    holds Python's GIL while it compiles (tens of seconds on the very first use, once;
-    cached on disk after that) or loads the cache (about a second): a thread with a
-    deadline in the same process — a robot's feedback reader, the drivers' watchdog —
-    sees that as a stall.  A robot stack calls this before it connects the arms.
-
-    Parameters
-    ----------
-    engine : {"auto", "numpy", "numba"}, optional
-        Which engine to ready (``"numpy"``: nothing to do, numba is not imported).
-
-    Returns
-    -------
-    float
-        Seconds spent.
-
-    Raises
-    ------
-    ValueError
-        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
-    ModuleNotFoundError
-        ``engine="numba"`` and numba is not installed.
-    """
-    return prepare_projection(engine) + prepare_tracker(engine) + prepare_mpc(engine)
 
 @dataclass(frozen=True, repr=False)
 class LoopConfig:
@@ -338,8 +304,7 @@ class LoopConfig:
     planner_config : PlannerConfig, optional
         ``plan_soi_path``'s settings.
     tracker_config : SPRConfig, optional
-        The rim tracker's settings (:class:`~soibag.spr_gmm.SPRTracker`), among them its
-        engine (``"auto"``: compiled by numba when installed).
+        The rim tracker's settings (:class:`~soibag.spr_gmm.SPRTracker`).
     """
 
     limits: SafetyLimits | None = None
@@ -1050,8 +1015,6 @@ class BaggingController:
         self.tracker = SPRTracker(
             task.n_x, self.config.tracker_config, perimeter=task.perimeter
         )
-        # the planner's compiled engine too is readied here, before any frame is taken
-        prepare_projection(self.config.planner_config.projection.engine)
         self.jacobian: BroydenJacobian | None = None
         self.soi: BaggingSOI | None = None
         self.plan_result: SOIPlan | None = None
@@ -1537,7 +1500,7 @@ class BaggingController:
         held rim cannot take holds paced targets that barely move (the rim's nearest point
         on the polyline stays put), and the MPC then trades the little they ask against the
         shape it cannot make: a recorded run stood still under the box for 230 steps
-        with the gate open (coffee box, start 2007, numpy engines).  Returns the distance
+        with the gate open (coffee box, start 2007).  Returns the distance
         to the current waypoint (after a skip, to the next one).
         """
         cfg = self.config

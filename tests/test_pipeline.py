@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
-from soibag.accel import numba_available as _numba_available
 from soibag.frames import resample_ring
 from soibag.hardware.protocols import CameraIntrinsics, RGBDFrame
 from soibag.objects import catalogue
@@ -552,50 +551,12 @@ def test_offer_jacobian_takes_a_probe_only_if_it_explains_the_recent_motions() -
         fresh.offer_jacobian(J)
 
 
-# -- compiled engines: readied up front, chosen per stage -----------------------------------
-
-
-def test_prepare_engines_numpy_is_free_and_names_are_checked() -> None:
-    from soibag.pipeline import prepare_engines
-
-    assert prepare_engines("numpy") == 0.0
-    with pytest.raises(ValueError, match="engine must be one of"):
-        prepare_engines("gpu")
-
-
-def test_prepare_engines_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
-    from soibag import accel
-    from soibag.pipeline import prepare_engines
-
-    monkeypatch.setattr(accel, "numba_available", lambda: False)
-    assert prepare_engines("auto") == 0.0
-    with pytest.raises(ModuleNotFoundError, match=r"soibag\[fast\]"):
-        prepare_engines("numba")
-
-
-@pytest.mark.skipif(not _numba_available(), reason="numba (the fast extra) is not installed")
-def test_prepare_engines_readies_every_stage() -> None:
-    from soibag.mpc import MPCConfig, ShapeMPC
-    from soibag.mpc import prepare_engine as prepare_mpc
-    from soibag.pipeline import prepare_engines
-    from soibag.spr_gmm import prepare_engine as prepare_tracker
-    from soibag.stable_projection import prepare_engine as prepare_projection
-
-    assert prepare_engines("numba") >= 0.0
-    # each stage is ready: nothing left to compile or load (the MPC builds its tables
-    # but compiles nothing: well under the ~1 s a cache load takes)
-    assert prepare_projection("numba") < 0.01
-    assert prepare_tracker("numba") < 0.01
-    assert prepare_mpc("numba") < 0.5
-    assert ShapeMPC(4, MPCConfig(engine="auto")).engine == "numba"
-
-
 def test_loop_config_tracker_config_is_checked_and_used() -> None:
     from soibag.pipeline import BaggingController, BaggingTask, LoopConfig
     from soibag.spr_gmm import SPRConfig
 
     with pytest.raises(TypeError, match="tracker_config must be an SPRConfig"):
-        LoopConfig(tracker_config={"engine": "numpy"})  # type: ignore[arg-type]
-    cfg = LoopConfig(tracker_config=SPRConfig(engine="numpy"))
+        LoopConfig(tracker_config={"iterations": 5})  # type: ignore[arg-type]
+    cfg = LoopConfig(tracker_config=SPRConfig(iterations=7))
     ctrl = BaggingController(BaggingTask(catalogue()["coffee_box"], 0.68), config=cfg)
-    assert ctrl.tracker.config.engine == "numpy"
+    assert ctrl.tracker.config.iterations == 7
