@@ -5,6 +5,7 @@
 ``soibag soi``            bagging SOI of catalogue objects (a table)
 ``soibag bench kernels``  kernel benchmarks, each against a reference in the same process
 ``soibag bench table2``   the paper's Table 2 reproduced (planning and closed-loop trials)
+``soibag bench population``  the closed loop over many hard starts (ground-truth success)
 ``soibag --version``      the installed version
 """
 
@@ -296,6 +297,60 @@ def _table2(args: argparse.Namespace) -> int:
     return 0
 
 
+def _option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--option``: the value as JSON (numbers, true, lists), else a string."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _population(args: argparse.Namespace) -> int:
+    import concurrent.futures
+    from pathlib import Path
+
+    from soibag.benchmarks.population import PopulationTrial, run_population
+
+    for flag, value, low in (("--starts", args.starts, 1), ("--workers", args.workers, 1),
+                             ("--first", args.first, 0)):
+        if value < low:
+            print(f"soibag bench population: {flag} must be >= {low}, got {value}",
+                  file=sys.stderr)
+            return 2
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not out.parent.is_dir():
+        print(f"soibag bench population: --out {out}: no such directory", file=sys.stderr)
+        return 2
+    done = [0]
+
+    def progress(trial: PopulationTrial) -> None:
+        done[0] += 1
+        s = trial.start
+        print(f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: "
+              f"{'bagged' if trial.success else 'FAILED'} ({trial.steps} steps)",
+              file=sys.stderr, flush=True)
+
+    kwargs: dict[str, Any] = {
+        "controller": args.controller, "options": dict(args.option), "first": args.first,
+        "on_result": progress,
+    }
+    if args.workers == 1:
+        pop = run_population(args.starts, **kwargs)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            pop = run_population(args.starts, executor=pool, **kwargs)
+    print(pop.to_markdown(), end="")
+    if out is not None:
+        out.write_text(pop.to_json())
+        print(f"wrote {out}")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="soibag",
@@ -365,6 +420,19 @@ def _parser() -> argparse.ArgumentParser:
     t2.add_argument("--no-hard-scenes", action="store_true",
                     help="leave out the narrow-passage and cluttered-shelf planning scenes")
     t2.set_defaults(func=_table2)
+    pop = bench_sub.add_parser(
+        "population", parents=[verbose],
+        help="the closed loop over many hard starts, success by the simulator's ground truth",
+    )
+    pop.add_argument("--starts", type=int, default=160, help="number of bags (default 160)")
+    pop.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    pop.add_argument("--first", type=int, default=0, help="offset of the seeds (default 0)")
+    pop.add_argument("--controller", default="mpc",
+                     help="mpc, ibvs, ssvs, raise or a registered name (default mpc)")
+    pop.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
+                     help="a controller option, e.g. horizon=5 (repeatable; JSON values)")
+    pop.add_argument("--out", default=None, help="write every run and the summary as JSON")
+    pop.set_defaults(func=_population)
     return parser
 
 

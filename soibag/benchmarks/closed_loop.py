@@ -15,6 +15,7 @@ both arms (no perception in the loop beyond knowing when the rim is high enough)
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -149,7 +150,12 @@ class ClosedLoopOutcome:
 
 
 def closed_loop_trial(
-    obj: BaggableObject, seed: int, controller: str, *, start_seed: int | None = None
+    obj: BaggableObject,
+    seed: int,
+    controller: str,
+    *,
+    start_seed: int | None = None,
+    controller_options: Mapping[str, Any] | None = None,
 ) -> ClosedLoopOutcome:
     """Bag ``obj`` once from a randomised hard start in the simulator.
 
@@ -164,6 +170,8 @@ def closed_loop_trial(
     start_seed : int, optional
         Seed of the start and the bag (:func:`soibag.scenarios.bagging_start`); default
         ``seed``.
+    controller_options : mapping, optional
+        The controller's keyword arguments (``run_bagging``'s ``controller_options``).
 
     Returns
     -------
@@ -171,11 +179,18 @@ def closed_loop_trial(
     """
     sim = BagRimSim(**bagging_start(obj, seed if start_seed is None else start_seed))
     camera = SimDepthCamera(sim, rng=seed)
-    ctrl: Any = StraightRaise(32) if controller == "raise" else controller
+    opts = dict(controller_options or {})
+    ctrl: Any = StraightRaise(32, **opts) if controller == "raise" else controller
     # the loop is told the grippers' geometry, as a user states theirs
     config = LoopConfig(held_points=sim.held_offsets())
     rep = run_bagging(
-        sim, camera, BaggingTask(obj, 0.68), controller=ctrl, config=config, rng=seed
+        sim,
+        camera,
+        BaggingTask(obj, 0.68),
+        controller=ctrl,
+        config=config,
+        rng=seed,
+        controller_options=None if controller == "raise" else opts,
     )
     return ClosedLoopOutcome(
         success=bool(rep.success),

@@ -1,0 +1,297 @@
+"""The closed loop over a population of hard starts: ``soibag bench population``.
+
+The loop is chaotic — runs whose numbers differ by rounding part after a few frames — so a
+change to it is judged by a count over many starts, never by whether one seed flips.  Bag
+``k`` of a population is the paper's object ``PAPER_OBJECTS[k % 4]`` from the hard start
+:func:`soibag.scenarios.bagging_start` ``(obj, 1000 + first + k // 4)`` (rim off-centre,
+narrow and low, a randomised bag), with camera noise and planner seed ``first + k // 4``:
+the first 32 bags are those of ``soibag bench kernels --only closed_loop``.  Success is the
+simulator's ground truth (:func:`~soibag.benchmarks.closed_loop.ground_truth_verdict`);
+the loop's own verdict from the camera stands beside it, and a run the loop called bagged
+that the ground truth does not is counted as a false success.
+
+Bags are independent and each is a pure function of its :class:`PopulationStart`, so a
+process pool (``workers``) or any :class:`concurrent.futures.Executor` gives the same counts
+as a serial run.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import statistics
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from soibag._format import summary_repr
+from soibag._validate import check_int
+from soibag.benchmarks.closed_loop import closed_loop_trial
+from soibag.benchmarks.report import format_table
+from soibag.benchmarks.table2 import wilson_interval
+from soibag.objects import catalogue
+from soibag.scenarios import PAPER_OBJECTS
+
+__all__ = [
+    "Population",
+    "PopulationStart",
+    "PopulationTrial",
+    "population_starts",
+    "run_population",
+    "run_start",
+]
+
+#: Start seeds of bag ``k`` are ``START_BASE + first + k // 4`` (as the closed_loop kernel).
+START_BASE = 1000
+
+
+@dataclass(frozen=True)
+class PopulationStart:
+    """One bag of a population.
+
+    Attributes
+    ----------
+    obj : str
+        Catalogue name of the object.
+    start_seed : int
+        Seed of the start and the bag (:func:`soibag.scenarios.bagging_start`).
+    seed : int
+        Seed of the camera noise and the planner.
+    """
+
+    obj: str
+    start_seed: int
+    seed: int
+
+
+@dataclass(frozen=True, repr=False)
+class PopulationTrial:
+    """The outcome of one bag.
+
+    Attributes
+    ----------
+    start : PopulationStart
+        Which bag.
+    controller : str
+        The controller's name.
+    success : bool
+        The simulator's ground truth: the true rim encloses the outline, high enough.
+    verdict : bool
+        The loop's own verdict, from the tracked rim.
+    steps : int
+        Control periods run.
+    time_s : float
+        Wall time of the run, s.
+    reason : str
+        The loop's reason.
+    """
+
+    start: PopulationStart
+    controller: str
+    success: bool
+    verdict: bool
+    steps: int
+    time_s: float
+    reason: str
+
+    __repr__ = summary_repr
+
+
+def population_starts(n: int, *, first: int = 0) -> tuple[PopulationStart, ...]:
+    """The ``n`` bags of a population, in order.
+
+    Parameters
+    ----------
+    n : int
+        Number of bags, at least 1 (a multiple of 4 covers the four objects equally).
+    first : int, optional
+        Offset of the seeds, at least 0: ``first=40`` continues a 160-bag population.
+
+    Returns
+    -------
+    tuple of PopulationStart
+    """
+    n = check_int(n, "n", minimum=1)
+    first = check_int(first, "first", minimum=0)
+    m = len(PAPER_OBJECTS)
+    return tuple(
+        PopulationStart(PAPER_OBJECTS[k % m], START_BASE + first + k // m, first + k // m)
+        for k in range(n)
+    )
+
+
+def run_start(
+    start: PopulationStart, controller: str, options: Mapping[str, Any]
+) -> PopulationTrial:
+    """Bag one start (a pure function of its arguments: safe in a worker process).
+
+    Parameters
+    ----------
+    start : PopulationStart
+        The bag.
+    controller : str
+        A registered controller name, or ``"raise"``.
+    options : mapping
+        The controller's keyword arguments (``run_bagging``'s ``controller_options``).
+
+    Returns
+    -------
+    PopulationTrial
+    """
+    out = closed_loop_trial(
+        catalogue()[start.obj],
+        start.seed,
+        controller,
+        start_seed=start.start_seed,
+        controller_options=options,
+    )
+    return PopulationTrial(
+        start, controller, out.truth, out.success, out.steps, out.time_s, out.reason
+    )
+
+
+@dataclass(frozen=True, repr=False)
+class Population:
+    """A population's trials and their summary.
+
+    Attributes
+    ----------
+    trials : tuple of PopulationTrial
+        In the order of :func:`population_starts`.
+    controller : str
+        The controller's name.
+    options : dict
+        Its keyword arguments.
+    wall_s : float
+        Wall time of the whole population, s.
+    """
+
+    trials: tuple[PopulationTrial, ...]
+    controller: str
+    options: dict[str, Any] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+    __repr__ = summary_repr
+
+    @property
+    def successes(self) -> int:
+        """Bags the ground truth calls bagged."""
+        return sum(t.success for t in self.trials)
+
+    @property
+    def false_successes(self) -> int:
+        """Bags the loop called bagged that the ground truth does not."""
+        return sum(t.verdict and not t.success for t in self.trials)
+
+    def _row(self, name: str, trials: Sequence[PopulationTrial]) -> list[str]:
+        k, n = sum(t.success for t in trials), len(trials)
+        lo, hi = wilson_interval(k, n)
+        false = sum(t.verdict and not t.success for t in trials)
+        steps = statistics.median(t.steps for t in trials)
+        return [name, f"{k}/{n}", f"[{lo:.2f}, {hi:.2f}]", str(false), f"{steps:g}"]
+
+    def to_markdown(self) -> str:
+        """The table per object and over all bags, then every failure and its reason.
+
+        Returns
+        -------
+        str
+        """
+        by_obj = [
+            self._row(o, [t for t in self.trials if t.start.obj == o])
+            for o in dict.fromkeys(t.start.obj for t in self.trials)
+        ]
+        opts = ", ".join(f"{k}={v!r}" for k, v in self.options.items()) or "defaults"
+        head = (
+            f"closed loop over {len(self.trials)} hard starts, controller {self.controller} "
+            f"({opts}); success by the simulator's ground truth, Wilson 95 % interval; "
+            f"false: the loop said bagged, the ground truth not"
+        )
+        table = format_table(
+            ["object", "bagged", "95 % interval", "false", "median steps"],
+            [*by_obj, self._row("all", self.trials)],
+        )
+        lines = [head, table]
+        failed = [t for t in self.trials if not t.success]
+        lines += [
+            f"- {t.start.obj}, start {t.start.start_seed}, seed {t.start.seed}: {t.reason}"
+            for t in failed
+        ]
+        lines.append(f"wall time {self.wall_s:.0f} s")
+        return "\n".join(lines) + "\n"
+
+    def to_json(self) -> str:
+        """Every trial and the summary as JSON.
+
+        Returns
+        -------
+        str
+        """
+        k, n = self.successes, len(self.trials)
+        lo, hi = wilson_interval(k, n)
+        return json.dumps(
+            {
+                "controller": self.controller,
+                "options": self.options,
+                "successes": k,
+                "trials": n,
+                "wilson_95": [lo, hi],
+                "false_successes": self.false_successes,
+                "wall_s": self.wall_s,
+                "runs": [asdict(t) for t in self.trials],
+            },
+            indent=1,
+        )
+
+
+def run_population(
+    n: int,
+    *,
+    controller: str = "mpc",
+    options: Mapping[str, Any] | None = None,
+    first: int = 0,
+    executor: concurrent.futures.Executor | None = None,
+    on_result: Callable[[PopulationTrial], None] | None = None,
+) -> Population:
+    """Bag the ``n`` starts of :func:`population_starts` with one controller.
+
+    Parameters
+    ----------
+    n : int
+        Number of bags.
+    controller : str, optional
+        A registered controller name (``"mpc"``, ``"ibvs"``, ``"ssvs"``) or ``"raise"``.
+    options : mapping, optional
+        The controller's keyword arguments (for ``"mpc"``: ``MPCConfig`` fields).
+    first : int, optional
+        Offset of the seeds (see :func:`population_starts`).
+    executor : concurrent.futures.Executor, optional
+        Runs the bags (a process pool for ``workers > 1``); serial when None.
+    on_result : callable, optional
+        Called with each trial as it finishes (progress, incremental output).
+
+    Returns
+    -------
+    Population
+    """
+    starts = population_starts(n, first=first)
+    if not isinstance(controller, str):
+        raise TypeError(f"controller must be a name, got {type(controller).__name__}")
+    opts = dict(options or {})
+    t0 = time.perf_counter()
+    results: dict[PopulationStart, PopulationTrial] = {}
+    it: Iterator[PopulationTrial]
+    if executor is None:
+        it = (run_start(s, controller, opts) for s in starts)
+    else:
+        futures = [executor.submit(run_start, s, controller, opts) for s in starts]
+        it = (f.result() for f in concurrent.futures.as_completed(futures))
+    for trial in it:
+        results[trial.start] = trial
+        if on_result is not None:
+            on_result(trial)
+    return Population(
+        tuple(results[s] for s in starts), controller, opts, time.perf_counter() - t0
+    )
+
