@@ -45,7 +45,7 @@ from soibag.hardware.cr5 import CR5Client, DualCR5
 from soibag.hardware.cr5_server import FakeCR5Server
 from soibag.hardware.safety import SafetyLimits
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, LoopConfig, prepare_engines, run_bagging
+from soibag.pipeline import BaggingTask, LoopConfig, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -192,10 +192,6 @@ def bagging_on_fakes(args: argparse.Namespace) -> int:
     limits = SafetyLimits(max_translation_step=0.011, max_rotation_step=0.055,
                           workspace_min=(-0.6, -0.7, 0.05), workspace_max=(0.6, 0.7, 0.9),
                           max_grasp_distance=0.4)
-    # the compiled kernels (the fast extra: projection, tracker, MPC) are loaded before the
-    # arms are connected: numba holds the interpreter while it compiles or loads them,
-    # which the feedback streams' 0.1 s staleness limit would see as a stall
-    prepare_engines()
     with contextlib.ExitStack() as stack:
         servers = [stack.enter_context(FakeCR5Server(dialect=args.dialect, initial_pose=f))
                    for f in starts]
