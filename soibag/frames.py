@@ -6,6 +6,7 @@ expressed in the frame to world coordinates, ``p_world = R @ p_frame + origin``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -304,22 +305,34 @@ def ring_alignment(ring: ArrayLike, reference: ArrayLike) -> tuple[int, bool]:
     n = r.shape[0]
     # the best shift is invariant to a common translation and scale: rescale when the
     # products below would overflow or underflow
-    centre = ref.mean(axis=0)
-    scale = max(float(np.max(np.abs(r - centre))), float(np.max(np.abs(ref - centre))))
-    if scale > 0.0 and not 1e-100 < scale < 1e100:
-        r, ref = (r - centre) / scale, (ref - centre) / scale
-    # cost[s] = sum_i |r[(i+s) % n] - ref[i]|^2 = const - 2 * sum_i r[(i+s)%n]·ref[i]
-    # the cross-correlation for all shifts at once via FFT, O(n log n).
-    fr = np.fft.rfft(r, axis=0)
-    fref = np.fft.rfft(ref, axis=0)
-    corr_fwd = np.fft.irfft(np.conj(fref) * fr, n=n, axis=0).sum(axis=1)
-    rev = r[::-1]
-    corr_rev = np.fft.irfft(np.conj(fref) * np.fft.rfft(rev, axis=0), n=n, axis=0).sum(axis=1)
+    if not 1e-100 < max(float(np.abs(r).max()), float(np.abs(ref).max())) < 1e100:
+        centre = ref.mean(axis=0)
+        scale = max(float(np.max(np.abs(r - centre))), float(np.max(np.abs(ref - centre))))
+        if scale > 0.0 and not 1e-100 < scale < 1e100:
+            r, ref = (r - centre) / scale, (ref - centre) / scale
+    # cost[s] = sum_i |r[(i+s) % n] - ref[i]|^2 = const - 2 * corr[s], corr[s] =
+    # sum_i M[(i+s) % n, i] with M = r refᵀ: every shift's correlation is a cyclic
+    # diagonal of one n×n product (the reversed ring's of M's rows reversed)
+    fwd, rev = _cyclic_diagonals(n)
+    m = (r @ ref.T).reshape(-1)
+    corr_fwd = m[fwd].sum(axis=1)
+    corr_rev = m[rev].sum(axis=1)
     s_fwd = int(np.argmax(corr_fwd))
     s_rev = int(np.argmax(corr_rev))
     if corr_fwd[s_fwd] >= corr_rev[s_rev]:
         return s_fwd, False
     return s_rev, True
+
+
+@functools.lru_cache(maxsize=16)
+def _cyclic_diagonals(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Flat indices into an n×n matrix ``M``: row ``s`` of the first picks
+    ``M[(i+s) % n, i]``, of the second ``M[n-1-(i+s) % n, i]``, for ``i`` in ``[0, n)``."""
+    i = np.arange(n)
+    rows = (i[None, :] + i[:, None]) % n
+    fwd, rev = rows * n + i, (n - 1 - rows) * n + i
+    fwd.flags.writeable = rev.flags.writeable = False
+    return fwd, rev
 
 
 def align_ring(ring: ArrayLike, reference: ArrayLike) -> FloatArray:

@@ -902,6 +902,11 @@ def paced_targets(path: ArrayLike, x: ArrayLike, step: float, horizon: int) -> F
         raise ValueError("path holds NaN or infinite values")
     step = check_positive(step, "step")
     horizon = check_int(horizon, "horizon", minimum=1)
+    return _paced_targets(P, xr, step, horizon)
+
+
+def _paced_targets(P: FloatArray, xr: FloatArray, step: float, horizon: int) -> FloatArray:
+    """:func:`paced_targets` on checked arrays (the controller's own, every frame)."""
     if P.shape[0] == 1:
         return np.repeat(P, horizon, axis=0)
     seg = np.diff(P, axis=0)  # (K-1, n, 3)
@@ -1469,7 +1474,7 @@ class BaggingController:
             # is paced from where it is, not from a waypoint it has not reached
             start = min(max(self.index - 1, 0), cap)
             ahead = np.concatenate([G[start:cap], (lifted if cap == K - 1 else G[cap])[None]])
-            return paced_targets(ahead, x, cfg.path_step, self.horizon)
+            return _paced_targets(ahead, x, cfg.path_step, self.horizon)
         goal = G[plan.pre_bagging.shape[0] - 1] if self.stage == 0 else lifted
         if self.stage == 0 and low_goal is not None:
             goal = low_goal
@@ -1670,7 +1675,7 @@ class BaggingController:
             return True
         v = self._bottom[:, :2]
         ring = x[:, :2]
-        if not bool(np.all(points_in_polygon(v, ring))):
+        if not bool(np.all(points_in_polygon(v, ring, check=False))):
             return False
         if self.encircles:
             return True  # hysteresis: once open, the gate closes only when a vertex is out
