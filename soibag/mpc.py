@@ -30,39 +30,18 @@ values).
 is), ``H = (L_hᵀ W L_h) ⊗ Ĝ + diag(ρ) ⊗ E_12`` and ``q = vec(L_hᵀ W B)``.  In the scaled
 variables ``y = (R^½ ⊗ E) z`` the Hessian is ``Ã ⊗ Ĝ + E`` with ``Ã = R^-½ L_hᵀ W L_h
 R^-½`` fixed by the config (its eigendecomposition is done once), so ``H⁻¹ = P D Pᵀ``
-with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve.  Per-step weights
-``w_i`` and ``ρ_i`` only change ``Ã`` and the box of ``y``, so they keep this structure.
-The box QP is then solved exactly by a primal–dual active-set method (Hintermüller, Ito
-& Kunisch 2002): each iteration minimises on the face of a guess ``A`` of the held
-bounds through the Schur complement ``(H⁻¹)_AA = S D Sᵀ`` (``S`` the rows ``A`` of
-``P``, each the Kronecker product of a row of ``Q_Ã`` and one of ``Q_Ĝ``; size ``|A|``)
-— or, when most bounds are held, by factoring ``H_FF`` — and then releases the held
-bounds whose multiplier has the wrong sign and holds the free entries that left the
-box.  The first guess is the bounds held by the previous solution, so one face solve
-usually finishes.  The answer is accepted only when the projected-gradient KKT test of
+with ``P = Q_Ã ⊗ Q_Ĝ`` from one 12×12 eigendecomposition per solve; ``H⁻¹`` is formed
+from it by two small matrix products.  The box QP is then solved exactly by a
+primal–dual active-set method (Hintermüller, Ito & Kunisch 2002): each iteration
+minimises on the face of a guess ``A`` of the held bounds through the Schur complement
+``(H⁻¹)_AA`` (rows and columns of ``H⁻¹``) — or, when most bounds are held, by factoring
+``H_FF`` — and then releases the held bounds whose multiplier has the wrong sign and
+holds the free entries that left the box.  The first guess is the bounds held by the
+previous solution.  The answer is accepted only when the projected-gradient KKT test of
 :func:`box_qp` passes on the true gradient at the returned point; when the active-set
-phase stops improving (it can oscillate on strongly coupled steps) the projected Newton
-method of :func:`box_qp` finishes from the better of its iterate and the previous
-solution.  No ``3 n_x h``- or ``12h × 12h``-sized matrix is formed on the way (except
-``H_FF`` when few entries are free).  At 120 variables a solve costs its ~60 numpy
-calls, not its flops, and is written for that.
-
-**Engines** of the fast backend (``MPCConfig.engine``, see :mod:`soibag.accel`):
-``"numpy"`` is the implementation above; ``"numba"`` (the default ``"auto"`` when numba,
-the ``fast`` extra, is installed) runs the same algorithm as loops compiled by numba
-(:mod:`soibag._mpc_kernel`): the same warm start, active-set iterations and decisions,
-KKT test and projected Newton fallback, so both give the same ``u`` to rounding (within
-~1e-12 on the closed loop's problems) with the same iteration counts.  Loops let it skip
-what the vectorised form must do wholesale: the entries of ``(H⁻¹)_AA`` come from a
-per-solve ``(12, 12, h)`` table, ``h`` products each, and only for the rows a face
-solve adds; its Cholesky factor is updated from one face solve to the next (a rank-one
-update per released bound, a substitution per new one) rather than refactored.  numba
-cannot read a clock, so the active-set phase (at most four face solves, bounded work) is
-one call and the time budget is checked before the projected Newton phase and between
-its iterations.  The kernels are compiled on the first solve (about 20–40 s once, then
-cached on disk by numba).  On the ``mpc`` benchmark the numba engine is about 4× faster
-than the numpy one on the closed loop's problems and 2× on the linear plant's, where a
-solve is mostly fixed costs (see ``docs/api/mpc.md`` for the measured figures).
+phase stops lowering its count of KKT violations (it can cycle on strongly coupled
+steps) the projected Newton method of :func:`box_qp` finishes from the better of its
+iterate and the previous solution.
 
 ``"cvxpy"`` is the reference: the problem written literally with cvxpy Parameters (DPP,
 built once) and solved by Clarabel; it is the one to extend with constraints of your own
@@ -87,7 +66,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 
-from soibag import _mpc_kernel as kernel
 from soibag._format import summary_repr
 from soibag._validate import (
     check_array,
@@ -95,7 +73,6 @@ from soibag._validate import (
     check_positive,
     check_ring,
 )
-from soibag.accel import resolve_engine
 from soibag.control import DEFAULT_U_MAX, MPCSolution, as_command_bound
 
 if TYPE_CHECKING:
@@ -109,7 +86,6 @@ __all__ = [
     "ShapeMPC",
     "box_qp",
     "mpc_cost",
-    "prepare_engine",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -118,8 +94,10 @@ logger = logging.getLogger(__name__)
 
 _BACKENDS = ("fast", "cvxpy")
 
-#: Primal–dual active-set iterations the fast MPC backend tries before projected Newton.
-_PDAS_ITERATIONS = 4
+#: Primal–dual active-set iterations the fast MPC backend tries before projected Newton,
+#: and how many in a row may fail to lower the count of KKT violations.
+_PDAS_ITERATIONS = 30
+_PDAS_STALLS = 3
 
 
 def _per_step(value: object, name: str, h: int, *, positive: bool) -> FloatArray:
@@ -182,13 +160,6 @@ class MPCConfig:
         projected Newton phase (default True).  (Shifting them by one step, as the
         time shift of the horizon suggests, was right less often on the closed loop's
         sequences, whether the waypoints advanced or not.)
-    engine : {"auto", "numpy", "numba"}, optional
-        How the fast backend runs (see :mod:`soibag.accel`): ``"numpy"``, vectorised
-        numpy calls; ``"numba"``, the same algorithm as loops compiled by numba (the
-        ``fast`` extra; :class:`ModuleNotFoundError` here when numba is missing), same
-        iterations and decisions, the same solution to rounding; ``"auto"`` (default),
-        ``"numba"`` when numba can be imported, else ``"numpy"``.  Ignored by the
-        ``"cvxpy"`` backend.
 
     Notes
     -----
@@ -205,7 +176,6 @@ class MPCConfig:
     time_limit: float = 0.05
     tol: float = 1e-10
     warm_start: bool = True
-    engine: str = "auto"
 
     def __post_init__(self) -> None:
         h = check_int(self.horizon, "horizon", minimum=1)
@@ -227,8 +197,6 @@ class MPCConfig:
         object.__setattr__(self, "tol", tol)
         if not isinstance(self.warm_start, bool):
             raise TypeError(f"warm_start must be a bool, got {type(self.warm_start).__name__}")
-        if self.engine != "auto":  # ("auto" is resolved by ShapeMPC: no numba import here)
-            resolve_engine(self.engine, "engine")
 
     def _bound(self) -> FloatArray:
         return as_command_bound(self.u_max)
@@ -378,14 +346,6 @@ def _round_trip_bound(u_max: FloatArray, sr: FloatArray) -> FloatArray:
     return hi
 
 
-def _eigh(G: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``(values ascending, vectors)`` of a small symmetric matrix (LAPACK ``dsyev``)."""
-    lg, Qg, info = lapack.dsyev(G)
-    if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
-        raise ValueError("eigendecomposition of JᵀJ failed")
-    return lg, Qg
-
-
 def _cholesky_solve(A: FloatArray, b: FloatArray) -> FloatArray:
     _c, x, info = lapack.dposv(A, b)
     if info != 0:
@@ -416,145 +376,61 @@ class _DenseQuadratic:
         return d
 
 
-class _StepBasis:
-    """What :class:`_KroneckerQuadratic` needs of ``Ã`` (h × h), computed once per config.
+def _face_minimizer(
+    H: FloatArray, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """The minimiser ``z`` of ``½ zᵀHz + qᵀz`` on the face ``z_idx = b`` and ``∇f(z)_idx``.
 
-    ``Ã = Qa diag(la) Qaᵀ`` and index tables of the flat variable ``(k, j) ↦ 12 k + j``.
+    ``H_FF z_F = −q_F − H_FA b`` by Cholesky; None when ``H_FF`` is not numerically
+    positive definite.
+    """
+    z = np.zeros(q.size)
+    z[idx] = b
+    free = np.ones(q.size, dtype=bool)
+    free[idx] = False
+    free_idx = free.nonzero()[0]
+    if free_idx.size:
+        rows = H.take(free_idx, axis=0)
+        rhs = np.dot(rows, z)
+        rhs += q.take(free_idx)
+        np.negative(rhs, out=rhs)
+        _c, z_free, info = lapack.dposv(rows.take(free_idx, axis=1), rhs)
+        if info != 0:
+            return None
+        z[free_idx] = z_free
+    g = np.dot(H.take(idx, axis=0), z)
+    g += q.take(idx)
+    return z, g
+
+
+class _StepBasis:
+    """What the fast MPC backend needs of ``Ã`` (h × h), computed once per config.
+
+    ``Ã = Qa diag(la) Qaᵀ`` and ``QQ[(k, k'), p] = Qa[k, p] Qa[k', p]``, shape (h², h): the
+    table that gives ``H⁻¹`` from the eigendecomposition of ``Ĝ`` (see
+    :meth:`ShapeMPC._inverse`).
     """
 
-    def __init__(self, At: FloatArray, m: int = 12) -> None:
+    def __init__(self, At: FloatArray) -> None:
         h = At.shape[0]
         la, Qa = np.linalg.eigh(At)
-        self.At, self.Qa, self.h, self.m = At, Qa, h, m
+        self.At = At
         self.la = np.maximum(la, 0.0)[:, None]  # PSD; (h, 1) for the broadcast
         # 1 / la when Ã is definite (every w_i > 0 makes it so): 1 / (la·lg + 1) is then
         # (1/la) / (lg + 1/la), one numpy call fewer per solve
         with np.errstate(divide="ignore", over="ignore"):
             la_inv = 1.0 / self.la
         self.la_inv = la_inv if bool(np.all(np.isfinite(la_inv))) else None
-        self.QaT = np.ascontiguousarray(Qa.T)
         self.max_at = float(np.max(np.abs(At)))
-        self.k_of, self.j_of = np.divmod(np.arange(h * m), m)  # flat index -> (step, entry)
-        # row n of Qa ⊗ Qg is Qa_rep[n] ∘ Qgᵀ.flat[qg_index[n]], both (h·m, h·m):
-        # Qa_rep[n, (p, l)] = Qa[k_of[n], p] and qg_index[n, (p, l)] = m·l + j_of[n]
-        self.Qa_rep = np.ascontiguousarray(np.repeat(Qa[self.k_of], m, axis=1))
-        self.qg_index = m * self.j_of[None, :] + self.j_of[:, None]
-        self.neg_QaT = -self.QaT
+        self.QQ = (Qa[:, None, :] * Qa[None, :, :]).reshape(h * h, h)
 
 
-class _KroneckerQuadratic:
-    """``H = Ã ⊗ G + E`` (h·m × h·m) with ``Ã = Qa diag(la) Qaᵀ``, never formed.
-
-    ``H⁻¹ = P diag(1 / (la ⊗ lg + 1)) Pᵀ`` with ``P = Qa ⊗ Qg`` from the two small
-    eigendecompositions (``Ã``'s is the config's, done once in :class:`ShapeMPC`), so a
-    solve with no bound held costs four ``h × m``-sized products; with bounds held the
-    face solve (of the projected Newton phase) goes through the Schur complement
-    ``(H⁻¹)_AA`` (size ``|A|``), whose rows are built from the rows of ``Qa`` and ``Qg``
-    alone, or, when most bounds are held, factors ``H_FF`` (size ``|F|``) — whichever
-    takes fewer operations.  The ``h·m × h·m`` basis ``P`` is never formed: at 120
-    variables the numpy calls, not the flops, are what a solve costs.
-    """
-
-    def __init__(
-        self,
-        basis: _StepBasis,
-        G: FloatArray,
-        eig: tuple[FloatArray, FloatArray] | None = None,
-    ) -> None:
-        if eig is None:
-            lg, Qg = _eigh(G)
-        else:  # the caller's eigendecomposition of G, (ascending values, vectors)
-            lg, Qg = eig
-        self.basis = basis
-        self.Qa, self.QaT, self.At = basis.Qa, basis.QaT, basis.At
-        self.Qg, self.QgT, self.G = Qg, Qg.T, G
-        self.h, self.m = basis.h, basis.m
-        self.k_of, self.j_of = basis.k_of, basis.j_of
-        self.inv = 1.0 / (basis.la * lg + 1.0)  # (h, m); la, lg ≥ −rounding
-        self.max_abs = basis.max_at * float(lg[-1]) + 1.0  # bounds max |H_ij|
-
-    def matvec(self, v: FloatArray) -> FloatArray:
-        V = v.reshape(self.h, self.m)
-        out = self.At @ V @ self.G
-        out += V
-        return out.reshape(-1)
-
-    def inv_matvec(self, v: FloatArray) -> FloatArray:
-        W = self.QaT @ v.reshape(self.h, self.m) @ self.Qg
-        W *= self.inv
-        out: FloatArray = (self.Qa @ W @ self.QgT).reshape(-1)
-        return out
-
-    def face_solve(self, active: NDArray[np.bool_], r: FloatArray) -> FloatArray:
-        """``d`` with ``d_A = 0`` and ``(H d)_F = r_F`` (``A`` = ``active``, ``F`` the rest)."""
-        idx = np.flatnonzero(active)
-        n_act = idx.size
-        if n_act == 0:
-            return self.inv_matvec(r)
-        n = r.size
-        n_free = n - n_act
-        if n_free == 0:
-            return np.zeros_like(r)
-        if n_act * n_act * n + n_act**3 / 3.0 < n_free**3 / 3.0 + n_free * n_free:
-            # Schur: d = H⁻¹ (r − E_A μ) with μ = ((H⁻¹)_AA)⁻¹ (H⁻¹ r)_A, so that d_A = 0.
-            # With H⁻¹ = Ps Psᵀ (Ps = P D^½, row (k, j) of Ps = Qa[k] ⊗ Qg[j] ∘ D^½) and S
-            # the rows A of Ps: (H⁻¹)_AA = S Sᵀ, (H⁻¹ r)_A = S w with w = Psᵀ r, and
-            # d = Ps (w − Sᵀ μ)
-            sq = np.sqrt(self.inv)
-            w = self.Qa.T @ r.reshape(self.h, self.m) @ self.Qg
-            w *= sq
-            wf = w.reshape(-1)
-            S = self.Qg[self.j_of[idx]][:, None, :] * sq
-            S *= self.Qa[self.k_of[idx]][:, :, None]
-            S2 = S.reshape(n_act, n)
-            mu = _cholesky_solve(S2 @ S2.T, S2 @ wf)
-            wf -= mu @ S2
-            w *= sq
-            d: FloatArray = (self.Qa @ w @ self.QgT).reshape(-1)
-            d[idx] = 0.0
-            return d
-        # few free variables: factor H_FF, whose entries are Ã[k, k'] Ĝ[j, j'] + δ
-        d = np.zeros_like(r)
-        free = np.flatnonzero(~active)
-        k, j = self.k_of[free], self.j_of[free]
-        H_ff = self.At[np.ix_(k, k)] * self.G[np.ix_(j, j)]
-        H_ff.flat[:: n_free + 1] += 1.0
-        d[free] = _cholesky_solve(H_ff, r[free])
-        return d
-
-    def face_minimizer(
-        self, q: FloatArray, idx: NDArray[np.intp], b: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """The minimiser ``z`` on the face ``z_idx = b`` and ``λ = ∇f(z)_idx``, via ``H_FF``.
-
-        ``H_FF z_F = −q_F − H_FA b`` directly: the way when most bounds are held (with
-        few held, :meth:`ShapeMPC.solve` goes through the Schur complement instead).
-        """
-        n = q.size
-        z = np.zeros(n)
-        z[idx] = b
-        free = np.flatnonzero(np.isin(np.arange(n), idx, invert=True))
-        if free.size:
-            k, j = self.k_of[free], self.j_of[free]
-            H_ff = self.At[np.ix_(k, k)] * self.G[np.ix_(j, j)]
-            H_ff.flat[:: free.size + 1] += 1.0
-            rhs = self.matvec(z)
-            rhs += q
-            z[free] = _cholesky_solve(H_ff, -rhs[free])
-        g = self.matvec(z)
-        g += q
-        return z, g[idx]
-
-
-_Quadratic = _DenseQuadratic | _KroneckerQuadratic
-
-#: The warm start's guess of the held bounds: flat indices, their values (±hi_y), and
-#: the tables of the rows of ``Qa ⊗ Qg`` at them (or None, to be taken when needed).
-_HeldSet = tuple[NDArray[np.intp], FloatArray, tuple[FloatArray, NDArray[np.intp]] | None]
+#: The warm start's guess of the held bounds: flat indices and their values (±hi_y).
+_HeldSet = tuple[NDArray[np.intp], FloatArray]
 
 
 def _box_qp(
-    ops: _Quadratic,
+    ops: _DenseQuadratic,
     q: FloatArray,
     lo: FloatArray,
     hi: FloatArray,
@@ -579,7 +455,7 @@ def _box_qp(
 
 
 def _projected_newton(
-    ops: _Quadratic,
+    ops: _DenseQuadratic,
     q: FloatArray,
     lo: FloatArray,
     hi: FloatArray,
@@ -592,9 +468,6 @@ def _projected_newton(
     """The projected Newton loop of :func:`box_qp`: ``(z, value, iterations, status, residual)``.
 
     ``box`` is ``(max(|lo|, |hi|), min(hi − lo))`` when the caller knows it already.
-
-    Written with few numpy calls (in-place where it saves one): at 120 variables each
-    call's overhead, not its arithmetic, is what a solve costs.
     """
     t_end = time.perf_counter() + time_limit
     minimum, maximum, dot = np.minimum, np.maximum, np.dot
@@ -729,91 +602,6 @@ class CvxpyMPCProblem:
 ConstraintHook = Callable[[Any, Any], Sequence[Any]]
 
 
-#: Statuses of the compiled engine's return codes.
-_KERNEL_STATUS = {
-    kernel.DONE_OPTIMAL: "optimal",
-    kernel.DONE_ITERATION_LIMIT: "iteration_limit",
-    kernel.DONE_TIME_LIMIT: "time_limit",
-}
-
-
-class _CompiledState:
-    """The compiled engine's tables (from the config, read-only) and state of one ShapeMPC."""
-
-    def __init__(self, mpc: ShapeMPC) -> None:
-        cfg = mpc.config
-        h = cfg.horizon
-        n = 12 * h
-        basis = mpc._basis
-        c = np.ascontiguousarray
-        Qa = c(basis.Qa)
-        la_inv = basis.la_inv
-        self.tables = (
-            c(basis.At),
-            Qa,
-            c(Qa.T),
-            c(Qa[:, None, :] * Qa[None, :, :]),  # QQ[k, k', p] = Qa[k, p] Qa[k', p]
-            c(basis.la.ravel()),
-            np.zeros(h) if la_inv is None else c(la_inv.ravel()),
-            c(mpc._C),
-            c(mpc._w),
-            c(mpc._sr2),
-            c(mpc._hi_y),
-            np.array(
-                [
-                    min(cfg.max_iterations, _PDAS_ITERATIONS),
-                    int(cfg.warm_start),
-                    int(la_inv is not None),
-                    int(mpc._w_uniform is not None),
-                ],
-                dtype=np.int64,
-            ),
-            np.array(
-                [
-                    cfg.tol,
-                    basis.max_at,
-                    mpc._n_box,
-                    mpc._box[0],
-                    mpc._box[1],
-                    mpc._input_limit,
-                    0.0 if mpc._w_uniform is None else mpc._w_uniform,
-                ]
-            ),
-        )
-        self.ws = np.zeros(kernel.workspace_size(h, 3 * mpc.n_x))
-        self.ist = np.zeros(kernel.STATE_SIZE + n, dtype=np.int64)
-        self.held = np.zeros(n, dtype=np.int64)
-        self.prev = np.zeros(n)
-        self.reset()
-        self._compile(h, 3 * mpc.n_x)
-
-    def _compile(self, h: int, n3: int) -> None:
-        """Compile the three kernels now, on scratch state (not inside a timed solve)."""
-        x, J, T = np.zeros(n3), np.zeros((n3, 12)), np.zeros((h, n3))
-        ist = np.zeros_like(self.ist)
-        ist[kernel.I_HELD] = -1
-        args = (
-            *self.tables,
-            x,
-            J,
-            T,
-            self.ws.copy(),
-            ist,
-            self.held.copy(),
-            self.prev.copy(),
-            np.empty((h, 12)),
-            np.empty((h, n3)),
-        )
-        kernel.SOLVE_KERNEL(*args)
-        kernel.NEWTON_KERNEL(*args, True)
-        kernel.FINISH_KERNEL(*args)
-
-    def reset(self) -> None:
-        """Forget the warm start."""
-        self.ist[:] = 0
-        self.ist[kernel.I_HELD] = -1
-
-
 class ShapeMPC:
     """Model-predictive shape servoing of the rim along ``G`` (eq42–eq45).
 
@@ -893,30 +681,23 @@ class ShapeMPC:
         self._lo_y2 = self._lo_y.reshape(h, 12)
         # the uniform Λ1 weight, when there is one (one dot product for the cost)
         self._w_uniform = float(self._w[0]) if np.all(self._w == self._w[0]) else None
-        self._no_idx = np.zeros(0, dtype=np.intp)
-        self._no_b = np.zeros(0)
+        self._no_held: _HeldSet = (np.zeros(0, dtype=np.intp), np.zeros(0))
         # the warm start: the previous solution in y (h, 12), the flat indices of its held
         # bounds and their values (±hi_y)
         self._prev: FloatArray | None = None
         self._prev_held: _HeldSet | None = None
         self._problem: CvxpyMPCProblem | None = None
-        # the compiled engine's tables and state, built (and its kernels compiled or loaded
-        # from numba's cache) here rather than inside the first, timed solve
-        self._engine = resolve_engine(config.engine, "engine")
-        self._compiled: _CompiledState | None = None
-        if config.backend == "fast" and self._engine == "numba":
-            self._compiled = _CompiledState(self)
 
     def _overflow_free_limit(self) -> float:
         """The ``s = ‖x‖² + ‖Ĵ‖²_F + ‖targets‖²`` below which the fast solve cannot overflow.
 
         With every input norm at most ``M = √s``: ``‖E‖ ≤ (√h + 1) M``, ``‖Ĝ‖ ≤ M²``,
-        ``‖q‖ ≤ ‖C‖ (√h + 1) M²``; the rows of ``P`` and ``diag(inv)`` are bounded by 1 and
-        ``‖(S D Sᵀ)⁻¹‖ ≤ 1 + ‖Ã‖ M²``, so every multiplier, iterate, gradient and the
+        ``‖q‖ ≤ ‖C‖ (√h + 1) M²``; the entries of ``H⁻¹`` are bounded by 1 and
+        ``‖((H⁻¹)_AA)⁻¹‖ ≤ 1 + ‖Ã‖ M²``, so every multiplier, iterate, gradient and the
         cost stay below ``k·max(M², M⁴)`` with ``k`` the product below of the config's
         constants.  Capping that at 1e300 (float64 overflows at 1.8e308) leaves room for
-        the rounding; such inputs need no ``np.errstate`` (whose cost is a tenth of a
-        solve), larger or non-finite ones take the guarded path.
+        the rounding; such inputs need no (slow) ``np.errstate``, larger or non-finite
+        ones take the guarded path.
         """
         n = 12 * self._config.horizon
         k = (
@@ -931,20 +712,12 @@ class ShapeMPC:
 
     def __repr__(self) -> str:
         c = self.config
-        return (
-            f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r}, "
-            f"engine={self._engine!r})"
-        )
+        return f"ShapeMPC(n_x={self.n_x}, horizon={c.horizon}, backend={c.backend!r})"
 
     @property
     def config(self) -> MPCConfig:
         """The settings (read-only: the fast backend's tables are derived from them)."""
         return self._config
-
-    @property
-    def engine(self) -> str:
-        """The engine the fast backend runs on, ``"numpy"`` or ``"numba"`` (resolved)."""
-        return self._engine
 
     @property
     def horizon(self) -> int:
@@ -955,8 +728,6 @@ class ShapeMPC:
         """Forget the warm start (the next solve starts from zero commands)."""
         self._prev = None
         self._prev_held = None
-        if self._compiled is not None:
-            self._compiled.reset()
 
     @property
     def problem(self) -> CvxpyMPCProblem:
@@ -1052,8 +823,6 @@ class ShapeMPC:
             cost = float(
                 self._w @ np.einsum("ij,ij->i", err, err) + self._rho @ np.einsum("ij,ij->i", U, U)
             )
-        elif self._engine == "numba":
-            U, pred, cost, status, iterations = self._solve_compiled(xr, Jm, T, unchecked)
         else:
             U, pred, cost, status, iterations = self._solve_fast(xr, Jm, T, unchecked)
         return MPCSolution(
@@ -1070,15 +839,10 @@ class ShapeMPC:
     def _solve_fast(
         self, x: FloatArray, J: FloatArray, T: FloatArray, unchecked: bool
     ) -> tuple[FloatArray, FloatArray, float, str, int]:
-        """``(U (h, 12), predicted (h, 3 n_x), cost, status, iterations)`` of the fast backend.
-
-        Written with few numpy calls (about 60 when the warm guess is right): at 120
-        variables each call's overhead, not its arithmetic, is what a solve costs.
-        """
+        """``(U (h, 12), predicted (h, 3 n_x), cost, status, iterations)`` of the fast backend."""
         cfg = self._config
         h = cfg.horizon
         n = 12 * h
-        basis = self._basis
         dot = np.dot  # cheaper than @ on these small matrices (no ufunc machinery)
         # inputs of moderate size cannot overflow anywhere below (_overflow_free_limit;
         # vdot, plain BLAS, never warns); NaN fails the test too.  Others are guarded:
@@ -1097,96 +861,78 @@ class ShapeMPC:
                 raise ValueError(
                     "x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64"
                 )
-        # H⁻¹ = P diag(inv) Pᵀ with P = Qa ⊗ Qg (row (k, j) of P is Qa[k] ⊗ Qg[j]) and
-        # inv = 1 / (la ⊗ lg + 1): Ã's eigendecomposition is the config's, Ĝ's (12 × 12)
-        # the only one per solve
-        lg, Qg = _eigh(G)
-        if lg[0] < 0.0:  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (so 1 / (la·lg + 1) ∈ (0, 1])
-            np.maximum(lg, 0.0, out=lg)
-        QgT = Qg.T
-        if basis.la_inv is not None:
-            inv = lg + basis.la_inv
-            np.divide(basis.la_inv, inv, out=inv)
-        else:
-            inv = basis.la * lg
-            inv += 1.0
-            np.reciprocal(inv, out=inv)
-        inv_flat = inv.reshape(-1)
-        # the unconstrained minimiser is P wq with wq = −diag(inv) Pᵀ q
-        wq = dot(dot(basis.neg_QaT, Q), Qg)
-        wq *= inv
-        wq_flat = wq.reshape(-1)
-        hi, hi2, lo2 = self._hi_y, self._hi_y2, self._lo_y2
-        scale = math.sqrt(qq) + (basis.max_at * float(lg[-1]) + 1.0) * self._n_box
+        M, lg_max = self._inverse(G)
+        q = Q.reshape(-1)
+        zs = dot(M, q)  # −zs: the unconstrained minimiser
+        np.negative(zs, out=zs)
+        hi = self._hi_y
+        scale = math.sqrt(qq) + (self._basis.max_at * lg_max + 1.0) * self._n_box
         tol2 = cfg.tol * max(scale, 1e-300)
         tol2 *= tol2  # (not ** 2, which raises OverflowError where * gives inf)
         # the first guess of the held bounds: the previous solution's (see warm_start)
         held = self._prev_held if cfg.warm_start else None
-        # rows: the two tables of the rows idx of P (see _StepBasis), kept with the guess
-        idx, b, rows = (self._no_idx, self._no_b, None) if held is None else held
-        # primal–dual active set: exact, and one or two face solves when it converges;
-        # projected Newton (always converges) finishes otherwise
+        idx, b = self._no_held if held is None else held
         t_end = time.perf_counter() + cfg.time_limit
-        ops: _KroneckerQuadratic | None = None
+        H: FloatArray | None = None
         z: FloatArray | None = None
-        Y = wq  # (the clipped iterate, (h, 12); set by the first iteration)
-        last = n + 1  # KKT violations of the previous iterate
+        Y = zs.reshape(h, 12)
+        best = n + 1  # fewest KKT violations so far
+        stalls = 0
         converged = False
         iterations = 0
-        for it in range(1, min(cfg.max_iterations, _PDAS_ITERATIONS) + 1):
+        n_pdas = min(cfg.max_iterations, _PDAS_ITERATIONS)
+        for it in range(1, n_pdas + 1):
             iterations = it
             n_act = idx.size
+            # the minimiser z on the face z_A = b of the held bounds A and λ = ∇f(z)_A
             if n_act == 0:
-                z = dot(dot(basis.Qa, wq), QgT).reshape(-1)
-                lam = self._no_b
+                z, lam = zs, b
             elif 2 * n_act <= n:
-                # the face z_A = b by the Schur complement (H⁻¹)_AA = S diag(inv) Sᵀ, S the
-                # rows A of P: z = P (wq + diag(inv) Sᵀ λ) with (S diag(inv) Sᵀ) λ = b − S wq,
-                # and λ = ∇f(z)_A
-                if rows is None:
-                    rows = (basis.Qa_rep.take(idx, axis=0), basis.qg_index.take(idx, axis=0))
-                S = rows[0] * QgT.take(rows[1])  # (QgT is C-contiguous: take reads it flat)
-                SI = S * inv_flat
-                _c, lam, info = lapack.dposv(dot(SI, S.T), b - dot(S, wq_flat))
+                # by the Schur complement: z = zs + (H⁻¹)_{:A} λ with (H⁻¹)_AA λ = b − zs_A
+                rows = M.take(idx, axis=0)
+                _c, lam, info = lapack.dposv(rows.take(idx, axis=1), b - zs.take(idx))
                 if info != 0:  # (H⁻¹)_AA not numerically positive definite
                     break
-                v = dot(lam, SI)
-                v += wq_flat
-                z = dot(dot(basis.Qa, v.reshape(h, 12)), QgT).reshape(-1)
-                z[idx] = b  # exactly on the bounds (the Schur solve gives them to rounding)
+                z = dot(lam, rows)
+                z += zs
+                z[idx] = b  # exactly on the bounds (the solve gives them to rounding)
             else:  # most bounds held: factor H_FF instead
-                if ops is None:
-                    ops = _KroneckerQuadratic(basis, G, (lg, Qg))
-                try:
-                    z, lam = ops.face_minimizer(Q.reshape(-1), idx, b)
-                except ValueError:  # H_FF not numerically positive definite
+                if H is None:
+                    H = self._hessian(G)
+                face = _face_minimizer(H, q, idx, b)
+                if face is None:  # H_FF not numerically positive definite
                     break
-            # accepted only on the projected-gradient KKT test of box_qp, on the true
-            # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
-            # symmetric, y − P(y − ∇f) = y + clip(V)
-            Yf = np.maximum(z, self._lo_y)
-            np.minimum(Yf, hi, out=Yf)
-            Y = Yf.reshape(h, 12)
-            V = dot(dot(basis.At, Y), G)
-            V += Q
-            R = np.maximum(V, lo2)
-            np.minimum(R, hi2, out=R)
-            R += Y
-            if float(np.vdot(R, R)) <= tol2:
-                converged = True
-                break
+                z, lam = face
             # KKT: the free entries inside the box (the held ones are on it exactly) and
             # the held bounds' multipliers −λ of the right sign (∇f pushing out of the box)
             out = (np.abs(z) > hi).nonzero()[0]
             keep = lam * b < 0.0
             n_keep = int(np.count_nonzero(keep))
             violations = out.size + n_act - n_keep
-            if violations == 0 or violations >= last or time.perf_counter() > t_end:
-                break  # rounding, or not getting closer (PDAS can oscillate): stop here
-            last = violations
+            stalls = stalls + 1 if violations >= best else 0
+            best = min(best, violations)
+            if (
+                violations == 0
+                or stalls > _PDAS_STALLS
+                or it == n_pdas
+                or time.perf_counter() > t_end
+            ):
+                # accepted only on the projected-gradient KKT test of box_qp, on the true
+                # gradient at the clipped iterate: with V = Ã Y Ĝ + Q = ∇f − y and the box
+                # symmetric, y − P(y − ∇f) = y + clip(V) (rounding can leave violations
+                # that this test forgives)
+                Yf = np.maximum(z, self._lo_y)
+                np.minimum(Yf, hi, out=Yf)
+                Y = Yf.reshape(h, 12)
+                V = dot(dot(self._basis.At, Y), G)
+                V += Q
+                R = np.maximum(V, self._lo_y2)
+                np.minimum(R, self._hi_y2, out=R)
+                R += Y
+                converged = float(vdot(R, R)) <= tol2
+                break
             # release the held bounds of the wrong sign (never flip them to the opposite
             # bound: that cycles), hold the free entries that left the box
-            rows = None
             if n_keep < n_act:
                 idx, b = idx[keep], b[keep]
             if out.size:
@@ -1194,16 +940,15 @@ class ShapeMPC:
                 b = np.concatenate((b, np.copysign(hi[out], z[out])))
         status = "optimal"
         if not converged:
-            y, status, more = self._finish_fast(
-                basis, G, (lg, Qg), Q, basis.Qa @ wq @ QgT, z, ops, iterations, t_end
-            )
+            if H is None:
+                H = self._hessian(G)
+            y, status, more = self._finish_fast(H, q, zs if z is None else z, iterations, t_end)
             iterations += more
             Y = y.reshape(h, 12)
             idx = (np.abs(y) >= hi).nonzero()[0]
             b = y[idx]
-            rows = None
         self._prev = Y
-        self._prev_held = (idx, b, rows)
+        self._prev_held = (idx, b)
         # back to u: |y| ≤ hi_y gives |u| ≤ u_max exactly (see _round_trip_bound)
         U = Y / self._sr2
         # eq43 and eq44: D = Ĵ Σ_{j≤i} u_j, x_{t+i|t} = x_t + D_i, x_{t+i|t} − G_{t+i} = e_i + D_i
@@ -1211,67 +956,48 @@ class ShapeMPC:
         pred = D + x_row
         D += E
         if self._w_uniform is not None:
-            cost = self._w_uniform * float(np.vdot(D, D))
+            cost = self._w_uniform * float(vdot(D, D))
         else:
-            cost = float(np.vdot(self._w_flat * D.reshape(-1), D))
-        cost += float(np.vdot(Y, Y))  # Σ ρ_i ‖u_i‖² = ‖y‖²
+            cost = float(vdot(self._w_flat * D.reshape(-1), D))
+        cost += float(vdot(Y, Y))  # Σ ρ_i ‖u_i‖² = ‖y‖²
         if status != "optimal":
             logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
         return U, pred, cost, status, iterations
 
-    def _solve_compiled(
-        self, x: FloatArray, J: FloatArray, T: FloatArray, unchecked: bool
-    ) -> tuple[FloatArray, FloatArray, float, str, int]:
-        """:meth:`_solve_fast` on the compiled engine (:mod:`soibag._mpc_kernel`).
+    def _inverse(self, G: FloatArray) -> tuple[FloatArray, float]:
+        """``(H⁻¹ (12h, 12h), λ_max(Ĝ))`` of the scaled Hessian ``H = Ã ⊗ Ĝ + E``.
 
-        The kernel runs the active-set phase (at most ``_PDAS_ITERATIONS`` face solves,
-        bounded work) in one call and the projected Newton phase one iteration per call,
-        so that the time budget is checked here, between calls, as the numpy engine
-        checks it between iterations.
+        ``H⁻¹ = (Qa ⊗ Qg) diag(1 / (la ⊗ lg + 1)) (Qa ⊗ Qg)ᵀ`` from ``Ã``'s
+        eigendecomposition (the config's) and ``Ĝ``'s (12 × 12), the only one per solve;
+        its entries ``Σ_p Qa[k, p] Qa[k', p] N_p[j, j']`` with ``N_p = Qg diag(1 / (la_p
+        lg + 1)) Qgᵀ`` take two matrix products, ``h`` terms each.
         """
-        cfg = self._config
-        h = cfg.horizon
-        st = self._compiled
-        if st is None:  # (built in __init__ for the fast backend on the numba engine)
-            raise RuntimeError("the compiled engine's state was not built")
-        # one memory layout for the kernels (C order, writable): numba compiles a kernel
-        # anew for each layout it meets, which must not happen inside a timed solve
-        flags = J.flags
-        if not (flags.c_contiguous and flags.writeable):
-            J = np.array(J, order="C")
-        xf, Tf = x.reshape(-1), T.reshape(h, -1)
-        if not xf.flags.writeable:
-            xf = xf.copy()
-        if not Tf.flags.writeable:
-            Tf = Tf.copy()
-        U = np.empty((h, 12))
-        pred = np.empty((h, 3 * self.n_x))
-        args = (*st.tables, xf, J, Tf, st.ws, st.ist, st.held, st.prev)
-        t_end = time.perf_counter() + cfg.time_limit
-        code = kernel.SOLVE_KERNEL(*args, U, pred)
-        if code == kernel.NOT_FINITE:
-            if unchecked:
-                self._validate(x, J, T, quick=False)  # names the argument holding NaN
-            raise ValueError("x, J or targets too large: ĴᵀĴ or Ĵᵀ(x − targets) overflows float64")
-        iterations = int(st.ist[kernel.I_ITER])
-        status = "optimal"
-        if code == kernel.CONTINUE:  # projected Newton, as _finish_fast
-            budget = cfg.max_iterations - iterations
-            if budget <= 0 or t_end - time.perf_counter() <= 0.0:
-                status = "iteration_limit" if budget <= 0 else "time_limit"
-                kernel.FINISH_KERNEL(*args, U, pred)
-            else:
-                st.ist[kernel.I_PN_BUDGET] = budget
-                newton, perf_counter = kernel.NEWTON_KERNEL, time.perf_counter
-                while code == kernel.CONTINUE:
-                    code = newton(*args, U, pred, perf_counter() <= t_end)
-                if code == kernel.NOT_POSITIVE_DEFINITE:
-                    raise ValueError("H must be positive definite (Cholesky failed)")
-                status = _KERNEL_STATUS[code]
-                iterations += int(st.ist[kernel.I_PN_ITER])
-        if status != "optimal":
-            logger.debug("ShapeMPC fast solve: %s after %d iterations", status, iterations)
-        return U, pred, float(st.ws[kernel.S_COST]), status, iterations
+        basis = self._basis
+        h = self._config.horizon
+        n = 12 * h
+        lg, Qg, info = lapack.dsyev(G)
+        if info != 0:  # pragma: no cover - LAPACK failure on a finite symmetric matrix
+            raise ValueError("eigendecomposition of JᵀJ failed")
+        if lg[0] < 0.0:  # Ĝ = ĴᵀĴ is PSD: no rounding below 0 (so 1 / (la·lg + 1) ∈ (0, 1])
+            np.maximum(lg, 0.0, out=lg)
+        if basis.la_inv is not None:
+            inv = lg + basis.la_inv
+            np.divide(basis.la_inv, inv, out=inv)
+        else:
+            inv = basis.la * lg
+            inv += 1.0
+            np.reciprocal(inv, out=inv)
+        N = np.dot((Qg * inv[:, None, :]).reshape(n, 12), Qg.T)  # rows (p, j), columns j'
+        K = np.dot(basis.QQ, N.reshape(h, 144))  # rows (k, k'), columns (j, j')
+        return K.reshape(h, h, 12, 12).transpose(0, 2, 1, 3).reshape(n, n), float(lg[-1])
+
+    def _hessian(self, G: FloatArray) -> FloatArray:
+        """The scaled Hessian ``Ã ⊗ Ĝ + E``, shape (12h, 12h)."""
+        n = 12 * self._config.horizon
+        At = self._basis.At
+        H = (At[:, None, :, None] * G[None, :, None, :]).reshape(n, n)
+        H.flat[:: n + 1] += 1.0
+        return H
 
     def _linear_terms(
         self, x: FloatArray, J: FloatArray, T: FloatArray
@@ -1285,38 +1011,19 @@ class ShapeMPC:
         return x_row, E, G, Q, float(np.vdot(Q, Q))
 
     def _finish_fast(
-        self,
-        basis: _StepBasis,
-        G: FloatArray,
-        eig: tuple[FloatArray, FloatArray],
-        Q: FloatArray,
-        zs: FloatArray,
-        z: FloatArray | None,
-        ops: _KroneckerQuadratic | None,
-        iterations: int,
-        t_end: float,
+        self, H: FloatArray, q: FloatArray, z: FloatArray, iterations: int, t_end: float
     ) -> tuple[FloatArray, str, int]:
         """Projected Newton from the better of the active-set iterate ``z`` and the warm start.
 
-        ``zs`` (h, 12) is the unconstrained minimiser, the start when ``z`` is None.
         Returns ``(y, status, iterations)``.
         """
         cfg = self._config
-        h = cfg.horizon
-        if ops is None:
-            ops = _KroneckerQuadratic(basis, G, eig)
-        if z is None:  # the first face solve failed: start from the free minimiser
-            z = zs.reshape(-1)
-        q = Q.reshape(-1)
+        ops = _DenseQuadratic(H)
         lo, hi = self._lo_y, self._hi_y
         prev = self._prev if cfg.warm_start else None
-        y0 = np.zeros(12 * h) if prev is None else prev.reshape(-1)  # in the box already
+        y0 = np.zeros(q.size) if prev is None else prev.reshape(-1)  # in the box already
         y = np.minimum(np.maximum(z, lo), hi)
-        grad = ops.matvec(y)
-        grad += q
-        g0 = ops.matvec(y0)
-        g0 += q
-        if float(np.dot(y0, g0 + q)) < float(np.dot(y, grad + q)):
+        if float(np.dot(y0, ops.matvec(y0) + 2.0 * q)) < float(np.dot(y, ops.matvec(y) + 2.0 * q)):
             y = y0
         budget = cfg.max_iterations - iterations
         remaining = t_end - time.perf_counter()
@@ -1353,36 +1060,3 @@ class ShapeMPC:
         # the interior-point answer sits within ~1e-9 of the box: clip so it holds exactly
         U = np.clip(np.asarray(p.u.value, dtype=np.float64), -self._umax, self._umax)
         return U, status, iterations
-
-
-def prepare_engine(engine: str = "auto") -> float:
-    """Compile (or load from numba's disk cache) the fast backend's numba kernels now.
-
-    A :class:`ShapeMPC` on the numba engine does this when it is built; call this earlier
-    when the delay would hurt — numba holds Python's GIL while it compiles (tens of seconds
-    on the very first use) or loads its cache (under a second), which a thread with a
-    deadline (a robot's feedback reader) sees as a stall.
-
-    Parameters
-    ----------
-    engine : {"auto", "numpy", "numba"}, optional
-        As :attr:`MPCConfig.engine`; nothing is done (and numba is not imported) when it
-        resolves to ``"numpy"``.
-
-    Returns
-    -------
-    float
-        Seconds spent (0 when there was nothing to do).
-
-    Raises
-    ------
-    ValueError
-        ``engine`` is not one of :data:`soibag.accel.ENGINES`.
-    ModuleNotFoundError
-        ``engine="numba"`` and numba is not installed.
-    """
-    if resolve_engine(engine, "engine") != "numba":
-        return 0.0
-    t0 = time.perf_counter()
-    ShapeMPC(3, MPCConfig(horizon=1, engine="numba"))
-    return time.perf_counter() - t0

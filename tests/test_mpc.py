@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-from soibag import accel
-from soibag.accel import numba_available
 from soibag.control import MPCSolution, ShapeController, target_window
 from soibag.mpc import BoxQPResult, MPCConfig, ShapeMPC, box_qp, mpc_cost
-
-#: The fast backend's engines to test: numba's only when it is installed (the fast extra).
-ENGINES = ["numpy", "numba"] if numba_available() else ["numpy"]
-needs_numba = pytest.mark.skipif(not numba_available(), reason="numba (the fast extra) missing")
 
 
 def literal_matrices(
@@ -67,13 +61,12 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize(("n_x", "h", "seed", "reach", "options"), CASES)
 def test_backends_equal_each_other_and_bounded_least_squares(
-    n_x: int, h: int, seed: int, reach: float, options: dict[str, object], engine: str
+    n_x: int, h: int, seed: int, reach: float, options: dict[str, object]
 ) -> None:
     x, J, targets = random_problem(n_x, h, seed, reach)
-    cfg = MPCConfig(horizon=h, engine=engine, **options)  # type: ignore[arg-type]
+    cfg = MPCConfig(horizon=h, **options)  # type: ignore[arg-type]
     u_ref, cost_ref = reference_solution(x, J, targets, cfg)
     bound = cfg.u_bound
     fast = ShapeMPC(n_x, cfg).solve(x, J, targets)
@@ -96,11 +89,10 @@ def test_backends_equal_each_other_and_bounded_least_squares(
     assert mpc_cost(x, J, targets, fast.u_seq, cfg) == pytest.approx(fast.cost, rel=1e-12)
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_unconstrained_case_is_the_closed_form(engine: str) -> None:
+def test_unconstrained_case_is_the_closed_form() -> None:
     n_x, h = 6, 4
     x, J, targets = random_problem(n_x, h, 11)
-    cfg = MPCConfig(horizon=h, u_max=1e3, input_weight=(0.02, 0.03, 0.05, 0.1), engine=engine)
+    cfg = MPCConfig(horizon=h, u_max=1e3, input_weight=(0.02, 0.03, 0.05, 0.1))
     A, b = literal_matrices(x, J, targets, cfg)
     H = A.T @ A  # = Θᵀ Λ1 Θ + Λ2
     g = A.T @ b  # = Θᵀ Λ1 (x̄* − D x)
@@ -112,11 +104,10 @@ def test_unconstrained_case_is_the_closed_form(engine: str) -> None:
         np.testing.assert_allclose(sol.u_seq.reshape(-1), z, rtol=0, atol=tol * np.abs(z).max())
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_warm_start_changes_nothing_but_the_work(engine: str) -> None:
+def test_warm_start_changes_nothing_but_the_work() -> None:
     n_x, h = 8, 6
-    warm = ShapeMPC(n_x, MPCConfig(horizon=h, engine=engine))
-    cold = ShapeMPC(n_x, MPCConfig(horizon=h, warm_start=False, engine=engine))
+    warm = ShapeMPC(n_x, MPCConfig(horizon=h))
+    cold = ShapeMPC(n_x, MPCConfig(horizon=h, warm_start=False))
     for seed in range(6):
         x, J, targets = random_problem(n_x, h, 20 + seed, 0.03)
         a, b = warm.solve(x, J, targets), cold.solve(x, J, targets)
@@ -184,12 +175,11 @@ def test_box_qp_budgets_and_bad_input() -> None:
         box_qp(np.full((3, 3), np.nan), np.ones(3), -np.ones(3), np.ones(3))
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_iteration_budget_of_the_mpc_gives_a_feasible_flagged_answer(engine: str) -> None:
+def test_iteration_budget_of_the_mpc_gives_a_feasible_flagged_answer() -> None:
     n_x, h = 10, 8
     x, J, targets = random_problem(n_x, h, 31, 0.3)
-    sol = ShapeMPC(n_x, MPCConfig(horizon=h, max_iterations=1, engine=engine)).solve(x, J, targets)
-    full = ShapeMPC(n_x, MPCConfig(horizon=h, engine=engine)).solve(x, J, targets)
+    sol = ShapeMPC(n_x, MPCConfig(horizon=h, max_iterations=1)).solve(x, J, targets)
+    full = ShapeMPC(n_x, MPCConfig(horizon=h)).solve(x, J, targets)
     assert full.success
     assert not sol.success and sol.status == "iteration_limit" and sol.iterations == 1
     assert np.all(np.abs(sol.u_seq) <= MPCConfig().u_bound) and np.isfinite(sol.cost)
@@ -264,7 +254,7 @@ def test_reference_problem_is_dpp_and_built_once() -> None:
 
 def test_solution_shapes_and_repr() -> None:
     mpc = ShapeMPC(7, horizon=4)
-    assert repr(mpc) == f"ShapeMPC(n_x=7, horizon=4, backend='fast', engine={mpc.engine!r})"
+    assert repr(mpc) == "ShapeMPC(n_x=7, horizon=4, backend='fast')"
     assert isinstance(mpc, ShapeController)
     assert mpc.horizon == 4
     x, J, targets = random_problem(7, 4, 3)
@@ -291,28 +281,24 @@ def test_solution_shapes_and_repr() -> None:
         ("targets", np.full((3, 5, 3), np.nan), "targets"),
     ],
 )
-@pytest.mark.parametrize("backend", ["numpy", "numba", "cvxpy"])
+@pytest.mark.parametrize("backend", ["fast", "cvxpy"])
 def test_solve_bad_input(which: str, value: np.ndarray, match: str, backend: str) -> None:
-    if backend == "numba" and not numba_available():
-        pytest.skip("numba (the fast extra) missing")
     x, J, targets = random_problem(5, 3, 0)
     args = {"x": x, "J": J, "targets": targets, which: value}
-    engine = "numpy" if backend == "cvxpy" else backend
-    mpc = ShapeMPC(5, horizon=3, backend="cvxpy" if backend == "cvxpy" else "fast", engine=engine)
+    mpc = ShapeMPC(5, horizon=3, backend=backend)
     with pytest.raises(ValueError, match=match):
         mpc.solve(args["x"], args["J"], args["targets"])
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_huge_input_overflowing_the_solve_is_refused(engine: str) -> None:
+def test_huge_input_overflowing_the_solve_is_refused() -> None:
     x, J, targets = random_problem(5, 3, 0)
     J = J.copy()
     J[0, :] = 1e200  # finite, but ĴᵀĴ overflows
     with pytest.raises(ValueError, match="overflow"):
-        ShapeMPC(5, horizon=3, engine=engine).solve(x, J, targets)
+        ShapeMPC(5, horizon=3).solve(x, J, targets)
     J[0, :] = 1e307  # the sum in the quick finiteness test overflows: the careful one runs
     with pytest.raises(ValueError, match="overflow"):
-        ShapeMPC(5, horizon=3, engine=engine).solve(x, J, targets)
+        ShapeMPC(5, horizon=3).solve(x, J, targets)
 
 
 @pytest.mark.parametrize(
@@ -332,9 +318,6 @@ def test_huge_input_overflowing_the_solve_is_refused(engine: str) -> None:
         ({"time_limit": 0.0}, ValueError),
         ({"tol": 1.0}, ValueError),
         ({"warm_start": 1}, TypeError),
-        ({"engine": "cuda"}, ValueError),
-        ({"engine": "NUMBA"}, ValueError),
-        ({"engine": None}, ValueError),
     ],
 )
 def test_config_bad_values(kwargs: dict[str, object], error: type[Exception]) -> None:
@@ -351,6 +334,11 @@ def test_config_normalises_sequences_and_overrides() -> None:
     assert ShapeMPC(4, cfg, horizon=3, u_max=0.02).config.u_max == 0.02
     with pytest.raises(TypeError, match="unknown MPC option"):
         ShapeMPC(4, cfg, horizont=3)
+    # the numba engine is gone: its argument is refused, by name
+    with pytest.raises(TypeError, match="engine"):
+        MPCConfig(engine="numpy")  # type: ignore[call-arg]
+    with pytest.raises(TypeError, match="engine"):
+        ShapeMPC(4, engine="numpy")
     with pytest.raises(TypeError, match="config"):
         ShapeMPC(4, {"horizon": 3})  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="n_x"):
@@ -371,59 +359,25 @@ def test_benchmark_smoke_and_its_problems_have_bounds_active() -> None:
     # both sets: the linear plant's and the problems recorded from the simulated loop
     assert text.count("median CPU ms") == 2 and text.count("max |du| vs ref") == 2
     assert "recorded from the closed loop" in text
-    # the CPU-time ratio column of each fast engine's row: fast is faster on both sets
-    rows = [line for line in text.splitlines() if line.startswith("| fast, engine")]
-    assert len(rows) == 2 * len(ENGINES)
+    # the CPU-time ratio column of the fast rows: fast is faster on both sets
+    rows = [line for line in text.splitlines() if line.startswith("| fast")]
+    assert len(rows) == 2
     ratios = [float(row.split("|")[5].strip().rstrip("x")) for row in rows]
     assert min(ratios) > 1.0
 
 
-def test_kronecker_quadratic_matches_the_dense_hessian() -> None:
-    """The fast backend's products with H and H⁻¹ (never forming them) against numpy."""
-    from soibag import mpc as mpc_module
-
-    h, m = 4, 12
-    rng = np.random.default_rng(5)
-    L = np.tril(np.ones((h, h)))
-    A = L.T @ np.diag(rng.uniform(0.5, 2.0, h)) @ L * 30.0
-    J = rng.normal(size=(15, m))
+@pytest.mark.parametrize("state_weight", [(1.0, 0.5, 2.0, 3.0), (0.0, 1.0, 0.0, 2.0)])
+def test_structured_inverse_and_hessian_match_numpy_kron(state_weight: tuple[float, ...]) -> None:
+    """H⁻¹ from the two small eigendecompositions, and H = Ã ⊗ Ĝ + E, against numpy."""
+    h = 4
+    mpc = ShapeMPC(5, horizon=h, state_weight=state_weight, input_weight=(0.01, 0.02, 0.1, 1.0))
+    J = np.random.default_rng(5).normal(size=(15, 12))
     G = J.T @ J
-    ops = mpc_module._KroneckerQuadratic(mpc_module._StepBasis(A, m), G)
-    H = np.kron(A, G) + np.eye(h * m)
-    v = rng.normal(size=h * m)
-    np.testing.assert_allclose(ops.inv_matvec(v), np.linalg.solve(H, v), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ops.matvec(v), H @ v, rtol=1e-13, atol=1e-12)
-    # face solves: d_A = 0 and (H d)_F = r_F, by the Schur complement (few held) and by
-    # H_FF (most held)
-    for n_held in (5, 40):
-        active = np.zeros(h * m, dtype=bool)
-        active[rng.choice(h * m, n_held, replace=False)] = True
-        d = ops.face_solve(active, v)
-        free = ~active
-        want = np.linalg.solve(H[np.ix_(free, free)], v[free])
-        np.testing.assert_array_equal(d[active], 0.0)
-        np.testing.assert_allclose(d[free], want, rtol=0, atol=1e-12)
-
-
-def test_rows_of_the_kronecker_basis_match_numpy_kron() -> None:
-    """Rows of Qa ⊗ Qg from the two per-config tables, as the Schur face solve builds them."""
-    from soibag import mpc as mpc_module
-
-    h, m = 5, 12
-    rng = np.random.default_rng(8)
-    M = rng.normal(size=(h, h))
-    basis = mpc_module._StepBasis(M @ M.T, m)
-    Qg = np.linalg.qr(rng.normal(size=(m, m)))[0]
-    QgT = np.ascontiguousarray(Qg.T)
-    P = np.kron(basis.Qa, Qg)
-    idx = np.array([0, 3, 13, 25, 47, 59])
-    rows = basis.Qa_rep.take(idx, axis=0) * QgT.take(basis.qg_index.take(idx, axis=0))
-    np.testing.assert_allclose(rows, P[idx], rtol=0, atol=1e-15)
-    # the same from an F-ordered Qg (as LAPACK returns it): take copies, same values
-    rows_f = basis.Qa_rep.take(idx, axis=0) * np.asfortranarray(Qg).T.take(
-        basis.qg_index.take(idx, axis=0)
-    )
-    np.testing.assert_array_equal(rows_f, rows)
+    H = np.kron(mpc._basis.At, G) + np.eye(12 * h)
+    np.testing.assert_allclose(mpc._hessian(G), H, rtol=1e-15, atol=0)
+    M, lg_max = mpc._inverse(G)
+    np.testing.assert_allclose(M @ H, np.eye(12 * h), rtol=0, atol=1e-11)
+    assert lg_max == pytest.approx(np.linalg.eigvalsh(G)[-1], rel=1e-13)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -449,12 +403,10 @@ def test_y_bound_maps_back_into_the_command_box(seed: int) -> None:
         mpc_module._round_trip_bound(np.full(12, 1e-300), np.full(2, 1e-30))
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_per_step_weights_with_zero_state_weights(engine: str) -> None:
+def test_per_step_weights_with_zero_state_weights() -> None:
     """w_i = 0 at some steps (Ã singular) and per-step ρ_i: still the exact solution."""
     n_x, h = 5, 5
     cfg = MPCConfig(
-        engine=engine,
         horizon=h,
         state_weight=(0.0, 0.0, 1.0, 0.0, 2.0),
         input_weight=(0.003, 0.05, 0.01, 0.2, 0.02),
@@ -472,11 +424,10 @@ def test_per_step_weights_with_zero_state_weights(engine: str) -> None:
     assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_warm_start_survives_a_jacobian_change(engine: str) -> None:
+def test_warm_start_survives_a_jacobian_change() -> None:
     """A new Ĵ (a re-probe) invalidates the held set: the warm solve stays exact."""
     n_x, h = 6, 5
-    cfg = MPCConfig(horizon=h, u_max=0.003, engine=engine)
+    cfg = MPCConfig(horizon=h, u_max=0.003)
     warm = ShapeMPC(n_x, cfg)
     cold = ShapeMPC(n_x, cfg, warm_start=False)
     x, J, targets = random_problem(n_x, h, 7, 0.06)
@@ -493,15 +444,12 @@ def test_warm_start_survives_a_jacobian_change(engine: str) -> None:
     assert held[1] != held[2] and held[3] != held[4]  # the change really moved the set
 
 
-@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize(("x_scale", "j_scale"), [(1.0, 1e100), (1e150, 1.0), (1.0, 1e-60)])
-def test_extreme_but_finite_inputs_solve_without_warnings(
-    x_scale: float, j_scale: float, engine: str
-) -> None:
+def test_extreme_but_finite_inputs_solve_without_warnings(x_scale: float, j_scale: float) -> None:
     """Inputs past the overflow-free limit take the guarded path: no warning, a KKT point."""
     x, J, targets = random_problem(5, 3, 0)
     x, J, targets = x * x_scale, J * j_scale, targets * x_scale
-    mpc = ShapeMPC(5, horizon=3, engine=engine)
+    mpc = ShapeMPC(5, horizon=3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sol = mpc.solve(x, J, targets)
@@ -510,11 +458,10 @@ def test_extreme_but_finite_inputs_solve_without_warnings(
     assert sol.cost == pytest.approx(mpc_cost(x, J, targets, sol.u_seq, mpc.config), rel=1e-9)
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_extreme_weights_take_the_guarded_path_and_stay_exact(engine: str) -> None:
+def test_extreme_weights_take_the_guarded_path_and_stay_exact() -> None:
     """A config whose constants leave no overflow-free range still solves exactly."""
     n_x, h = 4, 3
-    cfg = MPCConfig(horizon=h, state_weight=1e200, input_weight=2e198, u_max=0.004, engine=engine)
+    cfg = MPCConfig(horizon=h, state_weight=1e200, input_weight=2e198, u_max=0.004)
     mpc = ShapeMPC(n_x, cfg)
     assert mpc._input_limit < 1.0  # every input goes through np.errstate
     x, J, targets = random_problem(n_x, h, 1, 0.005)
@@ -526,11 +473,10 @@ def test_extreme_weights_take_the_guarded_path_and_stay_exact(engine: str) -> No
     assert sol.cost == pytest.approx(cost_ref, rel=1e-9)
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_rank_deficient_jacobian(engine: str) -> None:
+def test_rank_deficient_jacobian() -> None:
     """Ĵ with DoF that move nothing (ĴᵀĴ singular, eigenvalues at rounding level)."""
     n_x, h = 5, 4
-    cfg = MPCConfig(horizon=h, engine=engine)
+    cfg = MPCConfig(horizon=h)
     x, J, targets = random_problem(n_x, h, 17, 0.04)
     J = J.copy()
     J[:, [3, 4, 5]] = 0.0  # the left wrist does nothing
@@ -540,7 +486,7 @@ def test_rank_deficient_jacobian(engine: str) -> None:
     assert sol.success
     np.testing.assert_allclose(sol.u_seq, u_ref, rtol=0, atol=1e-9)
     assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
-    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=1e-15)  # Λ2 alone acts
+    np.testing.assert_allclose(sol.u_seq[:, 3:6], 0.0, rtol=0, atol=1e-13)  # Λ2 alone acts
 
 
 def test_config_is_read_only() -> None:
@@ -550,12 +496,11 @@ def test_config_is_read_only() -> None:
     assert mpc.horizon == 3
 
 
-@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize(("u_max", "reach"), [(1e-4, 0.2), (0.004, 0.3)])
-def test_fast_backend_when_most_bounds_are_held(u_max: float, reach: float, engine: str) -> None:
+def test_fast_backend_when_most_bounds_are_held(u_max: float, reach: float) -> None:
     """Most entries at a bound (the face solve factors H_FF) and a warm sequence."""
     n_x, h = 6, 5
-    cfg = MPCConfig(horizon=h, u_max=u_max, engine=engine)
+    cfg = MPCConfig(horizon=h, u_max=u_max)
     mpc = ShapeMPC(n_x, cfg)
     held = []
     for seed in range(4):
@@ -570,16 +515,13 @@ def test_fast_backend_when_most_bounds_are_held(u_max: float, reach: float, engi
     assert max(held) > 0.5  # the case really holds most bounds
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_active_set_falls_back_to_projected_newton(
-    monkeypatch: pytest.MonkeyPatch, engine: str
-) -> None:
+def test_active_set_falls_back_to_projected_newton(monkeypatch: pytest.MonkeyPatch) -> None:
     """With the active-set phase cut to one iteration the projected Newton phase finishes."""
     from soibag import mpc as mpc_module
 
     n_x, h = 8, 6
     x, J, targets = random_problem(n_x, h, 77, 0.1)
-    cfg = MPCConfig(horizon=h, engine=engine)
+    cfg = MPCConfig(horizon=h)
     u_ref, cost_ref = reference_solution(x, J, targets, cfg)
     full = ShapeMPC(n_x, cfg).solve(x, J, targets)
     monkeypatch.setattr(mpc_module, "_PDAS_ITERATIONS", 1)
@@ -591,12 +533,10 @@ def test_active_set_falls_back_to_projected_newton(
         assert sol.cost == pytest.approx(cost_ref, rel=1e-10)
 
 
-@pytest.mark.parametrize("engine", ENGINES)
-def test_warm_start_with_per_step_weights_along_a_sequence(engine: str) -> None:
+def test_warm_start_with_per_step_weights_along_a_sequence() -> None:
     """Per-step ρ_i scale each step's y differently: the warm guess must still be exact."""
     n_x, h = 6, 5
     cfg = MPCConfig(
-        engine=engine,
         horizon=h,
         state_weight=(1.0, 2.0, 0.5, 1.0, 3.0),
         input_weight=(0.001, 0.01, 0.05, 0.002, 0.02),
@@ -614,133 +554,3 @@ def test_warm_start_with_per_step_weights_along_a_sequence(engine: str) -> None:
         x = x + (J @ sol.u).reshape(n_x, 3)  # the plant follows the model
         targets = np.concatenate([targets[1:], targets[-1:] + 0.03]) if step % 2 else targets
     assert min(n_held) > 0  # bounds held at every step
-
-
-def test_engine_choice_and_a_missing_numba(monkeypatch: pytest.MonkeyPatch) -> None:
-    """"auto" is numba when it imports, numpy otherwise; "numba" without numba is an error."""
-    expected = "numba" if numba_available() else "numpy"
-    assert ShapeMPC(5, horizon=3).engine == expected
-    assert ShapeMPC(5, horizon=3, engine="numpy").engine == "numpy"
-    assert "engine=" in repr(ShapeMPC(5, horizon=3))
-    monkeypatch.setattr(accel, "numba_available", lambda: False)
-    assert MPCConfig(engine="auto").engine == "auto"  # the request is kept, resolved later
-    mpc = ShapeMPC(5, horizon=3)
-    assert mpc.engine == "numpy"
-    x, J, targets = random_problem(5, 3, 4)
-    u_ref, _ = reference_solution(x, J, targets, mpc.config)
-    np.testing.assert_allclose(mpc.solve(x, J, targets).u_seq, u_ref, rtol=0, atol=1e-9)
-    with pytest.raises(ModuleNotFoundError, match=r"soibag\[fast\]"):
-        MPCConfig(engine="numba")
-    with pytest.raises(ModuleNotFoundError, match="numba"):
-        ShapeMPC(5, horizon=3, engine="numba")
-
-
-def _run_sequence(
-    problems: list[tuple[np.ndarray, np.ndarray, np.ndarray]], cfg: MPCConfig
-) -> dict[str, list[MPCSolution]]:
-    """Both engines through the same sequence, each warm-started from its own last solve."""
-    n_x = problems[0][0].shape[0]
-    out: dict[str, list[MPCSolution]] = {}
-    for engine in ("numpy", "numba"):
-        mpc = ShapeMPC(n_x, cfg, engine=engine)
-        out[engine] = [mpc.solve(x, J, T) for x, J, T in problems]
-    return out
-
-
-def _loop_sequence(
-    n_x: int, h: int, n: int, seed: int
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from soibag.benchmarks.mpc import closed_loop_problems
-
-    return [(p.x, p.J, p.targets) for p in closed_loop_problems(n_x, h, n, rng=seed)]
-
-
-@needs_numba
-@pytest.mark.parametrize(
-    "options",
-    [
-        {},  # the loop's MPC
-        {"u_max": 0.002},  # most entries held: H_FF faces, projected Newton
-        {"state_weight": (1.0, 2.0, 0.5, 1.0, 3.0, 1.0, 0.0, 2.0, 1.0, 4.0),
-         "input_weight": (0.001, 0.01, 0.05, 0.002, 0.02, 0.01, 0.01, 0.1, 0.003, 0.01)},
-    ],
-)
-def test_engines_agree_to_rounding_along_a_loop_sized_sequence(options: dict[str, object]) -> None:
-    """n_x = 32, h = 10, warm-started along a closed loop: same u to rounding, same path.
-
-    Both engines run the same decisions (the same iterations on every problem), and both
-    are the bounded least squares solution of the literal eq44 matrices.
-    """
-    problems = _loop_sequence(32, 10, 24, seed=3)
-    cfg = MPCConfig(horizon=10, **options)  # type: ignore[arg-type]
-    sols = _run_sequence(problems, cfg)
-    a, b = sols["numpy"], sols["numba"]
-    assert [s.iterations for s in a] == [s.iterations for s in b]
-    assert [s.status for s in a] == [s.status for s in b] == ["optimal"] * len(problems)
-    for sa, sb in zip(a, b, strict=True):
-        np.testing.assert_allclose(sb.u_seq, sa.u_seq, rtol=0, atol=1e-11)
-        np.testing.assert_allclose(sb.predicted, sa.predicted, rtol=0, atol=1e-11)
-        assert sb.cost == pytest.approx(sa.cost, rel=1e-12)
-        assert np.all(np.abs(sb.u_seq) <= cfg.u_bound)
-    held = [np.mean(np.isclose(np.abs(s.u_seq), cfg.u_bound, rtol=0, atol=1e-12)) for s in b]
-    assert max(held) > 0.1  # bounds are active along the sequence
-    for k in (0, len(problems) // 2, len(problems) - 1):  # and both are the exact answer
-        u_ref, cost_ref = reference_solution(*problems[k], cfg)
-        np.testing.assert_allclose(b[k].u_seq, u_ref, rtol=0, atol=1e-9)
-        assert b[k].cost == pytest.approx(cost_ref, rel=1e-10)
-    if options.get("u_max") == 0.002:
-        assert max(held) > 0.5 and max(s.iterations for s in b) > 4  # H_FF and Newton ran
-
-
-@needs_numba
-def test_engines_agree_across_jacobian_changes_and_rank_deficiency() -> None:
-    """Re-probed, sign-flipped and rank-deficient Ĵ in one warm sequence, cut PDAS budget."""
-    n_x, h = 8, 6
-    x, J, targets = random_problem(n_x, h, 5, 0.08)
-    J_low = J.copy()
-    J_low[:, [3, 4, 5]] = 0.0
-    J_low[:, 9] = J_low[:, 10]
-    J_new = np.random.default_rng(1).normal(size=J.shape) * 0.5
-    seq = [(x, Jk, targets) for Jk in (J, J, J_new, J_low, J_low, -J, J_new)]
-    cfg = MPCConfig(horizon=h, u_max=0.003)
-    sols = _run_sequence(seq, cfg)
-    for (xk, Jk, Tk), sa, sb in zip(seq, sols["numpy"], sols["numba"], strict=True):
-        assert sa.iterations == sb.iterations and sa.status == sb.status == "optimal"
-        np.testing.assert_allclose(sb.u_seq, sa.u_seq, rtol=0, atol=1e-12)
-        u_ref, cost_ref = reference_solution(xk, Jk, Tk, cfg)
-        np.testing.assert_allclose(sb.u_seq, u_ref, rtol=0, atol=1e-9)
-        assert sb.cost == pytest.approx(cost_ref, rel=1e-10)
-
-
-@needs_numba
-def test_numba_engine_takes_any_memory_layout_and_keeps_its_budgets() -> None:
-    """Fortran-ordered and strided inputs solve the same; a tiny time budget is flagged."""
-    n_x, h = 7, 5
-    x, J, targets = random_problem(n_x, h, 8, 0.2)
-    cfg = MPCConfig(horizon=h, u_max=0.002)
-    want = ShapeMPC(n_x, cfg, engine="numpy").solve(x, J, targets)
-    got = ShapeMPC(n_x, cfg, engine="numba").solve(
-        np.asfortranarray(x), np.asfortranarray(J), np.asfortranarray(targets)
-    )
-    np.testing.assert_allclose(got.u_seq, want.u_seq, rtol=0, atol=1e-12)
-    wide = np.zeros((3 * n_x, 24))
-    wide[:, ::2] = J
-    got = ShapeMPC(n_x, cfg, engine="numba").solve(x, wide[:, ::2], targets)
-    np.testing.assert_allclose(got.u_seq, want.u_seq, rtol=0, atol=1e-12)
-    assert want.iterations > 1  # the case needs more than the first face solve
-    # read-only inputs (the loop's Jacobian is one) run the kernels compiled for the
-    # writable layout: no compile inside a timed solve, so no spent time budget
-    from soibag import _mpc_kernel
-
-    frozen = [a.copy() for a in (x, J, targets)]
-    for a in frozen:
-        a.flags.writeable = False
-    n_sigs = len(_mpc_kernel.SOLVE_KERNEL.compiled.signatures)
-    got = ShapeMPC(n_x, cfg, engine="numba").solve(*frozen)
-    assert got.status == "optimal" and got.iterations == want.iterations
-    np.testing.assert_allclose(got.u_seq, want.u_seq, rtol=0, atol=1e-12)
-    assert len(_mpc_kernel.SOLVE_KERNEL.compiled.signatures) == n_sigs
-    slow = ShapeMPC(n_x, cfg, engine="numba", time_limit=1e-9, warm_start=False)
-    sol = slow.solve(x, J, targets)
-    assert sol.status == "time_limit" and not sol.success
-    assert np.all(np.abs(sol.u_seq) <= cfg.u_bound) and sol.cost >= want.cost

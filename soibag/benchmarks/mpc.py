@@ -18,9 +18,7 @@ Both backends solve the same sequence in the same order: the fast one warm-start
 reference built once (cvxpy Parameters, DPP) and re-solved by Clarabel with its default
 settings.  Reported: both median times, the ratio, the largest ``|Δu|`` over the
 horizon, the largest relative cost difference (eq44 evaluated the same way for both),
-the fraction of the command entries at a bound, and the fast solver's iterations —
-for each engine of the fast backend (``"numpy"``, and ``"numba"`` when numba is
-installed), with the largest difference between the two engines' commands.
+the fraction of the command entries at a bound, and the fast solver's iterations.
 """
 
 from __future__ import annotations
@@ -35,7 +33,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._validate import as_rng, check_int
-from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table
 from soibag.control import MPCSolution, target_window
 from soibag.mpc import MPCConfig, ShapeMPC, mpc_cost
@@ -204,10 +201,7 @@ def recorded_loop_problems(
         Catalogue objects; each is bagged once from the ``closed_loop`` kernel's first
         hard start (``bagging_start(obj, 1000)``, camera and loop seed 0).
     config : MPCConfig, optional
-        The loop's MPC (default ``MPCConfig(engine="numpy")``).  The loop's projection
-        and tracker run on their numpy engines too: the loop is chaotic — engines that
-        agree to rounding still part the trajectories of a bag after some tens of steps —
-        and fixed engines keep the set the same on every machine, numba installed or not.
+        The loop's MPC (default ``MPCConfig()``).
 
     Returns
     -------
@@ -216,23 +210,17 @@ def recorded_loop_problems(
     """
     from soibag.objects import catalogue
     from soibag.pipeline import BaggingTask, LoopConfig, run_bagging
-    from soibag.planning import PlannerConfig, ProjectionConfig
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
-    from soibag.spr_gmm import SPRConfig
 
-    cfg = MPCConfig(engine="numpy") if config is None else config
-    numpy_loop = LoopConfig(
-        planner_config=PlannerConfig(projection=ProjectionConfig(engine="numpy")),
-        tracker_config=SPRConfig(engine="numpy"),
-    )
+    cfg = MPCConfig() if config is None else config
     out: list[MPCProblem] = []
     for name in objects:
         obj = catalogue()[name]
         task = BaggingTask(obj, PERIMETER)
         rec = _RecordingMPC(task.n_x, cfg)
         sim = BagRimSim(**bagging_start(obj, 1000))
-        loop = dataclasses.replace(numpy_loop, held_points=sim.held_offsets())
+        loop = LoopConfig(held_points=sim.held_offsets())
         run_bagging(sim, SimDepthCamera(sim, rng=0), task, controller=rec, config=loop, rng=0)
         out.extend(rec.problems)
     return out
@@ -250,20 +238,17 @@ def run(quick: bool = False) -> str:
     -------
     str
         For each problem set (the linear plant's sequence, and the problems recorded from
-        the closed loop on the simulator), a Markdown table and a summary line.
+        the closed loop on the simulator), a heading line and a Markdown table.
 
     Notes
     -----
     Each sequence runs ``rounds`` times through each backend, in alternating passes
-    (numpy engine, numba engine, reference, numpy engine, …) so that all see the same
-    drift of the machine's load; each is reset at the start of its pass, so the fast
-    backend's warm starts are the closed loop's.  Each problem's time is its median over
-    the rounds.  Both the wall clock and
-    the CPU time of the calling thread are reported: on a loaded machine the wall clock
-    of a 20 ms solve includes other processes' time slices, which flatters the fast
-    backend; the CPU-time ratio is the fair one.  The recorded set is the harder one:
-    the loop's targets run further ahead of the command bound, so more entries sit at a
-    bound and the active set needs more face solves.
+    (fast, reference, fast, …) so that both see the same drift of the machine's load;
+    each is reset at the start of its pass, so the fast backend's warm starts are the
+    closed loop's.  Each problem's time is its median over the rounds.  Both the wall
+    clock and the CPU time of the calling thread are reported: on a loaded machine the
+    wall clock of the reference includes other processes' time slices, which flatters
+    the fast backend; the CPU-time ratio is the fair one.
     """
     n_x, h = 30, 10
     cfg = MPCConfig(horizon=h)
@@ -287,27 +272,24 @@ def run(quick: bool = False) -> str:
 
 
 def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str) -> str:
-    """Both fast engines and the reference on ``problems`` in order: the table and summary."""
+    """The fast backend and the reference on ``problems`` in order: the table."""
     n_x = problems[0].x.shape[0]
     h = cfg.horizon
-    n_problems = len(problems)
-    engines = ["numpy", "numba"] if numba_available() else ["numpy"]
-    ctrls: dict[str, ShapeMPC] = {
-        e: ShapeMPC(n_x, dataclasses.replace(cfg, backend="fast", engine=e)) for e in engines
+    ctrls = {
+        name: ShapeMPC(n_x, dataclasses.replace(cfg, backend=name)) for name in ("fast", "cvxpy")
     }
-    ctrls["ref"] = ShapeMPC(n_x, dataclasses.replace(cfg, backend="cvxpy"))
-    for ctrl in ctrls.values():  # compile once (the cvxpy problem; the numba kernels)
+    for ctrl in ctrls.values():  # build the cvxpy problem once, outside the timing
         ctrl.solve(problems[0].x, problems[0].J, problems[0].targets)
-    # wall-clock and CPU time (this thread's; every backend runs single-threaded) per
-    # solve: on a shared machine the wall clock of the 20 ms reference also counts the
-    # time the scheduler gives other processes, the CPU time does not
-    wall = {name: np.zeros((rounds, n_problems)) for name in ctrls}
-    cpu = {name: np.zeros((rounds, n_problems)) for name in ctrls}
+    # wall-clock and CPU time (this thread's; both backends run single-threaded) per
+    # solve: on a shared machine the wall clock of the reference also counts the time
+    # the scheduler gives other processes, the CPU time does not
+    wall = {name: np.zeros((rounds, len(problems))) for name in ctrls}
+    cpu = {name: np.zeros((rounds, len(problems))) for name in ctrls}
     u_seq: dict[str, list[FloatArray]] = {name: [] for name in ctrls}
-    iters: dict[str, list[int]] = {name: [] for name in ctrls}
+    iters: list[int] = []
     for k in range(rounds):
         # whole passes, alternating, so each backend runs warm (its own data in the
-        # caches) and all see the same drift of the machine's load
+        # caches) and both see the same drift of the machine's load
         for name, ctrl in ctrls.items():
             ctrl.reset()
             for i, p in enumerate(problems):
@@ -317,15 +299,12 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
                 wall[name][k, i] = time.perf_counter() - t0
                 if k == 0:
                     u_seq[name].append(sol.u_seq)
-                    iters[name].append(sol.iterations)
+                    if name == "fast":
+                        iters.append(sol.iterations)
     bound = cfg.u_bound
-    ref_cost = [
-        mpc_cost(p.x, p.J, p.targets, u, cfg)
-        for p, u in zip(problems, u_seq["ref"], strict=True)
-    ]
     active = [
         float(np.mean(np.isclose(np.abs(a), bound[None], rtol=0, atol=1e-12)))
-        for a in u_seq["numpy"]
+        for a in u_seq["fast"]
     ]
     # each problem's median over the rounds, then the median over the problems
     med = {
@@ -333,37 +312,37 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
         for clock, table in (("wall", wall), ("cpu", cpu))
         for name in ctrls
     }
-    labels = {
-        "numpy": "fast, engine numpy (active set + projected Newton, warm)",
-        "numba": "fast, engine numba (the same, compiled loops)",
-        "ref": "cvxpy + Clarabel (DPP, built once)",
+    du = max(
+        float(np.max(np.abs(a - b))) for a, b in zip(u_seq["fast"], u_seq["cvxpy"], strict=True)
+    )
+    cost = {
+        name: [mpc_cost(p.x, p.J, p.targets, u, cfg) for p, u in zip(problems, seq, strict=True)]
+        for name, seq in u_seq.items()
     }
-    rows = []
-    for name in ctrls:
-        if name == "ref":
-            wall_ms, cpu_ms = f"{1e3 * med['wall', name]:.3f}", f"{1e3 * med['cpu', name]:.3f}"
-            rows.append([labels[name], wall_ms, cpu_ms, "1", "1", "-", "-", "-"])
-            continue
-        du = max(
-            float(np.max(np.abs(a - b))) for a, b in zip(u_seq[name], u_seq["ref"], strict=True)
-        )
-        rel = [
-            (mpc_cost(p.x, p.J, p.targets, u, cfg) - c) / abs(c)
-            for p, u, c in zip(problems, u_seq[name], ref_cost, strict=True)
-        ]
-        worst = max(rel, key=abs)
-        rows.append(
-            [
-                labels[name],
-                f"{1e3 * med['wall', name]:.3f}",
-                f"{1e3 * med['cpu', name]:.3f}",
-                f"{med['wall', 'ref'] / med['wall', name]:.0f}x",
-                f"{med['cpu', 'ref'] / med['cpu', name]:.0f}x",
-                f"{du:.1e}",
-                f"{worst:.1e} (lower on {sum(r < 0 for r in rel)})",
-                f"{statistics.median(iters[name]):.0f} / {max(iters[name])}",
-            ]
-        )
+    rel = [(a - c) / abs(c) for a, c in zip(cost["fast"], cost["cvxpy"], strict=True)]
+    worst = max(rel, key=abs)
+    rows = [
+        [
+            "fast (active set + projected Newton, warm)",
+            f"{1e3 * med['wall', 'fast']:.3f}",
+            f"{1e3 * med['cpu', 'fast']:.3f}",
+            f"{med['wall', 'cvxpy'] / med['wall', 'fast']:.0f}x",
+            f"{med['cpu', 'cvxpy'] / med['cpu', 'fast']:.0f}x",
+            f"{du:.1e}",
+            f"{worst:.1e} (lower on {sum(r < 0 for r in rel)})",
+            f"{statistics.median(iters):.0f} / {max(iters)}",
+        ],
+        [
+            "cvxpy + Clarabel (DPP, built once)",
+            f"{1e3 * med['wall', 'cvxpy']:.3f}",
+            f"{1e3 * med['cpu', 'cvxpy']:.3f}",
+            "1",
+            "1",
+            "-",
+            "-",
+            "-",
+        ],
+    ]
     head = (
         f"ShapeMPC.solve, n_x = {n_x}, h = {h}, {what} "
         f"(12h = {12 * h} variables, {100 * statistics.mean(active):.0f} % of the command "
@@ -382,15 +361,4 @@ def _compare(problems: list[MPCProblem], cfg: MPCConfig, rounds: int, what: str)
         ],
         rows,
     )
-    if "numba" not in ctrls:
-        return head + "\n" + table + "\nengine numba: not run (numba is not installed)"
-    agree = max(
-        float(np.max(np.abs(a - b)))
-        for a, b in zip(u_seq["numba"], u_seq["numpy"], strict=True)
-    )
-    same = sum(a == b for a, b in zip(iters["numba"], iters["numpy"], strict=True))
-    summary = (
-        f"engines numba vs numpy: max |du| {agree:.1e} over the horizon, iterations identical "
-        f"on {same} of {n_problems} problems"
-    )
-    return head + "\n" + table + "\n" + summary
+    return head + "\n" + table
