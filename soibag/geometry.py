@@ -7,9 +7,6 @@ The one public home of the geometry that several modules use:
   :meth:`Ellipse3D.equal_arc_keypoints`) that both the projection onto the stable manifold
   and the planner's on-manifold interpolation use;
 * :func:`ellipse_perimeter` — ``4·a·E(1 − b²/a²)``;
-* :data:`elliptic_ke` — the complete elliptic integrals ``(K(m), E(m))`` as a compiled
-  kernel (:class:`soibag.accel.Kernel`), for the compiled engines; the equal-arc sampler
-  has a compiled twin too (``engine=`` of :meth:`Ellipse3D.equal_arc_keypoints`);
 * ring and point-set helpers: :func:`ring_length`, :func:`winding_normal`,
   :func:`spacing_cv`, :func:`nearest_both` (the Chamfer pairings), :func:`cross3`,
   :func:`cross_rows`, :func:`dot_rows`, :data:`COLLINEAR_RTOL`;
@@ -41,7 +38,6 @@ from soibag._validate import (
     check_rotation,
     check_vector,
 )
-from soibag.accel import Kernel, resolve_engine
 
 __all__ = [
     "BOX_EDGES",
@@ -55,7 +51,6 @@ __all__ = [
     "cross_rows",
     "dot_rows",
     "ellipse_perimeter",
-    "elliptic_ke",
     "nearest_both",
     "points_in_polygon",
     "ring_length",
@@ -73,9 +68,8 @@ COLLINEAR_RTOL = 1e-9
 _ORTHO_TOL = 1e-6
 # Angle table used to invert the arc length (read-only constants).
 _TABLE_T = np.linspace(0.0, 2.0 * np.pi, 129)
-_TABLE_MID_SIN2 = np.sin(0.5 * (_TABLE_T[1:] + _TABLE_T[:-1])) ** 2
-_TABLE_MID_COS2 = 1.0 - _TABLE_MID_SIN2
-for _arr in (_TABLE_T, _TABLE_MID_SIN2, _TABLE_MID_COS2):
+_TABLE_MID_SIN = np.sin(0.5 * (_TABLE_T[1:] + _TABLE_T[:-1]))
+for _arr in (_TABLE_T, _TABLE_MID_SIN):
     _arr.setflags(write=False)
 del _arr
 # Largest number of point pairs for which nearest distances are brute-forced.
@@ -346,180 +340,6 @@ def _arc_from_theta(a: float, m: float, t: FloatArray) -> FloatArray:
     return out
 
 
-# -- compiled twins (engine="numba", soibag.accel) ----------------------------------------------
-# Plain loops over floats that numba compiles on first use.  The elliptic integrals are
-# Carlson's symmetric forms by duplication (scipy.special is not callable from compiled code);
-# they agree with scipy.special to a few units of 1e-16.
-
-# Carlson's duplication stops when the relative spread of the arguments is below this: the
-# truncation error of the fifth-order series is then about its sixth power (~1e-18).
-_CARLSON_TOL = 1e-3
-
-
-def _carlson_rf_rd_loops(x: float, y: float, z: float) -> tuple[float, float]:
-    """Carlson's ``(R_F(x, y, z), R_D(x, y, z))`` by one shared duplication.
-
-    Non-negative ``x, y`` (at most one zero), ``z > 0``.  The two integrals duplicate the
-    same arguments; the loop runs until both series are accurate.
-    """
-    total, fac = 0.0, 1.0
-    fx = fy = fz = fave = dx = dy = dz = dave = 1.0
-    rf_done = False
-    for _ in range(60):
-        sx, sy, sz = math.sqrt(x), math.sqrt(y), math.sqrt(z)
-        lam = sx * (sy + sz) + sy * sz
-        total += fac / (sz * (z + lam))
-        fac *= 0.25
-        x, y, z = 0.25 * (x + lam), 0.25 * (y + lam), 0.25 * (z + lam)
-        if not rf_done:
-            fave = (x + y + z) / 3.0
-            fx, fy, fz = (fave - x) / fave, (fave - y) / fave, (fave - z) / fave
-            rf_done = max(abs(fx), abs(fy), abs(fz)) <= _CARLSON_TOL
-        dave = 0.2 * (x + y + 3.0 * z)
-        dx, dy, dz = (dave - x) / dave, (dave - y) / dave, (dave - z) / dave
-        if rf_done and max(abs(dx), abs(dy), abs(dz)) <= _CARLSON_TOL:
-            break
-    e2 = fx * fy - fz * fz
-    e3 = fx * fy * fz
-    rf = (1.0 + (e2 / 24.0 - 0.1 - 3.0 / 44.0 * e3) * e2 + e3 / 14.0) / math.sqrt(fave)
-    ea = dx * dy
-    eb = dz * dz
-    ec = ea - eb
-    ed = ea - 6.0 * eb
-    ee = ed + ec + ec
-    series = 1.0 + ed * (-3.0 / 14.0 + 9.0 / 88.0 * ed - 4.5 / 26.0 * dz * ee)
-    series += dz * (ee / 6.0 + dz * (-9.0 / 22.0 * ec + dz * 3.0 / 26.0 * ea))
-    rd = 3.0 * total + fac * series / (dave * math.sqrt(dave))
-    return rf, rd
-
-
-_carlson_rf_rd = Kernel(_carlson_rf_rd_loops)
-
-
-def _elliptic_ke_loops(m: float) -> tuple[float, float]:
-    """Complete elliptic integrals ``(K(m), E(m))``, parameter ``m < 1`` (compiled).
-
-    The compiled twin of ``scipy.special.ellipk`` and ``ellipe`` (same convention):
-    ``K = R_F(0, 1 − m, 1)`` and ``E = K − (m/3)·R_D(0, 1 − m, 1)`` (Carlson).
-
-    Parameters
-    ----------
-    m : float
-        The parameter, below 1.
-
-    Returns
-    -------
-    tuple of float
-        ``(K(m), E(m))``.
-    """
-    k, rd = _carlson_rf_rd(0.0, 1.0 - m, 1.0)
-    return k, k - (m / 3.0) * rd
-
-
-#: :func:`_elliptic_ke_loops` compiled by numba on first call (a :class:`soibag.accel.Kernel`):
-#: ``elliptic_ke(m) -> (K(m), E(m))``, what the compiled engines use for
-#: ``scipy.special.ellipk`` and ``ellipe``.
-elliptic_ke = Kernel(_elliptic_ke_loops)
-
-
-def _elliptic_e_inc_loops(phi: float, m: float, e_m: float) -> float:
-    """Incomplete elliptic integral of the second kind ``E(φ | m)``, any real ``φ``.
-
-    The compiled twin of ``scipy.special.ellipeinc``: ``φ = jπ + ψ`` with ``|ψ| ≤ π/2``,
-    ``E(φ) = 2j·E(m) + sin ψ·R_F(c², Δ, 1) − (m/3)·sin³ψ·R_D(c², Δ, 1)``,
-    ``c = cos ψ``, ``Δ = 1 − m·sin²ψ``; ``e_m`` is the complete ``E(m)``.
-    """
-    j = math.floor(phi / math.pi + 0.5)
-    psi = phi - j * math.pi
-    s = math.sin(psi)
-    c = math.cos(psi)
-    s2 = s * s
-    delta = 1.0 - m * s2
-    rf, rd = _carlson_rf_rd(c * c, delta, 1.0)
-    out: float = s * rf - (m / 3.0) * s * s2 * rd
-    return 2.0 * j * e_m + out
-
-
-_elliptic_e_inc = Kernel(_elliptic_e_inc_loops)
-
-
-def _equal_arc_keypoints_loops(
-    center: FloatArray, u: FloatArray, v: FloatArray, a: float, b: float,
-    theta: FloatArray, out: FloatArray,
-) -> None:
-    """:meth:`Ellipse3D.equal_arc_keypoints` as loops, written into ``out`` (n, 3).
-
-    The same steps as the numpy method and :meth:`Ellipse3D._sample_arc` (direction,
-    circular-mean phase, table inversion of the arc length, one Newton step).
-    """
-    n = theta.shape[0]
-    swap = b > a
-    if swap:  # the same curve with the axes swapped: u' = v, v' = -u, θ' = θ - π/2
-        a, b = b, a
-    two_pi = 2.0 * math.pi
-    m = 1.0 - (b / a) ** 2
-    e_m = elliptic_ke(m)[1]
-    quarter = a * e_m
-    length = 4.0 * quarter
-    shift = 0.5 * math.pi if swap else 0.0
-    # direction: the sign of the summed wrapped differences (each in [-π, π))
-    turn = 0.0
-    for i in range(n - 1):
-        turn += (theta[i + 1] - theta[i] + math.pi) % two_pi
-    turn += -math.pi * (n - 1) + ((theta[0] - theta[n - 1] + math.pi) % two_pi)
-    step = length / n if turn - math.pi >= 0.0 else -length / n
-    ssum = 0.0
-    csum = 0.0
-    for i in range(n):
-        phase = _elliptic_e_inc(0.5 * math.pi - (theta[i] - shift), m, e_m) * a
-        phase = (phase + i * step) * (-two_pi / length)
-        ssum += math.sin(phase)
-        csum += math.cos(phase)
-    s0 = math.atan2(ssum, csum) * (length / two_pi) + quarter
-    # the arc-length table: speed at the midpoints of 128 angles, accumulated
-    a2, b2 = a * a, b * b
-    d2 = a2 - b2
-    nt = _TABLE_T.shape[0]
-    cum = np.empty(nt)
-    cum[0] = 0.0
-    for k in range(nt - 1):
-        cum[k + 1] = cum[k] + math.sqrt(_TABLE_MID_SIN2[k] * d2 + b2)
-    to_table = cum[nt - 1] / length
-    if swap:
-        ax, ay, az = v[0] * a, v[1] * a, v[2] * a
-        bx, by, bz = -u[0] * b, -u[1] * b, -u[2] * b
-    else:
-        ax, ay, az = u[0] * a, u[1] * a, u[2] * a
-        bx, by, bz = v[0] * b, v[1] * b, v[2] * b
-    for i in range(n):
-        s = (i * step + s0) % length
-        # θ from the table (linear interpolation, as np.interp), then one Newton step
-        x = s * to_table
-        lo, hi = 0, nt - 1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if cum[mid] <= x:
-                lo = mid
-            else:
-                hi = mid
-        if x >= cum[nt - 1]:
-            th = _TABLE_T[nt - 1]
-        else:
-            slope = (_TABLE_T[lo + 1] - _TABLE_T[lo]) / (cum[lo + 1] - cum[lo])
-            th = slope * (x - cum[lo]) + _TABLE_T[lo]
-        sin_t = math.sin(th)
-        speed = math.sqrt(sin_t * sin_t * d2 + b2)
-        resid = (-a * _elliptic_e_inc(0.5 * math.pi - th, m, e_m) + a * e_m - s) / speed
-        th -= resid
-        ct, st = math.cos(th), math.sin(th)
-        out[i, 0] = ct * ax + st * bx + center[0]
-        out[i, 1] = ct * ay + st * by + center[1]
-        out[i, 2] = ct * az + st * bz + center[2]
-
-
-_equal_arc_keypoints_kernel = Kernel(_equal_arc_keypoints_loops)
-
-
 @dataclass(frozen=True, eq=False)
 class Ellipse3D:
     """A planar ellipse in 3-D space, the parametric curve of eq34.
@@ -755,13 +575,13 @@ class Ellipse3D:
             return swapped.equal_arc_points(
                 n, start=start - 0.25 * self.perimeter, reverse=reverse, check=False
             )
-        length = self.perimeter
+        m = 1.0 - (self.b / self.a) ** 2
+        e_m = float(ellipe(m))
+        length = 4.0 * self.a * e_m
         step = -length / n if reverse else length / n
-        return self._sample_arc(np.mod(start + np.arange(n) * step, length), length)
+        return self._sample_arc(np.mod(start + np.arange(n) * step, length), m, e_m)
 
-    def equal_arc_keypoints(
-        self, theta: ArrayLike, *, check: bool = True, engine: str = "auto"
-    ) -> FloatArray:
+    def equal_arc_keypoints(self, theta: ArrayLike, *, check: bool = True) -> FloatArray:
         """Equal-arc points matched to keypoints at parametric angles ``theta``.
 
         ``n = len(theta)`` points of :meth:`equal_arc_points`, running in the direction
@@ -775,10 +595,6 @@ class Ellipse3D:
             Parametric angles of the keypoints' foot points, radians, in ring order.
         check : bool, optional
             Validate ``theta`` (``False``: a finite 1-D float array, for hot paths).
-        engine : {"auto", "numpy", "numba"}, optional
-            ``"numba"``: the same steps as compiled loops (:mod:`soibag.accel`; elliptic
-            integrals by Carlson's method instead of ``scipy.special``), same points to
-            ~1e-15 m; ``"auto"`` (default) uses it when numba is installed.
 
         Returns
         -------
@@ -791,80 +607,58 @@ class Ellipse3D:
                 raise ValueError("theta must be a finite, non-empty 1-D array of angles")
         else:
             t_foot = theta  # type: ignore[assignment]
-        if resolve_engine(engine) == "numba":
-            if not (t_foot.flags.c_contiguous and t_foot.flags.writeable):
-                t_foot = np.array(t_foot, dtype=np.float64, order="C")  # (one signature)
-            pts = np.empty((t_foot.shape[0], 3))
-            _equal_arc_keypoints_kernel(self.center, self.u, self.v, self.a, self.b, t_foot, pts)
-            return pts
         if self.b > self.a:
             swapped = Ellipse3D(self.center, self.b, self.a, self.v, -self.u, check=False)
             return swapped.equal_arc_keypoints(t_foot - 0.5 * np.pi, check=False)
         n = t_foot.shape[0]
-        a, b = self.a, self.b
-        m = 1.0 - (b / a) ** 2
-        quarter = a * float(ellipe(m))
-        length = 4.0 * quarter
+        a = self.a
+        m = 1.0 - (self.b / a) ** 2
+        e_m = float(ellipe(m))
+        length = 4.0 * a * e_m
         # direction: the sign of the summed wrapped differences (each in [-π, π))
-        two_pi = 2.0 * math.pi
-        t0, t_last = float(t_foot[0]), float(t_foot[-1])
-        wrapped = np.subtract(t_foot[1:], t_foot[:-1])
+        wrapped = np.empty(n)
+        np.subtract(t_foot[1:], t_foot[:-1], out=wrapped[1:])
+        wrapped[0] = t_foot[0] - t_foot[-1]
         wrapped += math.pi
-        np.remainder(wrapped, two_pi, out=wrapped)
-        turn = float(wrapped.sum()) - math.pi * (n - 1) + ((t0 - t_last + math.pi) % two_pi)
-        step = length / n if turn - math.pi >= 0.0 else -length / n
-        slots = np.arange(n, dtype=np.float64)
-        slots *= step
-        # arc position of each foot point minus its slot, as an angle on the perimeter
-        # (the arc from θ = 0 is quarter − a·F(π/2 − θ); the constant joins s0 below)
+        np.remainder(wrapped, 2.0 * math.pi, out=wrapped)
+        forward = float(np.add.reduce(wrapped)) >= math.pi * n
+        # the circular mean of each foot point's arc position s_i = a·E(m) − a·E(π/2 − θ_i
+        # | m) minus its slot i·L/n, as an angle on the perimeter (a turn is L)
+        slot_angle = np.arange(n) * ((2.0 if forward else -2.0) * math.pi / n)
         phase = ellipeinc(0.5 * math.pi - t_foot, m)
-        phase *= a
-        phase += slots
-        phase *= -two_pi / length
-        s0 = math.atan2(float(np.sin(phase).sum()), float(np.cos(phase).sum())) * (
-            length / two_pi
-        ) + quarter
+        phase *= -0.5 * math.pi / e_m
+        phase -= slot_angle
+        mean = complex(np.add.reduce(np.exp(1j * phase)))
+        s0 = (math.atan2(mean.imag, mean.real) / (2.0 * math.pi) + 0.25) * length
+        slots = slot_angle * (length / (2.0 * math.pi))
         slots += s0
         np.remainder(slots, length, out=slots)
-        return self._sample_arc(slots, length)
+        return self._sample_arc(slots, m, e_m)
 
-    def _sample_arc(self, s_mod: FloatArray, length: float) -> FloatArray:
-        """Points at arc positions ``s_mod`` in ``[0, length)`` (``a >= b``).
+    def _sample_arc(self, s_mod: FloatArray, m: float, e_m: float) -> FloatArray:
+        """Points at arc positions ``s_mod`` in ``[0, L)`` (``a >= b``, ``m = 1 − b²/a²``,
+        ``e_m = E(m)``, ``L = 4·a·E(m)``).
 
         The arc length is inverted on the midpoint-rule table of 128 angles, then refined
-        by one Newton step on the exact arc length ``quarter − a·F(π/2 − θ, m)``.
+        by one Newton step on the exact arc length ``s(θ) = a·E(m) − a·E(π/2 − θ | m)``,
+        whose derivative is the speed ``√(b² + (a² − b²)·sin²θ)``.
         """
         a, b = self.a, self.b
-        a2, b2 = a * a, b * b
-        d2 = a2 - b2
-        m = d2 / a2
-        n = s_mod.shape[0]
-        # speed |f_p'(θ)| = sqrt(b² + (a² − b²)·sin²θ) at the table's midpoints
-        speed = _TABLE_MID_SIN2 * d2
-        speed += b2
-        np.sqrt(speed, out=speed)
+        d = math.sqrt((a - b) * (a + b))
         cum = np.empty(_TABLE_T.shape[0])
         cum[0] = 0.0
-        np.add.accumulate(speed, out=cum[1:])
-        theta = np.interp(s_mod * (float(cum[-1]) / length), cum, _TABLE_T)
-        cs = np.empty((n, 2))
-        sin_t = cs[:, 1]
-        np.sin(theta, out=sin_t)
-        speed_t = sin_t * sin_t
-        speed_t *= d2
-        speed_t += b2
-        np.sqrt(speed_t, out=speed_t)
-        # Newton: θ ← θ − (s(θ) − s)/s'(θ), s(θ) = a·E(m) − a·F(π/2 − θ, m)
+        np.add.accumulate(np.hypot(b, d * _TABLE_MID_SIN), out=cum[1:])
+        theta = np.interp(s_mod * (float(cum[-1]) / (4.0 * a * e_m)), cum, _TABLE_T)
         resid = ellipeinc(0.5 * math.pi - theta, m)
         resid *= -a
-        resid += a * float(ellipe(m))
-        resid -= s_mod
-        resid /= speed_t
+        resid -= s_mod - a * e_m
+        resid /= np.hypot(b, d * np.sin(theta))
         theta -= resid
+        cs = np.empty((s_mod.shape[0], 2))
         np.cos(theta, out=cs[:, 0])
-        np.sin(theta, out=sin_t)
-        basis = np.array((self.u * a, self.v * b))
-        out: FloatArray = cs @ basis
+        np.sin(theta, out=cs[:, 1])
+        (ux, uy, uz), (vx, vy, vz) = self.u.tolist(), self.v.tolist()
+        out: FloatArray = cs @ np.array(((a * ux, a * uy, a * uz), (b * vx, b * vy, b * vz)))
         out += self.center
         return out
 

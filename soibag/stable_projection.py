@@ -11,129 +11,49 @@ of ``x_t``).  This module provides
 * :func:`chamfer_distance` — the (unsquared) Chamfer distance used in eq35;
 * :func:`projection_cost` — ``J2`` of eq35 exactly as the paper evaluates it (eq36);
 * :func:`fit_ellipse3d` — a closed-form ellipse fit used as the start of the projection;
-* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5,
-  with a numpy and a compiled (numba) engine;
-* :func:`prepare_engine` — resolves the engine and compiles the numba one ahead of use.
+* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5.
 
 How :func:`project_stable` differs from the paper's formulation
 --------------------------------------------------------------
 The paper optimises the eleven raw parameters ``(c, β_a, β_b, u, v)`` with the perimeter
 ``χ`` of a 2000-point polygon and the orthonormality of ``u, v`` as constraints.  Here the
-constraints hold by construction instead:
+constraints hold by construction at every iterate:
 
 * orientation is a rotation ``R = [u, v, n]`` updated multiplicatively, so ``u, v`` stay
   orthonormal;
-* the shape is the log axis ratio ``η`` (``a = k·e^η``, ``b = k·e^-η``) and the size is
-  the log perimeter ratio ``ζ = ln(χ/ω)``: the scale ``k`` follows from the exact
-  perimeter ``4·a·E(1 − b²/a²) = ω·e^ζ``, and ``ζ`` is clipped into the C4 band
-  ``[ln(1 − λ4), ln(1 + λ4)]`` (shrunk by a relative 1e-6, so that the paper's
-  2000-point polygon perimeter, shorter than the exact one by a relative 4e-7, is inside
-  it too) with an active-set rule at its bounds — C4 holds for every iterate;
-* the centre is kept in the open ball of radius ``λ5`` about the centroid by a radial
-  projection after each step, so C5 holds for every iterate.
+* the shape is the log axis ratio ``η`` (``a = k·e^η``, ``b = k·e^-η``) and the size the
+  log perimeter ratio ``ζ = ln(χ/ω)``: the scale ``k`` follows from the exact perimeter
+  ``4·a·E(1 − b²/a²) = ω·e^ζ``, and ``ζ`` is clipped into the C4 band (shrunk by a
+  relative 1e-6, so that the paper's 2000-point polygon perimeter is inside it too) with
+  an active-set rule at its bounds;
+* the centre is moved radially into the open ball of radius ``λ5`` about the centroid
+  after each step (C5).
 
-The Chamfer distance is minimised over eight parameters (centre step, rotation step, log
-axis ratio, log perimeter ratio) by a damped Gauss–Newton method for sums of distances:
-the exact gradient (envelope theorem for the nearest-point and foot-point pairings), and
-as curvature the Gauss–Newton matrix ``Σ w·Jᵀ(I − (1 − β)·u uᵀ)J`` with ``w = 1/‖r‖`` —
-the curvature of a distance lies across its residual, and a fraction ``β = 0.3`` of the
-IRLS majoriser is kept along it for robustness.  Jacobians are analytic, in the ellipse's
-own frame; the ``JᵀJ`` sums (weighted moments) and both rank-one correction sums are
-blocks of one weighted product of a coordinate-major work array with itself, so an
-iteration is a few dozen numpy operations on arrays of ~200 columns — at ``n_x = 30`` the
-number of numpy calls, not the arithmetic, sets the time — with no scipy.optimize call
-(the 8×8 step goes straight to LAPACK ``gesv``; the keypoints' frame coordinates and the
-nearest-keypoint scores come from one small product, and the centre and rotation are
-updated on plain floats).  Marquardt damping with step rejection handles the kinks of the
-Chamfer distance (pairings that switch).  Convergence is linear, at a rate of ~0.2–0.5
-per iteration: the keypoint→ellipse term is a sum of *unsquared* distances, and at the
-optimum the ellipse typically passes through one or two keypoints (``‖r_i‖ = 0``, a kink
-of ``‖r_i‖``), which Newton-type steps approach only geometrically; the matrix above is
-within ~1 % of the exact Hessian of the smooth pieces, so second-order terms do not
-change that (the ellipse→keypoint term alone converges superlinearly).  The solver stops when
-the model's predicted decrease, the last step's decrease, or the decrease still to come
-at the observed linear rate (``d_k·r/(1 − r)``, ``r = d_k/d_{k−1}``, against a quarter of
-the tolerance) is below ``tol``.  The start is the closed-form fit on the least-squares
-plane, whose axes come from the 3×3 scatter matrix.  The cost it minimises is ``CD²``
-with
-
-* the keypoint→ellipse term evaluated *exactly* (each keypoint's foot point on the
-  continuous ellipse, found by Newton's method and warm-started between iterations), and
-* the ellipse→keypoint term evaluated on ``n_samples`` points equally spaced in the
-  parametric angle ``θ`` — the paper's eq36 sampling with fewer points (default
-  ``max(128, 4·n_x)`` instead of 2000; the benchmark scores every answer with the paper's
-  2000 points, :func:`projection_cost`, and the two agree to ~1 %).
-
-Other formulations, measured and not adopted
---------------------------------------------
-Measured on the benchmark's ten saddled rims at ``n_x = 30``, all in one process, with
-SciPy's default-``ftol`` SLSQP reference at 168 ms median.  This solver took 0.797 ms
-(211×).  The closed-form start alone, with no iteration, took 0.316 ms (533×), at up to
-1.024× the reference's ``J2`` (1.037× on 30 more rims) but up to 3.6 mm from the optimum.
-One Gauss–Newton step without the convergence check took 0.496 ms (339×); one step and the
-check took 0.567 ms (297×).  Minimising the pseudo-Huber distance ``√(‖r‖² + δ²)`` instead,
-with ``δ`` 0.1–1 × the fit's Chamfer distance and ``β = 0``, still took a median of 2–2.5
-iterations, with a tail of 4–7; its time was 0.67–0.87× of this solver's, at ``J2`` up to
-1.003–1.018× the reference's.  Squared distances took 4 iterations, because the
-sample→keypoint pairings switch and make that term piecewise smooth too; its time was
-0.95× of this solver's, at ``J2`` up to 1.024×.  Using 16 to 128 samples changes the time
-by less than 3 %: what sets it is the number of numpy calls, about 55 µs per evaluation
-and 65 µs per Gauss–Newton system.  So 500× the reference (about 0.31 ms) costs less than
-the start plus a single iteration in this design, and changing the cost alone cannot
-reach it.
-
-The compiled engine (``engine="numba"``)
------------------------------------------
-What does reach it is removing the numpy calls: with the ``fast`` extra (numba,
-:mod:`soibag.accel`), ``engine="auto"`` (the default) runs the same solver as loops
-compiled by numba — the conic start fit after the plane (:func:`_fit_conic_loops`), the
-evaluation and choice of the starts (:func:`_start_loops`), each damped Gauss–Newton
-iteration with its Marquardt/rejection logic and stopping rules
-(:func:`_iterate_loops`: the cost, the gradient and the Gauss–Newton matrix summed per
-point instead of as one weighted product, the 8×8 step by Gaussian elimination with
-partial pivoting as LAPACK ``gesv`` does), and the equal-arc output
-(:meth:`Ellipse3D.equal_arc_keypoints`, whose compiled twin lives in
-:mod:`soibag.geometry` with Carlson's elliptic integrals,
-:data:`soibag.geometry.elliptic_ke`).  The 3×3 algebra of the start fit
-(:func:`_conic_from_scatter`) and Rodrigues' formula (:func:`_rotvec_rows`) are one
-function each, run as Python by the numpy engine and compiled by the numba one; the
-least-squares plane's centring, scatter matrix and in-plane coordinates are loops too.
-What stays in Python: the validation, the plane's 3×3 eigenproblem (LAPACK's in both
-engines, so both start from the same axes), the time budget (checked between
-iterations, one kernel call each) and the result objects.  The two engines take the same
-iterations and stop for the same reason; their answers differ by rounding (~1e-16 m
-here; the tests hold them to 1e-9 m on 48 rims and settings).  The first use in a process
-compiles the kernels (30–45 s on the 2-core development machine under load; numba caches
-them on disk next to the source, after which :func:`prepare_engine` takes ~0.1 s plus
-~0.3 s to import numba); :func:`project_stable` and the planner do this before their
-clocks start.
-
-Measured by the benchmark, both engines in one process against the same SLSQP runs, on
-a shared 2-core machine under load (load average 1–3.5; the numpy engine took 1.29–1.60
-ms median instead of its quiet 0.80 ms), three runs: on the ten saddled rims at
-``n_x = 30`` the numba engine took 0.240–0.293 ms median, 4.6–5.9× less than the numpy
-engine in the same run, which is 495–823× the default-``ftol`` SLSQP (whose own median
-moved between 119 and 223 ms with the load; the numpy engine 92–140×), with the same
-iterations and the same ``J2`` (at most 1.0021× the better reference's, median 1.0007×)
-and no C4/C5 failure.  In the run at 0.271 ms (823×): 0.287 ms on the realistic rims of
-32 keypoints and 0.413 ms at 64; 0.26 ms warm-started and 0.21 ms cold on the planner's
-1 cm steps.  On the machine alone (load average below 1, after the helpers had stopped),
-one run: numba 0.170 ms median at ``n_x = 30`` against the numpy engine's 0.872 ms and
-SLSQP's 101.6 ms — 599× (1859× the converged SLSQP), ``J2`` at most 1.0021× the better
-reference's; 0.161 ms at 32 realistic keypoints, 0.304 ms at 64.  What is left is Python
-around the kernels (validation, the eigenproblem,
-about five kernel calls, the ``Ellipse3D`` and the result object) and the kernels' own
-work (~10 µs for the start, ~15 µs per iteration under that load).
+The Chamfer distance is minimised over these eight parameters by a damped Gauss–Newton
+method for sums of distances: the exact gradient (envelope theorem for the nearest-point
+and foot-point pairings), and as curvature ``Σ w·Jᵀ(I − (1 − β)·u uᵀ)J`` with
+``w = 1/‖r‖`` minus the foot points' sliding along their tangents (``β = 0.3`` keeps part
+of the IRLS majoriser along each residual).  The Jacobians are analytic and linear in each
+point's frame coordinates, so the whole system comes from one weighted product of the
+points' rows with themselves.  Marquardt damping with step rejection handles the kinks
+of the Chamfer distance (pairings that switch).  Convergence is linear (the optimum
+usually passes through a keypoint, a kink of ``‖r_i‖``), so the solver stops when the
+model's predicted decrease, the last step's decrease, or the decrease still to come at
+the observed rate (``d_k·r/(1 − r)``, ``r = d_k/d_{k−1}``) is below ``tol``.  The start
+is the closed-form fit on the least-squares plane.  The cost it minimises is ``CD²`` with
+the keypoint→ellipse term exact (each keypoint's foot point on the continuous ellipse,
+refined by a Newton step per iteration) and the ellipse→keypoint term on ``n_samples``
+points equally spaced in ``θ`` (eq36 with fewer points; the benchmark scores every answer
+with the paper's 2000, :func:`projection_cost`).  Timings against the paper's SLSQP are
+in ``soibag bench kernels --only project_stable``.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -150,12 +70,10 @@ from soibag._validate import (
     check_ring,
     warn_length_scale,
 )
-from soibag.accel import Kernel, resolve_engine
 from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
     ellipse_perimeter,
-    elliptic_ke,
     nearest_both,
 )
 
@@ -164,7 +82,6 @@ __all__ = [
     "StableProjection",
     "chamfer_distance",
     "fit_ellipse3d",
-    "prepare_engine",
     "project_stable",
     "projection_cost",
 ]
@@ -260,27 +177,18 @@ class _Plane:
     rms: float  # RMS distance of the points from their centroid, metres
 
 
-def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
+def _plane(pts: FloatArray, name: str) -> _Plane:
     """Least-squares plane of ``pts``; ValueError when they are collinear or coincident.
 
     The principal axes come from the 3×3 scatter matrix (a fraction of the cost of an SVD
     of the points); when its second eigenvalue is within 1e-10 of the first, rounding in
     the squared singular values could decide, and the SVD of the centred points does.
-    ``engine="numba"``: the centring, the scatter matrix and the in-plane coordinates as
-    compiled loops (:func:`_centre_scatter_loops`, :func:`_plane_xy_loops`); the
-    eigenproblem is LAPACK's in both engines.
     """
     npts = pts.shape[0]
-    if engine == "numba":
-        if not (pts.flags.c_contiguous and pts.flags.writeable):
-            pts = np.array(pts, dtype=np.float64, order="C")  # (one compiled signature)
-        centroid, centred, scatter = np.empty(3), np.empty((npts, 3)), np.empty((3, 3))
-        _centre_scatter_k(pts, centroid, centred, scatter)
-    else:
-        centroid = np.add.reduce(pts, axis=0)
-        centroid *= 1.0 / npts
-        centred = pts - centroid
-        scatter = centred.T @ centred
+    centroid = np.add.reduce(pts, axis=0)
+    centroid *= 1.0 / npts
+    centred = pts - centroid
+    scatter = centred.T @ centred
     # LAPACK syevd straight (ascending eigenvalues), without np.linalg's ~6 µs wrapper
     lam, vec, info = _dsyevd(scatter)
     if info != 0:
@@ -296,14 +204,10 @@ def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
         l0, l1, l2 = 0.0, float(s[1]) ** 2, float(s[0]) ** 2
     rms = math.sqrt(max(l0 + l1 + l2, 0.0) / npts)
     (e1x, e2x), (e1y, e2y), (e1z, e2z) = basis.tolist()
-    if engine == "numba":
-        xy = np.empty((npts, 2))
-        area = float(_plane_xy_k(centred, e1x, e1y, e1z, e2x, e2y, e2z, xy))
-    else:
-        xy = centred @ basis
-        x_, y_ = xy[:, 0], xy[:, 1]
-        # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
-        area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
+    xy = centred @ basis
+    x_, y_ = xy[:, 0], xy[:, 1]
+    # twice the signed area of the ring in (e1, e2): its winding about e1 × e2
+    area = float(x_[:-1] @ y_[1:] - y_[:-1] @ x_[1:]) + float(x_[-1] * y_[0] - y_[-1] * x_[0])
     if area < 0.0:
         e2x, e2y, e2z = -e2x, -e2y, -e2z
         xy[:, 1] *= -1.0
@@ -313,72 +217,29 @@ def _plane(pts: FloatArray, name: str, engine: str = "numpy") -> _Plane:
     )
 
 
-def _centre_scatter_loops(
-    pts: FloatArray, centroid: FloatArray, centred: FloatArray, scatter: FloatArray
-) -> None:
-    """:func:`_plane`'s centroid, centred points and 3×3 scatter matrix, as loops."""
-    npts = pts.shape[0]
-    for k in range(3):
-        acc = 0.0
-        for i in range(npts):
-            acc += pts[i, k]
-        centroid[k] = acc * (1.0 / npts)
-    scatter[:, :] = 0.0
-    for i in range(npts):
-        for k in range(3):
-            centred[i, k] = pts[i, k] - centroid[k]
-        for k in range(3):
-            for j in range(k, 3):
-                scatter[k, j] += centred[i, k] * centred[i, j]
-    for k in range(3):
-        for j in range(k):
-            scatter[k, j] = scatter[j, k]
+
+_Conic = tuple[float, float, float, float, float, float]
 
 
-def _plane_xy_loops(
-    centred: FloatArray, e1x: float, e1y: float, e1z: float, e2x: float, e2y: float,
-    e2z: float, xy: FloatArray,
-) -> float:
-    """:func:`_plane`'s in-plane coordinates into ``xy``; returns twice the signed area."""
-    npts = centred.shape[0]
-    for i in range(npts):
-        x, y, z = centred[i, 0], centred[i, 1], centred[i, 2]
-        xy[i, 0] = x * e1x + y * e1y + z * e1z
-        xy[i, 1] = x * e2x + y * e2y + z * e2z
-    area = 0.0
-    for i in range(npts):
-        j = i + 1 if i + 1 < npts else 0
-        area += xy[i, 0] * xy[j, 1] - xy[i, 1] * xy[j, 0]
-    return area
-
-
-_centre_scatter_k = Kernel(_centre_scatter_loops)
-_plane_xy_k = Kernel(_plane_xy_loops)
-
-
-def _conic_from_scatter(
-    sc: Any, scale: float
-) -> tuple[bool, float, float, float, float, float, float]:
+def _conic_from_scatter(sc: list[list[float]], scale: float) -> _Conic | None:
     """The 3×3 algebra of the Halir–Flusser fit, from the design's 6×6 scatter matrix.
 
-    ``sc`` is indexed ``sc[i][j]`` (a nested list or an array); ``scale`` the RMS radius
-    the design was scaled by.  Returns ``(ok, x0, y0, a, b, dx, dy)`` — the centre, the
-    semi-axes with ``a >= b`` and the major axis direction, ``ok`` False (and zeros)
-    when the fit degenerates.  Plain floats, written so that numba compiles it as is:
-    the numpy engine calls this function, the numba engine :data:`_conic_from_scatter_k`.
+    ``sc`` is the scatter matrix as nested lists; ``scale`` the RMS radius the design was
+    scaled by.  Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with
+    ``a >= b`` and the major axis direction — or None when the fit degenerates.  Plain
+    floats: at 3×3, Python arithmetic is cheaper than numpy calls.
 
     ``S3⁻¹`` is the adjugate inverse; the 3×3 eigenproblem of the constraint-reduced
     matrix, whose eigenvalues are real, is solved in closed form (the roots of the
     characteristic cubic by the trigonometric method, each eigenvector the largest cross
     product of two rows of ``M − λI``; ~10× cheaper than LAPACK here).
     """
-    fail = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     # S3⁻¹ (symmetric positive definite 3×3, adjugate)
     sa, sb, sc_, sd, se, sf = sc[3][3], sc[3][4], sc[3][5], sc[4][4], sc[4][5], sc[5][5]
     c00, c01, c02 = sd * sf - se * se, sc_ * se - sb * sf, sb * se - sc_ * sd
     det3 = sa * c00 + sb * c01 + sc_ * c02
     if not det3 > 0.0 or not math.isfinite(det3):
-        return fail
+        return None
     rd = 1.0 / det3
     c11, c12, c22 = sa * sf - sc_ * sc_, sb * sc_ - sa * se, sa * sd - sb * sb
     p0, p1, p2 = c00 * rd, c01 * rd, c02 * rd
@@ -418,7 +279,7 @@ def _conic_from_scatter(
     e20, e21, e22 = 0.5 * m0[0], 0.5 * m0[1], 0.5 * m0[2]
     for v in (e00, e01, e02, e10, e11, e12, e20, e21, e22):
         if not math.isfinite(v):
-            return fail
+            return None
     # the eigenvalues: λ³ + bλ² + cλ + d = 0 with b = -tr, c = minors, d = -det
     tr = e00 + e11 + e22
     minors = (e00 * e11 - e01 * e10) + (e00 * e22 - e02 * e20) + (e11 * e22 - e12 * e21)
@@ -469,7 +330,7 @@ def _conic_from_scatter(
             if 4.0 * v0 * v2 - v1**2 > 0.0 and abs(lam) < pick_lam:
                 ca, cb, cc, pick_lam, found = v0, v1, v2, abs(lam), True
     if not found:
-        return fail
+        return None
     cd = t00 * ca + t01 * cb + t02 * cc
     ce = t10 * ca + t11 * cb + t12 * cc
     cf = t20 * ca + t21 * cb + t22 * cc
@@ -477,7 +338,7 @@ def _conic_from_scatter(
         ca, cb, cc, cd, ce, cf = -ca, -cb, -cc, -cd, -ce, -cf
     det2 = 4.0 * ca * cc - cb * cb
     if det2 <= 0.0:
-        return fail
+        return None
     x0 = (cb * ce - 2.0 * cc * cd) / det2
     y0 = (cb * cd - 2.0 * ca * ce) / det2
     f_c = ca * x0 * x0 + cb * x0 * y0 + cc * y0 * y0 + cd * x0 + ce * y0 + cf
@@ -486,7 +347,7 @@ def _conic_from_scatter(
     rad = math.hypot(0.5 * (ca - cc), 0.5 * cb)
     lam_small, lam_big = half - rad, half + rad
     if lam_small <= 0.0 or f_c >= 0.0:
-        return fail
+        return None
     a = math.sqrt(-f_c / lam_small)
     b = math.sqrt(-f_c / lam_big)
     # eigenvector of the smaller eigenvalue: the major axis direction (the longer of the
@@ -497,13 +358,11 @@ def _conic_from_scatter(
     if vx == 0.0 and vy == 0.0:
         vx, vy = 1.0, 0.0
     nv = math.hypot(vx, vy)
-    return True, scale * x0, scale * y0, scale * a, scale * b, vx / nv, vy / nv
+    return scale * x0, scale * y0, scale * a, scale * b, vx / nv, vy / nv
 
 
-_conic_from_scatter_k = Kernel(_conic_from_scatter)
 
-
-def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, float] | None:
+def _fit_conic_2d(xy: FloatArray) -> _Conic | None:
     """Halir–Flusser direct least-squares ellipse fit of planar points.
 
     Returns ``(x0, y0, a, b, dx, dy)`` — the centre, the semi-axes with ``a >= b`` and
@@ -523,38 +382,8 @@ def _fit_conic_2d(xy: FloatArray) -> tuple[float, float, float, float, float, fl
     design[:, 5] = 1.0
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
-    scatter = (design.T @ design).tolist()
-    ok, x0, y0, a, b, dx, dy = _conic_from_scatter(scatter, scale)
-    return (x0, y0, a, b, dx, dy) if ok else None
+    return _conic_from_scatter((design.T @ design).tolist(), scale)
 
-
-def _fit_conic_loops(xy: FloatArray) -> tuple[bool, float, float, float, float, float, float]:
-    """:func:`_fit_conic_2d` as loops (the numba engine): ``(ok, x0, y0, a, b, dx, dy)``."""
-    npts = xy.shape[0]
-    ms = 0.0
-    for i in range(npts):
-        ms += xy[i, 0] * xy[i, 0] + xy[i, 1] * xy[i, 1]
-    ms /= npts
-    if not ms > 0.0:
-        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    scale = math.sqrt(ms)
-    inv = 1.0 / scale
-    row = np.empty(6)
-    sc = np.zeros((6, 6))
-    for i in range(npts):
-        x, y = xy[i, 0] * inv, xy[i, 1] * inv
-        row[0], row[1], row[2], row[3], row[4], row[5] = x * x, x * y, y * y, x, y, 1.0
-        for r in range(6):
-            for q in range(r, 6):
-                sc[r, q] += row[r] * row[q]
-    for r in range(6):
-        for q in range(r):
-            sc[r, q] = sc[q, r]
-    out: tuple[bool, float, float, float, float, float, float] = _conic_from_scatter_k(sc, scale)
-    return out
-
-
-_fit_conic_k = Kernel(_fit_conic_loops)
 
 
 def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
@@ -615,19 +444,12 @@ def _start_from_axes(
     return center, [[ux, vx, nx], [uy, vy, ny], [uz, vz, nz]]
 
 
-def _fit_raw(plane: _Plane, engine: str = "numpy") -> _Raw | None:
-    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits.
-
-    ``engine="numba"``: the fit's loops compiled (:func:`_fit_conic_loops`)."""
-    if engine == "numba":
-        ok, cx, cy, a, b, dx, dy = _fit_conic_k(plane.xy)
-        if not ok:
-            return None
-    else:
-        fit = _fit_conic_2d(plane.xy)
-        if fit is None:
-            return None
-        cx, cy, a, b, dx, dy = fit
+def _fit_raw(plane: _Plane) -> _Raw | None:
+    """Closed-form fit as ``(center, R = [u, v, n], a, b)``, or None if no ellipse fits."""
+    fit = _fit_conic_2d(plane.xy)
+    if fit is None:
+        return None
+    cx, cy, a, b, dx, dy = fit
     center, rot = _start_from_axes(plane, cx, cy, dx, dy)
     return center, rot, a, b
 
@@ -694,7 +516,6 @@ def _rotvec_rows(
 
     Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
     calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
-    The compiled engine calls the same function compiled (:data:`_rotvec_rows_k`).
     """
     th2 = x * x + y * y + z * z
     if th2 < 1e-12:
@@ -709,8 +530,6 @@ def _rotvec_rows(
         (c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)),
     )
 
-
-_rotvec_rows_k = Kernel(_rotvec_rows)
 
 
 def _rotvec_matrix(w: FloatArray) -> FloatArray:
@@ -755,13 +574,11 @@ class _Eval:
     """One iterate: the cost and the ellipse-frame arrays the Gauss–Newton step needs.
 
     ``buf`` is coordinate-major (one row per quantity, one column per point), shape
-    ``(14, P + n)`` with ``P = M + n``.  Columns ``0..M-1`` belong to the ellipse samples
+    ``(9, P)`` with ``P = M + n``: columns ``0..M-1`` belong to the ellipse samples
     (ellipse→keypoint term, each paired with its nearest keypoint), ``M..P-1`` to the
-    keypoints (keypoint→ellipse term, each paired with its foot point), ``P..P+n-1`` to
-    the foot points' tangent directions.  Rows ``0..5`` are ``(l_x, l_y, 1, p_x, p_y,
-    p_z)`` (ellipse point ``ℓ`` and keypoint ``p`` in the frame), rows ``6..8`` the
-    residual ``ℓ − p``; the tangent columns are filled by :meth:`_Problem.system`, which
-    also fills rows ``6..13`` with the per-point gradients and tangent rows.
+    keypoints (keypoint→ellipse term, each paired with its foot point).  Rows ``0..5``
+    are ``v = (l_x, l_y, 1, p_x, p_y, p_z)`` (ellipse point ``ℓ`` and keypoint ``p`` in
+    the ellipse frame), rows ``6..8`` the residual ``r = ℓ − p``.
     """
 
     cd: float  # Chamfer distance (keypoint→ellipse exact + ellipse→keypoint sampled)
@@ -770,7 +587,7 @@ class _Eval:
     kappa: float  # d ln k / dη
     t: FloatArray  # (n,) foot parameters of the keypoints
     cs: FloatArray  # (2, n) their (cos t, sin t)
-    buf: FloatArray  # (14, P + n), see above
+    buf: FloatArray  # (9, P), see above
     dist: FloatArray  # (P,) residual norms
 
 
@@ -800,6 +617,34 @@ def _sample_tables(m: int) -> tuple[FloatArray, FloatArray]:
     return _DEFAULT_TABLES if m == _DEFAULT_M else _make_sample_tables(m)
 
 
+def _jacobian_tables() -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Constant tables of :meth:`_Problem.system`: ``B`` (8, 18) at ``κ = 0``, ``R``, ``I₃``.
+
+    A residual's Jacobian ``J = [I, −[p]×, μ, ℓ]`` (3, 8) is linear in
+    ``v = (l_x, l_y, 1, p_x, p_y, p_z)``: ``J = Σ_k v_k A_k``, so ``Jᵀs = B·(v ⊗ s)`` for
+    any 3-vector ``s`` with ``B[c, 3k + j] = A_k[j, c]``.  ``μ = ((κ+1)·l_x, (κ−1)·l_y,
+    0)`` puts ``κ ± 1`` at ``B[6, 0]`` and ``B[6, 4]``, set per call.  ``R`` (3, 6) maps
+    ``v`` to ``r = ℓ − p``.
+    """
+    a = np.zeros((6, 3, 8))
+    a[2, :, 0:3] = np.eye(3)  # the centre step
+    for j in range(3):  # −[p]× = Σ_j p_j·(−[e_j]×)
+        e = np.zeros(3)
+        e[j] = 1.0
+        a[3 + j, :, 3:6] = np.cross(np.eye(3), e).T
+    a[0, 0, 7] = a[1, 1, 7] = 1.0  # ℓ (the ζ column); μ (the η column) is set per call
+    r = np.zeros((3, 6))
+    r[0, 0] = r[1, 1] = 1.0
+    r[0, 3] = r[1, 4] = r[2, 5] = -1.0
+    b0 = np.ascontiguousarray(a.transpose(2, 0, 1).reshape(8, 18))
+    for arr in (b0, r):
+        arr.setflags(write=False)
+    return b0, r, np.eye(3)
+
+
+_B0, _R, _I3 = _jacobian_tables()
+
+
 class _Problem:
     """Cost, gradient and Gauss–Newton matrix of the Chamfer cost in the ellipse frame.
 
@@ -818,31 +663,30 @@ class _Problem:
     ) -> None:
         m = n_samples
         n = centred.shape[0]
+        p = m + n
         self.n = n
         self.m = m
         self.perimeter = perimeter
         self.centroid_list = centroid
         # keypoints about their centroid in homogeneous form, with half their square norm:
         # rows (x, y, z, 1, ½|x|²), so that one (6, 5) product gives the keypoints in the
-        # ellipse frame and the score rows (module notes of _make_sample_tables)
-        xh = np.empty((5, n))
+        # ellipse frame and the score rows (see _make_sample_tables)
+        xh = np.ones((5, n))
         xh[0:3] = centred.T
-        xh[3] = 1.0
-        sq = xh[0:3] * xh[0:3]
-        np.add.reduce(sq, axis=0, out=xh[4])
+        np.add.reduce(centred * centred, axis=1, out=xh[4])
         xh[4] *= 0.5
         self.xh = xh
         self.cs3, self.cs2 = _sample_tables(m)
-        self.wgrad = np.empty(m + n)
+        self.wgrad = np.full(p, 1.0 / n)
         self.wgrad[:m] = 1.0 / m
-        self.wgrad[m:] = 1.0 / n
         # two work buffers (see _Eval): an iterate and a trial step; row 2 is constant
-        self._bufs = (np.empty((14, m + 2 * n)), np.empty((14, m + 2 * n)))
-        for work in self._bufs:
-            work[2, : m + n] = 1.0
-            work[8, m + n :] = 0.0  # τ_z of the tangent columns
-        self._sd = np.empty(m + 2 * n)  # scratch of system(): norms and weights
-        self._wk = np.empty(m + 2 * n)
+        self._bufs = (np.ones((9, p)), np.ones((9, p)))
+        # system(): rows 0..5 the moment rows √w·v (zero in the tangent columns), rows
+        # 6..23 the Kronecker rows v ⊗ s, over the P distance and n tangent columns
+        self._z = np.zeros((24, p + n))
+        self._kron = self._z[6:].reshape(6, 3, p + n)
+        self._s = np.zeros((3, p + n))  # the directions s (τ_z = 0 in the tangent columns)
+        self._b = _B0.copy()
         self.keep = 1.0 - beta
         self.sqrt_keep = math.sqrt(1.0 - beta)
         self._eta = math.nan
@@ -868,21 +712,18 @@ class _Problem:
         zeta: float,
         t: FloatArray | None,
         cs: FloatArray | None,
-        newton_iters: int,
         avoid: _Eval | None = None,
     ) -> _Eval:
         """Cost and the pieces the Gauss–Newton step needs at one iterate.
 
         The ellipse has centre ``c`` and axes ``R[:, 0], R[:, 1]`` (plain floats: ``c`` a
-        3-list, ``R`` a list of rows), log axis ratio ``η`` and
-        perimeter ``ω·e^ζ``.  ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the
-        previous foot parameters (``None``: the radial guess ``atan2(a·y, b·x)``); each of
-        the ``newton_iters`` Newton steps on ``½‖q − e(t)‖²`` refines them.  The result
-        is written to the work buffer that ``avoid`` (an iterate still in use) does not
-        hold.
+        3-list, ``R`` a list of rows), log axis ratio ``η`` and perimeter ``ω·e^ζ``.
+        ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the previous foot parameters
+        (``None``: the radial guess ``atan2(a·y, b·x)``); one Newton step on
+        ``½‖q − e(t)‖²`` refines them.  The result is written to the work buffer that
+        ``avoid`` (an iterate still in use) does not hold.
         """
         m, n = self.m, self.n
-        big = m + n
         k, kappa = self.scale(eta)
         k *= math.exp(zeta)
         a = k * math.exp(eta)
@@ -909,46 +750,39 @@ class _Problem:
         # keypoints in the ellipse frame (rows 0..2) and the score rows (a·p_x, b·p_y,
         # −½|p|²) (rows 3..5); contiguous, so that both products below are BLAS calls
         kp = mat @ self.xh
-        buf[3:6, m:big] = kp[0:3]
+        buf[3:6, m:] = kp[0:3]
         # nearest keypoint of each sample: one (M, n) product and an argmax
-        score = self.cs3 @ kp[3:6]
-        np.take(kp[0:3], score.argmax(axis=1), axis=1, out=buf[3:6, :m])
-        q2 = buf[3:5, m:big]  # (q_x, q_y)
+        kp[0:3].take((self.cs3 @ kp[3:6]).argmax(axis=1), axis=1, out=buf[3:6, :m])
+        q2 = buf[3:5, m:]  # (q_x, q_y)
         ab = np.array(((a,), (b,)))
-        tan_scale = np.array(((-a,), (b,)))
         if t is None or cs is None:
             t = np.arctan2(q2[1] * a, q2[0] * b)
-            cs = np.empty((2, n))
-            np.cos(t, out=cs[0])
-            np.sin(t, out=cs[1])
-        # foot points of the keypoints (exact term): Newton on g(t) = ½‖q − e(t)‖²,
+            cs = np.array((np.cos(t), np.sin(t)))
+        # the foot points (exact term): one Newton step on g(t) = ½‖q − e(t)‖²,
         # g' = −d·e', g'' = ‖e'‖² + d·e  (d = q − e, e'' = −e); curvature floored
-        for _ in range(newton_iters):
-            e = cs * ab  # (a cos t, b sin t)
-            d = q2 - e
-            tan = cs[::-1] * tan_scale  # e' = (−a sin t, b cos t)
-            e *= d
-            d *= tan
-            tan *= tan
-            sp2 = tan[0] + tan[1]
-            curv = e[0] + e[1]
-            curv += sp2
-            sp2 *= 0.1
-            np.maximum(curv, sp2, out=curv)
-            num = d[0] + d[1]
-            num /= curv
-            t = t + num
-            cs = np.empty((2, n))
-            np.cos(t, out=cs[0])
-            np.sin(t, out=cs[1])
+        e = cs * ab  # (a cos t, b sin t)
+        d = q2 - e
+        tan = cs[::-1] * np.array(((-a,), (b,)))  # e' = (−a sin t, b cos t)
+        e *= d
+        d *= tan
+        tan *= tan
+        sp2 = tan[0] + tan[1]
+        curv = e[0] + e[1]
+        curv += sp2
+        sp2 *= 0.1
+        np.maximum(curv, sp2, out=curv)
+        num = d[0] + d[1]
+        num /= curv
+        t = t + num
+        cs = np.empty((2, n))
+        np.cos(t, out=cs[0])
+        np.sin(t, out=cs[1])
         np.multiply(self.cs2, ab, out=buf[0:2, :m])
-        np.multiply(cs, ab, out=buf[0:2, m:big])
-        res = buf[6:9, :big]
-        np.subtract(buf[0:2, :big], buf[3:5, :big], out=res[0:2])
-        np.negative(buf[5, :big], out=res[2])
-        dist = res * res
-        dist = np.add.reduce(dist, axis=0)
-        np.sqrt(dist, out=dist)
+        np.multiply(cs, ab, out=buf[0:2, m:])
+        np.subtract(buf[0:2], buf[3:5], out=buf[6:8])
+        np.negative(buf[5], out=buf[8])
+        dist = np.hypot(buf[6], buf[7])
+        np.hypot(dist, buf[8], out=dist)
         return _Eval(float(dist @ self.wgrad), a, b, kappa, t, cs, buf, dist)
 
     def system(self, ev: _Eval, floor: float) -> tuple[FloatArray, FloatArray]:
@@ -959,543 +793,56 @@ class _Problem:
         ``ζ ← ζ + δζ`` (log perimeter ratio ``χ/ω``).  A residual ``r = ℓ − p`` (ellipse
         point ``ℓ = (l_x, l_y, 0)`` minus keypoint ``p``, both in the frame) has the
         Jacobian ``J = [I, −[p]×, μ, ℓ]`` with ``μ = ((κ+1)·l_x, (κ−1)·l_y, 0)`` and
-        ``κ = d ln k / dη``.  The gradient of a distance is ``Jᵀu = Jᵀr/‖r‖`` (envelope
-        theorem for the nearest-point and foot-point pairings; ``Jᵀr = [r, p × ℓ, μ·r,
-        ℓ·r]`` since ``p × r = p × ℓ``) and
+        ``κ = d ln k / dη``.  The gradient of a distance is ``Jᵀr/‖r‖`` (envelope
+        theorem for the nearest-point and foot-point pairings) and
 
-        ``H = Σ w·Jᵀ(I − (1 − β)·u uᵀ)J − Σ_foot w·Jᵀτ τᵀJ``,  ``w = weight / ‖r‖``:
+        ``H = Σ w·Jᵀ(I − (1 − β)·u uᵀ)J − Σ_foot w·Jᵀτ̂ τ̂ᵀJ``,  ``w = weight / ‖r‖``:
 
-        the curvature of a distance lies across ``r`` (``β = 0``; a small ``β`` keeps part
-        of the IRLS majoriser along ``r`` for robustness) and a keypoint's foot point
-        slides freely along the tangent ``τ``.  ``Σ w·JᵀJ`` comes from the weighted
-        moments of ``(l_x, l_y, 1, p)``; they and both correction sums are blocks of one
-        weighted product of ``buf`` with itself.
+        the curvature of a distance lies across ``u = r/‖r‖`` (``β = 0``; a small ``β``
+        keeps part of the IRLS majoriser along ``u`` for robustness) and a keypoint's foot
+        point slides freely along the unit tangent ``τ̂``.  ``J`` is linear in ``v``
+        (:func:`_jacobian_tables`), so with ``M = Σ w·v vᵀ`` and
+        ``X = Σ w·(v ⊗ s)(v ⊗ s)ᵀ`` over the directions ``s = √(1 − β)·u`` and ``τ̂``:
+        ``H = B·(M ⊗ I₃ − X)·Bᵀ`` and ``g = Σ w·Jᵀr = B·vec(M Rᵀ)`` — one product of
+        the weighted rows with themselves gives both ``M`` and ``X``.
         """
-        m, n = self.m, self.n
-        big = m + n
-        kappa = ev.kappa
-        kp, km = kappa + 1.0, kappa - 1.0
-        buf = ev.buf
-        # the last n columns get the foot points' ℓ, q (rows 0..5) and tangents τ (rows
-        # 6..8), so that one pass over all columns gives the per-point gradients
-        # g = Jᵀr/‖r‖ = [r, p × r, μ·r, ℓ·r]/‖r‖ (p × r = p × ℓ) on the distance columns
-        # and h = [τ, p × τ, μ·τ, ℓ·τ]/(‖τ‖·√(1 − β)) on the tangent columns (the
-        # scaling makes the product below carry (1 − β) on both correction sums)
-        tcols = buf[:, big:]
-        tcols[0:6] = buf[0:6, m:big]
-        cs = ev.cs
-        np.multiply(cs[1], -ev.a, out=tcols[6])
-        np.multiply(cs[0], ev.b, out=tcols[7])
-        sd = self._sd
-        np.maximum(ev.dist, floor, out=sd[:big])
-        np.hypot(tcols[6], tcols[7], out=sd[big:])
-        sd[big:] *= self.sqrt_keep
-        g = buf[6:14]
-        px, py, pz = buf[3], buf[4], buf[5]
-        rx, ry, rz = buf[6], buf[7], buf[8]
-        np.multiply(py, rz, out=g[3])
-        g[3] -= pz * ry
-        np.multiply(pz, rx, out=g[4])
-        g[4] -= px * rz
-        np.multiply(px, ry, out=g[5])
-        g[5] -= py * rx
-        # ℓ·r = l_x r_x + l_y r_y and μ·r = κ·ℓ·r + (l_x r_x − l_y r_y)
-        lr = buf[0:2] * g[0:2]
-        np.add(lr[0], lr[1], out=g[7])
-        np.subtract(lr[0], lr[1], out=g[6])
-        g[6] += kappa * g[7]
-        g /= sd
-        grad: FloatArray = g[:, :big] @ self.wgrad
-        tcols[0:6] = 0.0  # the moments below are over the distance columns only
-        wk = self._wk
-        np.divide(self.wgrad, sd[:big], out=wk[:big])
-        wk[big:] = wk[m:big]
-        prod = (buf * wk) @ buf.T
-        # assemble Σ w JᵀJ from the moments of (l_x, l_y, 1, p_x, p_y, p_z)
-        mom = prod[0:6, 0:6].tolist()
-        slx, sly, sw, spx, spy, spz = mom[2]
-        sxx, sxy, sxz = mom[3][3], mom[3][4], mom[3][5]
-        syy, syz, szz = mom[4][4], mom[4][5], mom[5][5]
-        sll_x, sll_y = mom[0][0], mom[1][1]
-        # Σ w p × ℓ with ℓ = (lx, ly, 0): (-pz ly, pz lx, px ly - py lx); μ scales lx, ly
-        zx, zy = mom[5][0], mom[5][1]
-        xy_, yx_ = mom[3][1], mom[4][0]
-        pxl0, pxl1, pxl2 = -zy, zx, xy_ - yx_
-        pxm0, pxm1, pxm2 = -km * zy, kp * zx, km * xy_ - kp * yx_
-        smx, smy = kp * slx, km * sly
-        smm = kp * kp * sll_x + km * km * sll_y
-        sml = kp * sll_x + km * sll_y
-        sll = sll_x + sll_y
-        tr = sxx + syy + szz
-        hess = np.array(
-            [
-                sw, 0.0, 0.0, 0.0, spz, -spy, smx, slx,
-                0.0, sw, 0.0, -spz, 0.0, spx, smy, sly,
-                0.0, 0.0, sw, spy, -spx, 0.0, 0.0, 0.0,
-                0.0, -spz, spy, tr - sxx, -sxy, -sxz, pxm0, pxl0,
-                spz, 0.0, -spx, -sxy, tr - syy, -syz, pxm1, pxl1,
-                -spy, spx, 0.0, -sxz, -syz, tr - szz, pxm2, pxl2,
-                smx, smy, 0.0, pxm0, pxm1, pxm2, smm, sml,
-                slx, sly, 0.0, pxl0, pxl1, pxl2, sml, sll,
-            ]
-        ).reshape(8, 8)  # fmt: skip
-        hess -= self.keep * prod[6:14, 6:14]
+        m, big = self.m, self.m + self.n
+        buf, z, s = ev.buf, self._z, self._s
+        sd = np.maximum(ev.dist, floor)
+        sw = np.divide(self.wgrad, sd)
+        np.sqrt(sw, out=sw)  # √w
+        np.multiply(buf[0:6], sw, out=z[0:6, :big])
+        # distance columns: √w·√(1 − β)·r/‖r‖; tangent columns: √w·τ/‖τ‖ of the foot
+        sd = np.divide(sw, sd, out=sd)
+        sd *= self.sqrt_keep
+        np.multiply(buf[6:9], sd, out=s[:, :big])
+        tan = s[0:2, big:]
+        np.multiply(ev.cs[::-1], np.array(((-ev.a,), (ev.b,))), out=tan)
+        norm = np.hypot(tan[0], tan[1])
+        np.divide(sw[m:], norm, out=norm)
+        tan *= norm
+        kron = self._kron
+        np.multiply(buf[0:6, None, :], s[None, :, :big], out=kron[:, :, :big])
+        np.multiply(buf[0:6, None, m:], s[None, :, big:], out=kron[:, :, big:])
+        prod = z @ z.T
+        mom = prod[0:6, 0:6]
+        inner = np.multiply(mom[:, None, :, None], _I3[None, :, None, :]).reshape(18, 18)
+        inner -= prod[6:, 6:]
+        bmat = self._b
+        bmat[6, 0] = ev.kappa + 1.0
+        bmat[6, 4] = ev.kappa - 1.0
+        hess: FloatArray = bmat @ inner @ bmat.T
+        grad: FloatArray = bmat @ (mom @ _R.T).reshape(18)
         return hess, grad
 
 
-def _solve(mat: FloatArray, grad: FloatArray) -> FloatArray:
+def _solve8(mat: FloatArray, grad: FloatArray) -> FloatArray:
     """The step ``mat⁻¹·(−grad)`` of an 8×8 system (LAPACK ``gesv`` without the ~5 µs of
     ``np.linalg.solve``'s wrapper; least squares if ``mat`` is singular)."""
     _, _, step, info = _dgesv(mat, -grad)
     if info != 0:
         return np.asarray(np.linalg.lstsq(mat, -grad, rcond=None)[0], dtype=np.float64)
     return np.asarray(step, dtype=np.float64)
-
-
-# -- the compiled engine (engine="numba") -------------------------------------------------------
-# The same solver as _Problem and the loop of project_stable, as loops over floats that numba
-# compiles (soibag.accel.Kernel).  Arrays shared by the kernels (layouts):
-#   pts (n, 3)        keypoints about their centroid (_Plane.centred)
-#   tab (M, 3)        (cos θ_j, sin θ_j, 1) of the ellipse samples (_sample_tables, read-only)
-#   evs (2, M + n, 6) two evaluations (the iterate and a trial): per column (l_x, l_y, p_x,
-#                     p_y, p_z, ‖r‖) — samples first, then keypoints (as _Eval.buf)
-#   feet (2, n, 3)    their foot parameters (t, cos t, sin t)
-#   sc (2, 4)         their (CD, a, b, κ)
-#   st (18,)          the iterate: c (3), R row-major (9), η, ζ, μ, last decrease, residual,
-#                     the slot of evs holding its evaluation
-#   prm (11,)         ω, ζ_lo, ζ_hi, C5 radius, distance floor, tol, 1 − β, √(1 − β), x̄ (3)
-_ST_ETA, _ST_ZETA, _ST_MU, _ST_LAST, _ST_RESIDUAL, _ST_SLOT = 12, 13, 14, 15, 16, 17
-_ST_SIZE = 18
-# why the compiled iteration stopped (0: go on), in the order of the messages below
-_MESSAGES = (
-    "",
-    "converged (no decrease along the damped step)",
-    "converged (predicted decrease below tol)",
-    "converged (step below tol)",
-    "converged",
-    "converged (remaining decrease below tol)",
-)
-
-
-def _shape_scale_loops(eta: float, perimeter: float) -> tuple[float, float]:
-    """:func:`_shape_scale` with the compiled elliptic integrals."""
-    h = abs(eta)
-    big = math.exp(h)
-    m = -math.expm1(-4.0 * h)
-    k_m, e_m = elliptic_ke(m)
-    # (E − K)/m, by its series about m = 0 for a near-circle
-    e_minus_k_over_m = (
-        (e_m - k_m) / m if m > 1e-6 else -0.25 * math.pi - (3.0 * math.pi / 32.0) * m
-    )
-    dlogp = 1.0 + 2.0 * (1.0 - m) * e_minus_k_over_m / e_m
-    return perimeter / (4.0 * big * e_m), -math.copysign(dlogp, eta)
-
-
-_shape_scale_k = Kernel(_shape_scale_loops)
-
-
-def _evaluate_loops(
-    slot: int, prev: int, c: FloatArray, rot: FloatArray, eta: float, zeta: float,
-    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
-    prm: FloatArray,
-) -> float:
-    """:meth:`_Problem.evaluate` into slot ``slot``; foot parameters from slot ``prev``
-    (``-1``: the radial guess), then one Newton step.  Returns the CD."""
-    m, n = tab.shape[0], pts.shape[0]
-    k, kappa = _shape_scale_k(eta, prm[0])
-    k *= math.exp(zeta)
-    a = k * math.exp(eta)
-    b = k * math.exp(-eta)
-    cx, cy, cz = c[0] - prm[8], c[1] - prm[9], c[2] - prm[10]
-    ev = evs[slot]
-    ft = feet[slot]
-    # keypoints in the ellipse frame p = Rᵀ(x − c), and the score rows (a·p_x, b·p_y, −½|p|²)
-    score = np.empty((n, 3))
-    for i in range(n):
-        dx, dy, dz = pts[i, 0] - cx, pts[i, 1] - cy, pts[i, 2] - cz
-        px = rot[0] * dx + rot[3] * dy + rot[6] * dz
-        py = rot[1] * dx + rot[4] * dy + rot[7] * dz
-        pz = rot[2] * dx + rot[5] * dy + rot[8] * dz
-        col = m + i
-        ev[col, 2], ev[col, 3], ev[col, 4] = px, py, pz
-        score[i, 0], score[i, 1] = a * px, b * py
-        score[i, 2] = -0.5 * (dx * dx + dy * dy + dz * dz)
-    # the nearest keypoint of each sample (largest score; the first of equal ones)
-    total_s = 0.0
-    for j in range(m):
-        ct, st = tab[j, 0], tab[j, 1]
-        best = 0
-        best_s = -math.inf
-        for i in range(n):
-            s = ct * score[i, 0] + st * score[i, 1] + score[i, 2]
-            if s > best_s:
-                best, best_s = i, s
-        lx, ly = a * ct, b * st
-        px, py, pz = ev[m + best, 2], ev[m + best, 3], ev[m + best, 4]
-        ev[j, 0], ev[j, 1], ev[j, 2], ev[j, 3], ev[j, 4] = lx, ly, px, py, pz
-        d = math.sqrt((lx - px) ** 2 + (ly - py) ** 2 + pz * pz)
-        ev[j, 5] = d
-        total_s += d
-    # the foot points (exact term): one Newton step on ½‖q − e(t)‖², curvature floored
-    total_k = 0.0
-    for i in range(n):
-        col = m + i
-        qx, qy, pz = ev[col, 2], ev[col, 3], ev[col, 4]
-        if prev < 0:
-            t = math.atan2(qy * a, qx * b)
-            ct, st = math.cos(t), math.sin(t)
-        else:
-            t, ct, st = feet[prev, i, 0], feet[prev, i, 1], feet[prev, i, 2]
-        ex, ey = ct * a, st * b
-        dx, dy = qx - ex, qy - ey
-        tx, ty = -st * a, ct * b
-        sp2 = tx * tx + ty * ty
-        curv = max(ex * dx + ey * dy + sp2, 0.1 * sp2)
-        t = t + (dx * tx + dy * ty) / curv
-        ct, st = math.cos(t), math.sin(t)
-        ft[i, 0], ft[i, 1], ft[i, 2] = t, ct, st
-        lx, ly = ct * a, st * b
-        ev[col, 0], ev[col, 1] = lx, ly
-        d = math.sqrt((lx - qx) ** 2 + (ly - qy) ** 2 + pz * pz)
-        ev[col, 5] = d
-        total_k += d
-    cd: float = total_s / m + total_k / n
-    sc[slot, 0], sc[slot, 1], sc[slot, 2], sc[slot, 3] = cd, a, b, kappa
-    return cd
-
-
-_evaluate_k = Kernel(_evaluate_loops)
-
-
-def _start_loops(
-    starts: FloatArray, pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray,
-    sc: FloatArray, prm: FloatArray, st: FloatArray,
-) -> None:
-    """The start of the solver (the ``_start`` of :func:`project_stable`) into ``st``.
-
-    ``starts`` (k, 14): centre, rotation rows and ``a, b`` of each candidate (the fit
-    first); the one with the lowest cost wins (the first of equal ones).
-    """
-    omega, zeta_lo, zeta_hi, radius = prm[0], prm[1], prm[2], prm[3]
-    best_cd = math.inf
-    c = np.empty(3)
-    for s in range(starts.shape[0]):
-        a0, b0 = starts[s, 12], starts[s, 13]
-        eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
-        major, minor = (a0, b0) if a0 >= b0 else (b0, a0)
-        chi = 4.0 * major * elliptic_ke(1.0 - (minor / major) ** 2)[1]
-        zeta0 = min(max(math.log(chi / omega), zeta_lo), zeta_hi)
-        _clip_center_k(starts[s, 0], starts[s, 1], starts[s, 2], prm, radius, c)
-        slot = 0 if s == 0 else 1 - int(st[_ST_SLOT])
-        no_prev = 0 * slot - 1  # (an int, not a literal -1: one compiled signature)
-        rot0 = starts[s, 3:12]
-        cd = _evaluate_k(slot, no_prev, c, rot0, eta0, zeta0, pts, tab, evs, feet, sc, prm)
-        if s == 0 or cd < best_cd:
-            best_cd = cd
-            st[0:3] = c
-            st[3:12] = starts[s, 3:12]
-            st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta0, zeta0, slot
-    st[_ST_MU] = 1e-4  # Marquardt damping, relative to diag(H)
-    st[_ST_LAST] = math.inf
-    st[_ST_RESIDUAL] = 0.0
-
-
-def _clip_center_loops(
-    x: float, y: float, z: float, prm: FloatArray, radius: float, out: FloatArray
-) -> None:
-    """:func:`_clip_center_rows` of ``(x, y, z)`` about the centroid ``prm[8:11]``."""
-    dx, dy, dz = x - prm[8], y - prm[9], z - prm[10]
-    r = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if r > radius:
-        f = radius / r
-        out[0], out[1], out[2] = prm[8] + dx * f, prm[9] + dy * f, prm[10] + dz * f
-    else:
-        out[0], out[1], out[2] = x, y, z
-
-
-_clip_center_k = Kernel(_clip_center_loops)
-_start_k = Kernel(_start_loops)
-
-
-def _system_loops(
-    slot: int, evs: FloatArray, feet: FloatArray, sc: FloatArray, prm: FloatArray,
-    hess: FloatArray, grad: FloatArray,
-) -> None:
-    """:meth:`_Problem.system` of the evaluation in ``slot``, into ``hess`` and ``grad``."""
-    m, n = evs.shape[1] - feet.shape[1], feet.shape[1]
-    a, b, kappa = sc[slot, 1], sc[slot, 2], sc[slot, 3]
-    floor, keep, sqrt_keep = prm[4], prm[6], prm[7]
-    kp, km = kappa + 1.0, kappa - 1.0
-    ev = evs[slot]
-    g = np.empty(8)
-    gg = np.zeros((8, 8))  # Σ w·g gᵀ over the distance and the tangent columns
-    grad[:] = 0.0
-    # weighted moments of (l_x, l_y, 1, p_x, p_y, p_z) over the distance columns
-    sw = slx = sly = spx = spy = spz = 0.0
-    sxx = sxy = sxz = syy = syz = szz = sll_x = sll_y = zx = zy = xy_ = yx_ = 0.0
-    for j in range(m + n + n):
-        tangent = j >= m + n
-        col = j - n if tangent else j
-        wgrad = 1.0 / m if col < m else 1.0 / n
-        lx, ly, px, py, pz = ev[col, 0], ev[col, 1], ev[col, 2], ev[col, 3], ev[col, 4]
-        if tangent:  # the foot point's tangent τ = (−a sin t, b cos t, 0)
-            rx, ry, rz = -a * feet[slot, col - m, 2], b * feet[slot, col - m, 1], 0.0
-            sd = math.hypot(rx, ry) * sqrt_keep
-        else:
-            rx, ry, rz = lx - px, ly - py, -pz
-            sd = max(ev[col, 5], floor)
-        w = wgrad / max(ev[col, 5], floor)
-        lr0, lr1 = lx * rx, ly * ry
-        g[0], g[1], g[2] = rx / sd, ry / sd, rz / sd
-        g[3] = (py * rz - pz * ry) / sd
-        g[4] = (pz * rx - px * rz) / sd
-        g[5] = (px * ry - py * rx) / sd
-        g[7] = lr0 + lr1
-        g[6] = (lr0 - lr1 + kappa * g[7]) / sd
-        g[7] /= sd
-        for r in range(8):
-            wr = w * g[r]
-            for q in range(r, 8):
-                gg[r, q] += wr * g[q]
-        if tangent:
-            continue
-        for r in range(8):
-            grad[r] += wgrad * g[r]
-        sw += w
-        slx += w * lx
-        sly += w * ly
-        spx += w * px
-        spy += w * py
-        spz += w * pz
-        sxx += w * px * px
-        sxy += w * px * py
-        sxz += w * px * pz
-        syy += w * py * py
-        syz += w * py * pz
-        szz += w * pz * pz
-        sll_x += w * lx * lx
-        sll_y += w * ly * ly
-        zx += w * pz * lx
-        zy += w * pz * ly
-        xy_ += w * px * ly
-        yx_ += w * py * lx
-    # Σ w JᵀJ assembled from the moments (as _Problem.system)
-    pxl0, pxl1, pxl2 = -zy, zx, xy_ - yx_
-    pxm0, pxm1, pxm2 = -km * zy, kp * zx, km * xy_ - kp * yx_
-    smx, smy = kp * slx, km * sly
-    smm = kp * kp * sll_x + km * km * sll_y
-    sml = kp * sll_x + km * sll_y
-    sll = sll_x + sll_y
-    tr = sxx + syy + szz
-    hess[:, :] = 0.0
-    hess[0, 0] = hess[1, 1] = hess[2, 2] = sw
-    hess[0, 4], hess[0, 5], hess[0, 6], hess[0, 7] = spz, -spy, smx, slx
-    hess[1, 3], hess[1, 5], hess[1, 6], hess[1, 7] = -spz, spx, smy, sly
-    hess[2, 3], hess[2, 4] = spy, -spx
-    hess[3, 3], hess[3, 4], hess[3, 5], hess[3, 6], hess[3, 7] = tr - sxx, -sxy, -sxz, pxm0, pxl0
-    hess[4, 4], hess[4, 5], hess[4, 6], hess[4, 7] = tr - syy, -syz, pxm1, pxl1
-    hess[5, 5], hess[5, 6], hess[5, 7] = tr - szz, pxm2, pxl2
-    hess[6, 6], hess[6, 7] = smm, sml
-    hess[7, 7] = sll
-    for r in range(8):
-        for q in range(r, 8):
-            v = hess[r, q] - keep * gg[r, q]
-            hess[r, q] = v
-            hess[q, r] = v
-
-
-_system_k = Kernel(_system_loops)
-
-
-def _solve8_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
-    """``out = mat⁻¹·rhs`` by Gaussian elimination with partial pivoting (as LAPACK
-    ``gesv``); when a pivot is exactly zero, the least-squares minimum-norm solution, as
-    :func:`_solve` (``mat`` is symmetric: by its eigendecomposition, :func:`_pinv_solve_loops`).
-    ``mat`` is overwritten."""
-    nn = rhs.shape[0]
-    lu = mat
-    orig = mat.copy()
-    out[:] = rhs
-    singular = False
-    for k in range(nn):
-        p = k
-        big = abs(lu[k, k])
-        for r in range(k + 1, nn):
-            if abs(lu[r, k]) > big:
-                p, big = r, abs(lu[r, k])
-        if big == 0.0:
-            singular = True
-            break
-        if p != k:
-            for q in range(nn):
-                lu[k, q], lu[p, q] = lu[p, q], lu[k, q]
-            out[k], out[p] = out[p], out[k]
-        inv = 1.0 / lu[k, k]
-        for r in range(k + 1, nn):
-            f = lu[r, k] * inv
-            if f != 0.0:
-                for q in range(k + 1, nn):
-                    lu[r, q] -= f * lu[k, q]
-                out[r] -= f * out[k]
-    if singular:
-        _pinv_solve_k(orig, rhs, out)
-        return
-    for k in range(nn - 1, -1, -1):
-        s = out[k]
-        for q in range(k + 1, nn):
-            s -= lu[k, q] * out[q]
-        out[k] = s / lu[k, k]
-
-
-def _pinv_solve_loops(mat: FloatArray, rhs: FloatArray, out: FloatArray) -> None:
-    """Minimum-norm least-squares ``out`` of ``mat·out = rhs``, ``mat`` symmetric.
-
-    Cyclic Jacobi eigendecomposition; eigenvalues below ``n·ε·max|λ|`` count as zero (the
-    ``rcond`` of ``np.linalg.lstsq``).  ``mat`` is overwritten.
-    """
-    nn = rhs.shape[0]
-    vec = np.eye(nn)
-    for _ in range(50):
-        off = 0.0
-        for p in range(nn):
-            for q in range(p + 1, nn):
-                off += mat[p, q] * mat[p, q]
-        if off == 0.0:
-            break
-        for p in range(nn):
-            for q in range(p + 1, nn):
-                if mat[p, q] == 0.0:
-                    continue
-                theta = 0.5 * (mat[q, q] - mat[p, p]) / mat[p, q]
-                t = math.copysign(1.0, theta) / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(nn):  # columns p, q
-                    akp, akq = mat[k, p], mat[k, q]
-                    mat[k, p], mat[k, q] = c * akp - s * akq, s * akp + c * akq
-                for k in range(nn):  # rows p, q
-                    apk, aqk = mat[p, k], mat[q, k]
-                    mat[p, k], mat[q, k] = c * apk - s * aqk, s * apk + c * aqk
-                for k in range(nn):
-                    vkp, vkq = vec[k, p], vec[k, q]
-                    vec[k, p], vec[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
-    big = 0.0
-    for k in range(nn):
-        big = max(big, abs(mat[k, k]))
-    cut = nn * 2.220446049250313e-16 * big
-    out[:] = 0.0
-    for k in range(nn):
-        lam = mat[k, k]
-        if abs(lam) > cut:
-            proj = 0.0
-            for r in range(nn):
-                proj += vec[r, k] * rhs[r]
-            for r in range(nn):
-                out[r] += vec[r, k] * proj / lam
-
-
-_pinv_solve_k = Kernel(_pinv_solve_loops)
-_solve8_k = Kernel(_solve8_loops)
-
-
-def _iterate_loops(
-    pts: FloatArray, tab: FloatArray, evs: FloatArray, feet: FloatArray, sc: FloatArray,
-    prm: FloatArray, st: FloatArray,
-) -> int:
-    """One iteration of :func:`project_stable`'s loop on ``st``; returns why it stopped
-    (an index of ``_MESSAGES``; 0: not converged)."""
-    omega, zeta_lo, zeta_hi, radius, tol = prm[0], prm[1], prm[2], prm[3], prm[5]
-    cur = int(st[_ST_SLOT])
-    trial_slot = 1 - cur
-    hess, damped = np.empty((8, 8)), np.empty((8, 8))
-    grad, step, rhs = np.empty(8), np.empty(8), np.empty(8)
-    rot_new, c_new = np.empty(9), np.empty(3)
-    _system_k(cur, evs, feet, sc, prm, hess, grad)
-    zeta, eta, mu = st[_ST_ZETA], st[_ST_ETA], st[_ST_MU]
-    if (zeta >= zeta_hi and grad[7] <= 0.0) or (zeta <= zeta_lo and grad[7] >= 0.0):
-        # C4 active: hold the perimeter at its bound (active set)
-        hess[7, :] = 0.0
-        hess[:, 7] = 0.0
-        hess[7, 7] = 1.0
-        grad[7] = 0.0
-    cd, a, b, kappa = sc[cur, 0], sc[cur, 1], sc[cur, 2], sc[cur, 3]
-    scale_len = max(a, b)
-    accepted = False
-    stop = 1
-    move = 0.0
-    eta_new = zeta_new = cd_new = 0.0
-    for trial in range(_MAX_REJECT):
-        # Marquardt: diag(H) scaled by 1 + μ (plus a floor of μ·1e-12)
-        damped[:, :] = hess
-        for r in range(8):
-            damped[r, r] = damped[r, r] * (1.0 + mu) + mu * 1e-12
-            rhs[r] = -grad[r]
-        _solve8_k(damped, rhs, step)
-        if trial == 0:
-            # the quadratic model's predicted decrease; below the tolerance, stop
-            pred = 0.0
-            for r in range(8):
-                hs = 0.0
-                for q in range(8):
-                    hs += hess[r, q] * step[q]
-                pred -= grad[r] * step[r] + 0.5 * step[r] * hs
-            if pred <= tol * cd:
-                stop = 2
-                break
-        s0, s1, s2, s3, s4, s5, deta, dzeta = (
-            step[0], step[1], step[2], step[3], step[4], step[5], step[6], step[7]
-        )
-        # how far the step moves the curve (an in-plane turn moves a circle nowhere)
-        move = math.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        move += (abs(deta) * (1.0 + abs(kappa)) + abs(dzeta)) * scale_len
-        move += math.hypot(s3, s4) * scale_len + abs(s5) * abs(a - b)
-        # c ← c + R·δc (C5 by the radial clip), R ← R·exp([δψ]×)
-        _clip_center_k(
-            st[0] + st[3] * s0 + st[4] * s1 + st[5] * s2,
-            st[1] + st[6] * s0 + st[7] * s1 + st[8] * s2,
-            st[2] + st[9] * s0 + st[10] * s1 + st[11] * s2,
-            prm, radius, c_new,
-        )
-        (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows_k(s3, s4, s5)
-        for i in range(3):
-            ri0, ri1, ri2 = st[3 + 3 * i], st[4 + 3 * i], st[5 + 3 * i]
-            rot_new[3 * i] = ri0 * e00 + ri1 * e10 + ri2 * e20
-            rot_new[3 * i + 1] = ri0 * e01 + ri1 * e11 + ri2 * e21
-            rot_new[3 * i + 2] = ri0 * e02 + ri1 * e12 + ri2 * e22
-        eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
-        zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
-        cd_new = _evaluate_k(
-            trial_slot, cur, c_new, rot_new, eta_new, zeta_new, pts, tab, evs, feet, sc, prm
-        )
-        if cd_new <= cd:
-            accepted = True
-            break
-        mu = max(4.0 * mu, 0.25)
-        if move < 0.1 * tol * omega:
-            stop = 3
-            break
-    st[_ST_MU] = mu
-    if not accepted:
-        return stop
-    decrease = cd - cd_new
-    st[0:3] = c_new
-    st[3:12] = rot_new
-    st[_ST_ETA], st[_ST_ZETA], st[_ST_SLOT] = eta_new, zeta_new, trial_slot
-    st[_ST_RESIDUAL] = move
-    st[_ST_MU] = max(mu / 4.0, 1e-6)
-    if decrease <= tol * cd_new or move <= 0.1 * tol * omega:
-        return 4
-    last = st[_ST_LAST]
-    if 0.0 < decrease < last < math.inf:
-        # linear convergence at the rate r = d_k / d_{k-1}: what is left to gain
-        rate = decrease / last
-        if decrease * rate <= 0.25 * (1.0 - rate) * tol * cd_new:
-            return 5
-    st[_ST_LAST] = decrease
-    return 0
-
-
-_iterate_k = Kernel(_iterate_loops)
 
 
 def _canonical(
@@ -1514,7 +861,7 @@ def _canonical(
     return Ellipse3D(center, a, b, np.array([ux, uy, uz]), np.array([vx, vy, vz]), check=False), t
 
 
-def _solve_numpy(
+def _solve(
     plane: _Plane,
     starts: list[_Raw],
     omega: float,
@@ -1524,7 +871,7 @@ def _solve_numpy(
     max_iter: int,
     deadline: float,
 ) -> _Solved:
-    """The solver of :func:`project_stable` (numpy engine): the start, then damped
+    """The solver of :func:`project_stable`: the start, then damped
     Gauss–Newton iterations until a stopping rule or a budget.
 
     ``bounds`` is ``(ζ_lo, ζ_hi, C5 radius, distance floor)``; ``deadline`` a
@@ -1543,7 +890,7 @@ def _solve_numpy(
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
         c0l = _clip_center_rows(c0, centroid_l, radius)
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
-        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, 1, avoid)
+        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, avoid)
         return c0l, rot0l, eta0, zeta0, ev0
 
     c, rot, eta, zeta, ev = _start(*starts[0], None)
@@ -1574,7 +921,7 @@ def _solve_numpy(
             diag = damped.reshape(64)[::9]
             diag *= 1.0 + mu
             diag += mu * 1e-12
-            step = _solve(damped, grad)
+            step = _solve8(damped, grad)
             if trial == 0:
                 # the quadratic model's predicted decrease; below the tolerance, stop
                 # without spending an evaluation on the step
@@ -1604,7 +951,7 @@ def _solve_numpy(
             ]
             eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
             zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
-            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, 1, ev)
+            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, ev)
             if ev_new.cd <= ev.cd:
                 accepted = True
                 break
@@ -1641,7 +988,7 @@ def _solve_numpy(
 
 @dataclass(frozen=True, slots=True)
 class _Solved:
-    """What a solver engine hands back to :func:`project_stable`."""
+    """What :func:`_solve` hands back to :func:`project_stable`."""
 
     c: list[float]  # centre
     rot: list[list[float]]  # rows of R = [u, v, n]
@@ -1653,108 +1000,6 @@ class _Solved:
     residual: float
     success: bool
     message: str
-
-
-def prepare_engine(engine: str = "auto") -> float:
-    """Resolve :func:`project_stable`'s engine and get the numba engine's kernels ready.
-
-    The first use of ``engine="numba"`` in a process compiles its kernels (a few tens of
-    seconds) or loads them from numba's disk cache (under a second); every later call
-    returns at once.  :func:`project_stable` calls this before its clock starts, and so
-    does the planner (:func:`soibag.planning.plan_soi_path`) before its own, so that the
-    compilation counts against no time budget.  An application with real-time threads
-    (robot feedback) calls it before they start: numba's first compilation in a process
-    holds the interpreter for up to ~0.1 s at a time.
-
-    Parameters
-    ----------
-    engine : {"auto", "numpy", "numba"}, optional
-        The requested engine (see :mod:`soibag.accel`).
-
-    Returns
-    -------
-    float
-        Seconds spent (0 when there was nothing to do: the engine resolves to
-        ``"numpy"``, or it is prepared already).
-
-    Raises
-    ------
-    ValueError
-        ``engine`` is not one of the names.
-    ModuleNotFoundError
-        ``engine="numba"`` without numba installed.
-    """
-    if resolve_engine(engine) != "numba":
-        return 0.0
-    t0 = time.perf_counter()
-    _compile_numba_engine()
-    return time.perf_counter() - t0
-
-
-@functools.cache
-def _compile_numba_engine() -> None:
-    """Compile the numba engine's kernels (or load them from numba's disk cache) once.
-
-    Run by the first :func:`project_stable` call with ``engine="numba"`` before its clock
-    starts, so that compiling (tens of seconds; well under a second from the cache) does
-    not count against ``time_limit``: a small ellipse projected with the argument types of
-    a real call.
-    """
-    th = np.arange(8) * (math.pi / 4.0)
-    pts = np.column_stack((0.1 * np.cos(th), 0.05 * np.sin(th), np.zeros(8)))
-    plane = _plane(pts, "x", "numba")
-    fit = _fit_raw(plane, "numba")
-    starts = [fit if fit is not None else _pca_raw(plane)]
-    sol = _solve_numba(plane, starts, 0.5, 32, (-1e-3, 1e-3, 0.01, 1e-9), 1e-4, 2, math.inf)
-    ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
-    ellipse.equal_arc_keypoints(t_fin, check=False, engine="numba")
-
-
-def _solve_numba(
-    plane: _Plane,
-    starts: list[_Raw],
-    omega: float,
-    n_samples: int,
-    bounds: tuple[float, float, float, float],
-    tol: float,
-    max_iter: int,
-    deadline: float,
-) -> _Solved:
-    """:func:`_solve_numpy` run by the compiled kernels (engine ``"numba"``): the same
-    start selection and iterations; the time budget is checked here between iterations."""
-    n = plane.centred.shape[0]
-    zeta_lo, zeta_hi, radius, floor = bounds
-    keep = 1.0 - _BETA
-    prm = np.array(
-        (omega, zeta_lo, zeta_hi, radius, floor, tol, keep, math.sqrt(keep), *plane.centroid_list)
-    )
-    cand = np.array([[*c0, *rot0[0], *rot0[1], *rot0[2], a0, b0] for c0, rot0, a0, b0 in starts])
-    tab = _sample_tables(n_samples)[0]  # the numpy engine's angles
-    evs = np.empty((2, n_samples + n, 6))
-    feet = np.empty((2, n, 3))
-    sc = np.empty((2, 4))
-    st = np.empty(_ST_SIZE)
-    pts = plane.centred
-    _start_k(cand, pts, tab, evs, feet, sc, prm, st)
-    iterations = 0
-    success = False
-    message = "iteration budget exhausted"
-    for iterations in range(1, max_iter + 1):  # noqa: B007
-        code = _iterate_k(pts, tab, evs, feet, sc, prm, st)
-        if code:
-            success = True
-            message = _MESSAGES[code]
-            break
-        if time.perf_counter() > deadline:
-            message = "time budget exhausted"
-            break
-    slot = int(st[_ST_SLOT])
-    r = st[3:12].tolist()
-    return _Solved(
-        st[0:3].tolist(), [r[0:3], r[3:6], r[6:9]], float(sc[slot, 1]), float(sc[slot, 2]),
-        feet[slot, :, 0].copy(), float(sc[slot, 0]), iterations, float(st[_ST_RESIDUAL]),
-        success, message,
-    )
 
 
 def project_stable(
@@ -1770,7 +1015,6 @@ def project_stable(
     tol: float = 1e-4,
     time_limit: float = 0.05,
     check: bool = True,
-    engine: str = "auto",
 ) -> StableProjection:
     """Project a rim onto the stable manifold: ``ProjectStableConfig`` of eq40.
 
@@ -1829,13 +1073,6 @@ def project_stable(
         array, positive ``perimeter`` and ``lambda5``, ``lambda4 >= 0``, ``spacing`` one
         of the two names, an :class:`Ellipse3D` or None as ``init``, valid budgets —
         and skips those checks (a few µs); collinear points still raise.
-    engine : {"auto", "numpy", "numba"}, optional
-        Who runs the solver (:mod:`soibag.accel`).  ``"numpy"``: the vectorised
-        implementation; ``"numba"``: the same algorithm — start selection, iterations,
-        damping, stopping rules, output sampling — as loops compiled by numba (the
-        ``fast`` extra), the same iterations and answers to rounding and several times
-        faster (module notes); ``"auto"`` (default): ``"numba"`` when numba is installed.
-        Validated whatever ``check`` is.
 
     Returns
     -------
@@ -1853,15 +1090,10 @@ def project_stable(
     ValueError
         ``x`` with NaN/inf, wrong shape, fewer than 3 points, or collinear/coincident
         points; non-positive ``perimeter`` or ``lambda5``; negative ``lambda4``; bad
-        budgets; an unknown ``engine``.
+        budgets.
     TypeError
         ``init`` is not an :class:`Ellipse3D`.
-    ModuleNotFoundError
-        ``engine="numba"`` without numba installed.
     """
-    eng = resolve_engine(engine)
-    if eng == "numba":
-        _compile_numba_engine()  # (once per process, before the clock starts)
     t_start = time.perf_counter()
     if check:
         xa = check_ring(x, "x", min_points=3)
@@ -1887,7 +1119,7 @@ def project_stable(
         omega, lam4, lam5 = float(perimeter), float(lambda4), float(lambda5)
         n_samples = max(128, 4 * xa.shape[0]) if n_samples is None else int(n_samples)
     n = xa.shape[0]
-    plane = _plane(xa, "x", eng)
+    plane = _plane(xa, "x")
     centroid = plane.centroid
     # 2π × the RMS radius is within ~±10 % of the perimeter of any ellipse
     size_ratio = 2.0 * math.pi * plane.rms / omega
@@ -1899,7 +1131,7 @@ def project_stable(
     # candidate starts: the closed-form fit (principal axes when it fails) and the warm
     # start; the solver starts from the one with the lower cost
     starts: list[_Raw] = []
-    fit = _fit_raw(plane, eng) if n >= 5 else None
+    fit = _fit_raw(plane) if n >= 5 else None
     starts.append(fit if fit is not None else _pca_raw(plane))
     if init is not None:
         u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
@@ -1912,13 +1144,12 @@ def project_stable(
     zeta_lo, zeta_hi = math.log1p(-min(lam4_in, 0.5)), math.log1p(lam4_in)
     floor = 1e-9 * omega
     bounds = (zeta_lo, zeta_hi, radius, floor)
-    solve = _solve_numba if eng == "numba" else _solve_numpy
-    sol = solve(plane, starts, omega, n_samples, bounds, tol, max_iter, t_start + time_limit)
+    sol = _solve(plane, starts, omega, n_samples, bounds, tol, max_iter, t_start + time_limit)
     success, message = sol.success, sol.message
     # (Ellipse3D re-orthonormalises u, v: the accumulated rotation drifts by rounding only)
     ellipse, t_fin = _canonical(sol.c, sol.rot, sol.a, sol.b, sol.t)
     x_out = (
-        ellipse.equal_arc_keypoints(t_fin, check=False, engine=eng)
+        ellipse.equal_arc_keypoints(t_fin, check=False)
         if spacing == "arc"
         else ellipse.point_at(t_fin)
     )

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
-from soibag.accel import numba_available
 from soibag.benchmarks.projection import measure, reference_project_stable, saddled_rim
 from soibag.scenarios import realistic_rim
 from soibag.stable_projection import (
@@ -635,115 +634,20 @@ def test_ellipse_with_a_below_b() -> None:
     np.testing.assert_allclose(warm.x, cold.x, atol=1e-5)
 
 
-# ---------------------------------------------------------------- engines (soibag.accel)
-
-needs_numba = pytest.mark.skipif(not numba_available(), reason="numba is not installed")
+# ---------------------------------------------------------------- one implementation
 
 
-def _engine_cases() -> list[tuple[str, np.ndarray, dict[str, object]]]:
-    """Rims and settings on which the two engines must agree: tilted/saddled/noisy rims,
-    warm starts, C4 at its bound, λ4 = 0, both spacings, fewer than 5 keypoints."""
-    rng = np.random.default_rng(77)
-    cases: list[tuple[str, np.ndarray, dict[str, object]]] = []
-    for k in range(12):
-        cases.append((f"saddled{k}", saddled_rim(30, rng=100 + k), {}))
-    for k in range(6):
-        cases.append((f"realistic{k}", realistic_rim(32 + 16 * (k % 2), rng=200 + k), {}))
-    for k in range(4):
-        x = saddled_rim(30, rng=300 + k)
-        # a warm start from a neighbour's ellipse (a tree node one step away)
-        other = project_stable(x + rng.normal(scale=0.004, size=x.shape), OMEGA, engine="numpy")
-        cases.append((f"warm{k}", x, {"init": other.ellipse}))
-    for k in range(3):
-        # rims 3 % longer than ω: C4 holds the perimeter at its upper bound
-        cases.append((f"c4bound{k}", 1.03 * saddled_rim(30, rng=400 + k), {}))
-        cases.append((f"lambda4zero{k}", saddled_rim(30, rng=500 + k), {"lambda4": 0.0}))
-        cases.append((f"foot{k}", saddled_rim(30, rng=600 + k), {"spacing": "foot"}))
-        cases.append((f"samples{k}", saddled_rim(24, rng=700 + k), {"n_samples": 40}))
-    pts = np.array([[0.1, 0.0, 0.0], [-0.05, 0.09, 0.0], [-0.05, -0.09, 0.01]])
-    cases.append(("three", pts, {}))
-    cases.append(("four", np.vstack([pts, [[0.02, -0.1, 0.0]]])[[0, 1, 2, 3]], {}))
-    cases.append(("budget", saddled_rim(30, rng=800), {"max_iter": 1, "tol": 1e-15}))
-    frozen = saddled_rim(30, rng=900)
-    frozen.setflags(write=False)
-    cases.append(("readonly", frozen, {}))
-    cases.append(("fortran", np.asfortranarray(saddled_rim(30, rng=901)), {"check": False}))
-    return cases
+def test_engine_argument_is_gone() -> None:
+    # the numba engine is retired (issue 17): passing engine= is an error naming it
+    from soibag.planning import ProjectionConfig
 
-
-_ENGINE_CASES = _engine_cases()
-
-
-@needs_numba
-@pytest.mark.parametrize(("name", "x", "kw"), _ENGINE_CASES, ids=[c[0] for c in _ENGINE_CASES])
-def test_engines_agree(name: str, x: np.ndarray, kw: dict[str, object]) -> None:
-    # the same algorithm: the same iterations and stopping rule, answers equal to rounding
-    ref = project_stable(x, OMEGA, engine="numpy", **kw)  # type: ignore[arg-type]
-    got = project_stable(x, OMEGA, engine="numba", **kw)  # type: ignore[arg-type]
-    assert got.iterations == ref.iterations
-    assert got.message == ref.message and got.success == ref.success
-    np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-9)
-    e_ref, e_got = ref.ellipse, got.ellipse
-    np.testing.assert_allclose(e_got.center, e_ref.center, rtol=0, atol=1e-9)
-    np.testing.assert_allclose([e_got.a, e_got.b], [e_ref.a, e_ref.b], rtol=0, atol=1e-9)
-    # the axes up to sign (a 1e-9 m tolerance on the axes' ends)
-    for got_ax, ref_ax, length in ((e_got.u, e_ref.u, e_ref.a), (e_got.v, e_ref.v, e_ref.b)):
-        sign = 1.0 if float(got_ax @ ref_ax) >= 0.0 else -1.0
-        np.testing.assert_allclose(length * sign * got_ax, length * ref_ax, rtol=0, atol=1e-9)
-    assert got.cost == pytest.approx(ref.cost, rel=1e-9)
-    assert got.residual == pytest.approx(ref.residual, rel=1e-6, abs=1e-15)
-    assert abs(got.perimeter_ratio - 1.0) <= float(kw.get("lambda4", 1e-3)) + 1e-12  # type: ignore[arg-type]
-    assert got.center_offset < 0.01
-
-
-@needs_numba
-def test_compiled_elliptic_integrals_match_scipy() -> None:
-    from scipy.special import ellipe, ellipeinc, ellipk
-
-    from soibag.geometry import elliptic_ke
-
-    for m in (0.0, 1e-9, 1e-4, 0.3, 0.75, 0.99, 0.999999):
-        k, e = elliptic_ke(m)
-        assert k == pytest.approx(float(ellipk(m)), rel=4e-15)
-        assert e == pytest.approx(float(ellipe(m)), rel=4e-15)
-    # the incomplete integral through the compiled equal-arc sampler's arc positions
-    e3 = _with_perimeter(0.4)
-    theta = np.sort(np.random.default_rng(3).uniform(-7.0, 7.0, 40))
-    np.testing.assert_allclose(
-        e3.equal_arc_keypoints(theta, engine="numba"),
-        e3.equal_arc_keypoints(theta, engine="numpy"),
-        rtol=0,
-        atol=1e-12,
-    )
-    assert float(ellipeinc(7.0, 0.3)) == pytest.approx(
-        float(ellipeinc(7.0 - 2 * np.pi, 0.3)) + 4 * float(ellipe(0.3)), rel=1e-14
-    )
-
-
-def test_engine_bad_names() -> None:
     x = saddled_rim(30, rng=1)
-    for bad in ("fast", "", "NUMPY", None, 1):
-        with pytest.raises(ValueError, match="engine"):
-            project_stable(x, OMEGA, engine=bad)  # type: ignore[arg-type]
-        with pytest.raises(ValueError, match="engine"):
-            project_stable(x, OMEGA, engine=bad, check=False)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="engine"):
-        _with_perimeter(0.5).equal_arc_keypoints([0.0, 1.0], engine="c")
-
-
-def test_engine_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
-    import soibag.accel
-
-    monkeypatch.setattr(soibag.accel, "numba_available", lambda: False)
-    x = saddled_rim(30, rng=2)
-    auto = project_stable(x, OMEGA)  # falls back to numpy
-    ref = project_stable(x, OMEGA, engine="numpy")
-    np.testing.assert_array_equal(auto.x, ref.x)
-    assert auto.iterations == ref.iterations
-    with pytest.raises(ModuleNotFoundError, match="numba"):
-        project_stable(x, OMEGA, engine="numba")
-    with pytest.raises(ModuleNotFoundError, match="numba"):
-        _with_perimeter(0.5).equal_arc_keypoints([0.0, 1.0], engine="numba")
+    with pytest.raises(TypeError, match="engine"):
+        project_stable(x, OMEGA, engine="numpy")  # type: ignore[call-arg]
+    with pytest.raises(TypeError, match="engine"):
+        ProjectionConfig(engine="numpy")  # type: ignore[call-arg]
+    with pytest.raises(TypeError, match="engine"):
+        _with_perimeter(0.5).equal_arc_keypoints([0.0, 1.0], engine="numpy")  # type: ignore[call-arg]
 
 
 def test_importing_soibag_does_not_import_numba() -> None:
@@ -755,21 +659,3 @@ def test_importing_soibag_does_not_import_numba() -> None:
         "sys.exit(1 if 'numba' in sys.modules else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
-
-
-@needs_numba
-def test_compiled_solve_singular_is_least_squares() -> None:
-    from soibag.stable_projection import _solve8_k
-
-    rng = np.random.default_rng(4)
-    a = rng.normal(size=(8, 8))
-    mat = a @ a.T
-    mat[7, :] = 0.0
-    mat[:, 7] = 0.0  # an exactly zero pivot: the minimum-norm least-squares step
-    rhs = rng.normal(size=8)
-    out = np.empty(8)
-    _solve8_k(mat.copy(), rhs, out)
-    np.testing.assert_allclose(out, np.linalg.lstsq(mat, rhs, rcond=None)[0], atol=1e-10)
-    mat[7, 7] = 2.0
-    _solve8_k(mat.copy(), rhs, out)
-    np.testing.assert_allclose(out, np.linalg.solve(mat, rhs), atol=1e-10)

@@ -30,9 +30,7 @@ exact perimeter and on the paper's 2000-point polygon) and C5.  Rims:
   noise (:func:`saddled_rim`);
 * ``realistic`` — the earlier rims, 32 and 64 keypoints (:func:`soibag.scenarios.realistic_rim`).
 
-``project_stable`` runs with each of its engines (:mod:`soibag.accel`): ``numpy`` (columns
-"np") and, when numba is installed, the compiled ``numba`` engine (columns "nb"), timed in
-the same process against the same reference runs.
+``project_stable`` is timed in the same process as the reference runs.
 
 A last line times the planner's use: a rim one 1 cm step from a projected node,
 warm-started from that node's ellipse, next to the cold projection of the same rim.
@@ -55,7 +53,6 @@ from scipy.spatial.transform import Rotation
 
 from soibag._format import summary_repr
 from soibag._validate import as_rng, check_int, check_positive, check_ring
-from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table, median_time
 from soibag.scenarios import realistic_rim
 from soibag.stable_projection import (
@@ -320,7 +317,7 @@ class ProjectionCase:
         Rim number within its family and size.
     fast_time_s, ref_time_s, ours_time_s : float
         Median wall-clock time of one call of SLSQP with SciPy's default ``ftol``, of the
-        converged SLSQP and of ``project_stable`` (``engine="numpy"``), seconds.
+        converged SLSQP and of ``project_stable``, seconds.
     fast_cost, ref_cost, ours_cost : float
         The paper's 2000-sample ``J2`` of each answer, m².
     fast_iterations, ref_iterations, ours_iterations : int
@@ -331,9 +328,6 @@ class ProjectionCase:
     ref_c4_violation : float
         How far either reference's polygon perimeter ratio is outside ``1 ± λ4`` (0 if
         inside; SLSQP meets constraints to its own tolerance).
-    numba_time_s, numba_cost, numba_iterations, numba_ok : float, float, int, bool
-        The same as ``ours_*`` for ``engine="numba"`` (NaN, NaN, -1 and False when numba
-        is not installed).
     """
 
     rims: str
@@ -350,10 +344,6 @@ class ProjectionCase:
     ours_iterations: int
     ours_ok: bool
     ref_c4_violation: float
-    numba_time_s: float = math.nan
-    numba_cost: float = math.nan
-    numba_iterations: int = -1
-    numba_ok: bool = False
 
     __repr__ = summary_repr
 
@@ -372,16 +362,6 @@ class ProjectionCase:
         """``ours_cost`` over the lower of the two references' costs."""
         return self.ours_cost / min(self.ref_cost, self.fast_cost)
 
-    @property
-    def numba_speedup(self) -> float:
-        """Speed-up of the numba engine over the faster reference (NaN without numba)."""
-        return self.fast_time_s / self.numba_time_s
-
-    @property
-    def numba_cost_ratio(self) -> float:
-        """``numba_cost`` over the lower of the two references' costs (NaN without numba)."""
-        return self.numba_cost / min(self.ref_cost, self.fast_cost)
-
 
 @dataclass(frozen=True, repr=False)
 class WarmStartResult:
@@ -396,8 +376,6 @@ class WarmStartResult:
         a warm start, seconds (medians over the rims).
     warm_iterations, cold_iterations : float
         Median iterations.
-    numba_warm_time_s, numba_cold_time_s : float
-        The two times with ``engine="numba"`` (NaN when numba is not installed).
     worst_cost_ratio : float
         Largest ratio of the warm answer's ``J2`` to the cold one's.
     all_ok : bool
@@ -411,8 +389,6 @@ class WarmStartResult:
     cold_iterations: float
     worst_cost_ratio: float
     all_ok: bool
-    numba_warm_time_s: float = math.nan
-    numba_cold_time_s: float = math.nan
 
     __repr__ = summary_repr
 
@@ -461,9 +437,7 @@ class ProjectionBenchmark:
         """
         return [c for c in self.cases if c.rims == rims and c.n_x == n_x]
 
-    def median_speedup(
-        self, rims: str, n_x: int, *, converged: bool = False, engine: str = "numpy"
-    ) -> float:
+    def median_speedup(self, rims: str, n_x: int, *, converged: bool = False) -> float:
         """Median reference time over median ``project_stable`` time in one group.
 
         Parameters
@@ -474,19 +448,14 @@ class ProjectionBenchmark:
             Keypoints.
         converged : bool, optional
             Against the converged reference instead of SciPy's default ``ftol``.
-        engine : {"numpy", "numba"}, optional
-            Which engine's times (NaN for ``"numba"`` when numba is not installed).
 
         Returns
         -------
         float
         """
-        if engine not in ("numpy", "numba"):
-            raise ValueError(f"engine must be 'numpy' or 'numba', got {engine!r}")
         cases = self.group(rims, n_x)
         ref = statistics.median(c.ref_time_s if converged else c.fast_time_s for c in cases)
-        times = [c.numba_time_s if engine == "numba" else c.ours_time_s for c in cases]
-        return ref / statistics.median(times)
+        return ref / statistics.median(c.ours_time_s for c in cases)
 
     def to_text(self) -> str:
         """The report: a table of every rim and a summary line per group.
@@ -503,20 +472,17 @@ class ProjectionBenchmark:
             "",
         ]
         headers = [
-            "rims", "n_x", "#", "dflt (ms)", "it", "conv (ms)", "it", "np (ms)", "it",
-            "nb (ms)", "it", "np × dflt", "nb × dflt", "nb × conv", "dflt J2 (mm²)",
-            "conv J2 (mm²)", "np J2 (mm²)", "np/best", "nb/best", "np ok", "nb ok",
+            "rims", "n_x", "#", "dflt (ms)", "it", "conv (ms)", "it", "ours (ms)", "it",
+            "× dflt", "× conv", "dflt J2 (mm²)", "conv J2 (mm²)", "ours J2 (mm²)",
+            "ours/best", "ok",
         ]  # fmt: skip
         rows = [
             [
                 c.rims, c.n_x, c.index, f"{1e3 * c.fast_time_s:.1f}", c.fast_iterations,
                 f"{1e3 * c.ref_time_s:.1f}", c.ref_iterations, f"{1e3 * c.ours_time_s:.3f}",
-                c.ours_iterations, f"{1e3 * c.numba_time_s:.3f}", c.numba_iterations,
-                f"{c.speedup:.0f}", f"{c.numba_speedup:.0f}",
-                f"{c.ref_time_s / c.numba_time_s:.0f}",
+                c.ours_iterations, f"{c.speedup:.0f}", f"{c.speedup_converged:.0f}",
                 f"{1e6 * c.fast_cost:.3f}", f"{1e6 * c.ref_cost:.3f}",
-                f"{1e6 * c.ours_cost:.3f}", f"{c.cost_ratio:.4f}", f"{c.numba_cost_ratio:.4f}",
-                "yes" if c.ours_ok else "NO", "yes" if c.numba_ok else "NO",
+                f"{1e6 * c.ours_cost:.3f}", f"{c.cost_ratio:.4f}", "yes" if c.ours_ok else "NO",
             ]
             for c in self.cases
         ]  # fmt: skip
@@ -530,26 +496,22 @@ class ProjectionBenchmark:
                 f"{1e3 * statistics.median(c.ref_time_s for c in cases):.1f} ms; reference C4 "
                 f"violation max {max(c.ref_c4_violation for c in cases):.1e}"
             )
-            for engine in ("numpy", "numba"):
-                nb = engine == "numba"
-                ratios = [c.numba_cost_ratio if nb else c.cost_ratio for c in cases]
-                times = [c.numba_time_s if nb else c.ours_time_s for c in cases]
-                fails = sum(not (c.numba_ok if nb else c.ours_ok) for c in cases)
-                lines.append(
-                    f"  engine {engine}: median {1e3 * statistics.median(times):.3f} ms; "
-                    f"ratio {self.median_speedup(rims, n_x, engine=engine):.0f}× (dflt), "
-                    f"{self.median_speedup(rims, n_x, converged=True, engine=engine):.0f}× "
-                    f"(conv); J2 ours/best max {max(ratios):.4f}, median "
-                    f"{statistics.median(ratios):.4f}; C4/C5/success failures: {fails}"
-                )
+            ratios = [c.cost_ratio for c in cases]
+            lines.append(
+                f"  project_stable: median "
+                f"{1e3 * statistics.median(c.ours_time_s for c in cases):.3f} ms; ratio "
+                f"{self.median_speedup(rims, n_x):.0f}× (dflt), "
+                f"{self.median_speedup(rims, n_x, converged=True):.0f}× (conv); J2 "
+                f"ours/best max {max(ratios):.4f}, median {statistics.median(ratios):.4f}; "
+                f"C4/C5/success failures: {sum(not c.ours_ok for c in cases)}"
+            )
         w = self.warm
         lines.append(
             f"warm start (n_x = {w.n_x}, a 1 cm step from a projected node, init = its "
             f"ellipse): median {1e3 * w.warm_time_s:.3f} ms, {w.warm_iterations:.0f} "
             f"iterations (cold: {1e3 * w.cold_time_s:.3f} ms, {w.cold_iterations:.0f} "
             f"iterations); J2 warm/cold max {w.worst_cost_ratio:.4f}; all ok: "
-            f"{'yes' if w.all_ok else 'NO'}; engine numba: warm "
-            f"{1e3 * w.numba_warm_time_s:.3f} ms, cold {1e3 * w.numba_cold_time_s:.3f} ms"
+            f"{'yes' if w.all_ok else 'NO'}"
         )
         return "\n".join(lines)
 
@@ -587,25 +549,12 @@ def _time_reference(
 def _case(rims: str, n_x: int, index: int, x: FloatArray, quick: bool) -> ProjectionCase:
     t_fast, fast = _time_reference(x, None, quick)
     t_ref, ref = _time_reference(x, REFERENCE_RTOL, quick)
-    ours = project_stable(x, PERIMETER, engine="numpy")
+    ours = project_stable(x, PERIMETER)
     t_ours = median_time(
-        partial(project_stable, x, PERIMETER, engine="numpy"),
+        partial(project_stable, x, PERIMETER),
         repeat=5 if quick else 50,
         min_time=0.02 if quick else 0.5,
     )
-    numba: dict[str, float | int | bool] = {}
-    if numba_available():
-        nb = project_stable(x, PERIMETER, engine="numba")
-        numba = {
-            "numba_time_s": median_time(
-                partial(project_stable, x, PERIMETER, engine="numba"),
-                repeat=5 if quick else 50,
-                min_time=0.02 if quick else 0.5,
-            ),
-            "numba_cost": projection_cost(nb.ellipse, x),
-            "numba_iterations": nb.iterations,
-            "numba_ok": _meets_c4_c5(nb, x),
-        }
     return ProjectionCase(
         rims=rims,
         n_x=n_x,
@@ -623,40 +572,31 @@ def _case(rims: str, n_x: int, index: int, x: FloatArray, quick: bool) -> Projec
         ref_c4_violation=max(
             0.0, abs(ref.perimeter_ratio - 1.0) - LAMBDA4, abs(fast.perimeter_ratio - 1.0) - LAMBDA4
         ),
-        **numba,  # type: ignore[arg-type]
     )
 
 
 def _warm_start(n_rims: int, quick: bool) -> WarmStartResult:
     warm_t: list[float] = []
     cold_t: list[float] = []
-    nb_warm_t: list[float] = []
-    nb_cold_t: list[float] = []
     warm_it: list[int] = []
     cold_it: list[int] = []
     ratios: list[float] = []
     all_ok = True
     for k in range(n_rims):
-        node = project_stable(saddled_rim(30, rng=5000 + k), PERIMETER, engine="numpy")
+        node = project_stable(saddled_rim(30, rng=5000 + k), PERIMETER)
         target = saddled_rim(30, rng=6000 + k)
         d = target - node.x
         step = node.x + 0.01 * d / float(np.max(np.linalg.norm(d, axis=1)))
-        warm = project_stable(step, PERIMETER, init=node.ellipse, engine="numpy")
-        cold = project_stable(step, PERIMETER, engine="numpy")
+        warm = project_stable(step, PERIMETER, init=node.ellipse)
+        cold = project_stable(step, PERIMETER)
         all_ok = all_ok and _meets_c4_c5(warm, step)
         warm_it.append(warm.iterations)
         cold_it.append(cold.iterations)
         ratios.append(projection_cost(warm.ellipse, step) / projection_cost(cold.ellipse, step))
         timed = [
-            (partial(project_stable, step, PERIMETER, init=node.ellipse, engine="numpy"), warm_t),
-            (partial(project_stable, step, PERIMETER, engine="numpy"), cold_t),
+            (partial(project_stable, step, PERIMETER, init=node.ellipse), warm_t),
+            (partial(project_stable, step, PERIMETER), cold_t),
         ]
-        if numba_available():
-            timed += [
-                (partial(project_stable, step, PERIMETER, init=node.ellipse, engine="numba"),
-                 nb_warm_t),
-                (partial(project_stable, step, PERIMETER, engine="numba"), nb_cold_t),
-            ]  # fmt: skip
         for fn, out in timed:
             out.append(median_time(fn, repeat=5 if quick else 20, min_time=0.01 if quick else 0.1))
     return WarmStartResult(
@@ -667,8 +607,6 @@ def _warm_start(n_rims: int, quick: bool) -> WarmStartResult:
         cold_iterations=statistics.median(cold_it),
         worst_cost_ratio=max(ratios),
         all_ok=all_ok,
-        numba_warm_time_s=statistics.median(nb_warm_t) if nb_warm_t else math.nan,
-        numba_cold_time_s=statistics.median(nb_cold_t) if nb_cold_t else math.nan,
     )
 
 

@@ -6,7 +6,6 @@ from dataclasses import dataclass, field
 
 from soibag._format import summary_repr
 from soibag._validate import check_int, check_positive
-from soibag.accel import ENGINES
 
 __all__ = ["PlannerConfig", "ProjectionConfig", "SamplingConfig"]
 
@@ -38,10 +37,6 @@ class ProjectionConfig:
         Start each projection from the ellipse of the node it steps from (otherwise from
         ``project_stable``'s closed-form fit of the rim, which is faster and as good for
         the small steps of the planner).
-    engine : {"auto", "numpy", "numba"}
-        ``project_stable``'s engine (:mod:`soibag.accel`): ``"auto"`` (default) runs the
-        compiled numba engine when numba is installed, several times faster at the same
-        answers (to rounding); only the name is checked here.
     """
 
     lambda4: float = 1e-3
@@ -49,7 +44,6 @@ class ProjectionConfig:
     time_limit: float = 0.05
     tol: float = 1e-4
     warm_start: bool = False
-    engine: str = "auto"
 
     __repr__ = summary_repr
 
@@ -59,8 +53,6 @@ class ProjectionConfig:
             check_positive(getattr(self, name), name)
         if not isinstance(self.warm_start, bool):
             raise TypeError(f"warm_start must be a bool, got {type(self.warm_start).__name__}")
-        if not isinstance(self.engine, str) or self.engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
 
 
 @dataclass(frozen=True, repr=False)

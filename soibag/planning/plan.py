@@ -31,7 +31,6 @@ from soibag.planning.geodesic import resample_path
 from soibag.planning.registry import get_planner
 from soibag.planning.space import RimNode, RimSpace
 from soibag.scene import Scene
-from soibag.stable_projection import prepare_engine
 
 __all__ = ["SOIPlan", "plan_soi_path"]
 
@@ -188,9 +187,6 @@ def plan_soi_path(
         baselines of its Table 2), or a name added with :func:`register_planner`.
     config : PlannerConfig, optional
         Steps, projection and sampler settings, budgets (default ``PlannerConfig()``).
-        With the projection's numba engine (``config.projection.engine``), the first plan
-        in a process compiles its kernels
-        (:func:`soibag.stable_projection.prepare_engine`) before the time budget starts.
     rng : numpy Generator, int or None, optional
         Random source.
 
@@ -214,8 +210,6 @@ def plan_soi_path(
         The start or a goal cannot be projected onto the stable manifold, or is itself in
         collision (the message names which).
     """
-    # the projection's compiled engine is compiled (once per process) off the clock
-    prepare_engine(config.projection.engine if isinstance(config, PlannerConfig) else "auto")
     t0 = time.perf_counter()
     xa = check_ring(x0, "x0")
     n = xa.shape[0]

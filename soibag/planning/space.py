@@ -241,7 +241,6 @@ class RimSpace:
                 tol=cfg.tol,
                 spacing="arc",  # equal arc length: what the on-manifold geodesic reproduces
                 check=not trusted,
-                engine=cfg.engine,
             )
         except ValueError:
             return None
