@@ -10,15 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from soibag import accel
-from soibag.accel import numba_available
 from soibag.perception import voxel_downsample
 from soibag.spr_gmm import (
     SPRConfig,
     SPRResult,
     SPRTracker,
     init_ring,
-    prepare_engine,
     spr_register,
 )
 from soibag.synthetic import RimCurve, sample_rim_cloud
@@ -449,9 +446,6 @@ def test_bad_inputs_raise() -> None:
         {"voxel": 0.0},
         {"max_time": 0.0},
         {"neighbors": 0},
-        {"engine": "cuda"},
-        {"engine": "NUMPY"},
-        {"engine": None},
     ],
 )
 def test_config_validation(kwargs: dict[str, object]) -> None:
@@ -551,112 +545,22 @@ def test_spr_register_and_init_ring_in_millimetres_warn(caplog: pytest.LogCaptur
     assert "extent of cloud" in caplog.text and "millimetres" in caplog.text
 
 
-# ------------------------------------------------------------------------------ engines
-needs_numba = pytest.mark.skipif(
-    not numba_available(), reason="numba (the fast extra) is not installed"
-)
-#: Both engines share the float32 E-step; the rest differs in float64 rounding only
-#: (~1e-16 m).  Rarely, such a difference flips one float32 rounding of the E-step, which
-#: the EM carries to ~1e-8 m (the numpy engine's own float32 resolution; measured 1.4e-8 m
-#: on one of 36 clouds): 0.1 µm bounds that and is far below any tracking error.
-ENGINE_ATOL = 1e-7
+def test_engine_argument_is_gone() -> None:
+    with pytest.raises(TypeError, match="engine"):
+        SPRConfig(engine="numpy")  # type: ignore[call-arg]
 
 
-def _assert_same(a: SPRResult, b: SPRResult) -> None:
-    assert a.iterations == b.iterations
-    assert a.converged == b.converged
-    np.testing.assert_array_equal(a.hidden, b.hidden)
-    np.testing.assert_allclose(b.nodes, a.nodes, rtol=0.0, atol=ENGINE_ATOL)
-    # σ² is a difference of large sums: a float32 flip moves it by ~1e-5 relative
-    assert b.sigma2 == pytest.approx(a.sigma2, rel=1e-4)
-    assert b.inlier_fraction == pytest.approx(a.inlier_fraction, rel=1e-6)
+def test_hidden_completion_reproduces_a_rigid_motion() -> None:
+    """The Laplacian editing of the hidden nodes keeps a rigidly moved template exactly."""
+    from soibag.spr_gmm import _Completion
 
-
-@needs_numba
-@pytest.mark.parametrize(
-    "case",
-    ["noisy", "outliers 30%", "occluded", "cold start", "euclidean", "no voxel", "prior"],
-)
-def test_engines_agree(scene: tuple[RimCurve, RimCurve], case: str) -> None:
-    """The numba engine against the numpy engine (the reference) on the same clouds."""
-    prev, now = scene
-    init = prev.nodes(M)
-    cfg = WARM
-    occ = None
-    n_out = 100
-    vis = None
-    if case == "outliers 30%":
-        n_out = 1500
-    elif case == "occluded":
-        occ = (0.85, 0.25)
-    elif case == "cold start":
-        cfg = SPRConfig()
-    elif case == "euclidean":
-        cfg = dataclasses.replace(WARM, kernel="euclidean")
-    elif case == "no voxel":
-        cfg = dataclasses.replace(WARM, voxel=None, visibility_radius=None)
-    elif case == "prior":
-        vis = np.ones(M, dtype=bool)
-        vis[5:14] = False
-    cloud = sample_rim_cloud(now, 3000, n_outliers=n_out, noise=0.002, occlusion=occ, rng=3)
-    res = {
-        engine: spr_register(
-            cloud.points, init, dataclasses.replace(cfg, engine=engine), visibility=vis
-        )
-        for engine in ("numpy", "numba")
-    }
-    _assert_same(res["numpy"], res["numba"])
-    if case in ("occluded", "prior"):
-        assert res["numba"].hidden.any()  # the hidden-node completion ran
-    assert res["numba"].iterations > 1
-
-
-@needs_numba
-def test_engines_agree_on_a_tracked_sequence() -> None:
-    """Two trackers, one per engine, fed the same frames (with an occluded stretch)."""
-    trackers = {
-        e: SPRTracker(M, SPRConfig(engine=e)) for e in ("numpy", "numba")
-    }
-    iters = []
-    for k, curve in enumerate(_sequence(8)):
-        occ = (0.3, 0.2) if 3 <= k < 6 else None
-        cloud = sample_rim_cloud(
-            curve, 2000, n_outliers=200, noise=0.002, occlusion=occ, rng=k
-        ).points
-        a, b = (trackers[e].update(cloud) for e in ("numpy", "numba"))
-        assert not a.lost and not b.lost
-        assert a.reinitialised == b.reinitialised == (k == 0)
-        _assert_same(a, b)
-        iters.append(b.iterations)
-    assert sum(iters) > len(iters)  # EM iterations ran on every frame
-
-
-def test_engine_auto_falls_back_without_numba(
-    monkeypatch: pytest.MonkeyPatch, scene: tuple[RimCurve, RimCurve]
-) -> None:
-    monkeypatch.setattr(accel, "numba_available", lambda: False)
-    with pytest.raises(ModuleNotFoundError, match=r"soibag\[fast\]"):
-        SPRConfig(engine="numba")
-    prev, now = scene
-    cloud = sample_rim_cloud(now, 1000, n_outliers=50, noise=0.002, rng=5).points
-    auto = spr_register(cloud, prev.nodes(M), dataclasses.replace(WARM, engine="auto"))
-    ref = spr_register(cloud, prev.nodes(M), dataclasses.replace(WARM, engine="numpy"))
-    # "auto" without numba is the numpy engine itself: the same numbers, bit for bit
-    np.testing.assert_array_equal(auto.nodes, ref.nodes)
-    assert auto.iterations == ref.iterations and auto.sigma2 == ref.sigma2
-
-
-def test_prepare_engine() -> None:
-    assert prepare_engine("numpy") == 0.0  # nothing to compile
-    with pytest.raises(ValueError, match="engine must be one of"):
-        prepare_engine("gpu")
-    if numba_available():
-        assert prepare_engine("numba") >= 0.0
-        assert prepare_engine("auto") == 0.0  # prepared: nothing left to do
-
-
-def test_prepare_engine_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(accel, "numba_available", lambda: False)
-    assert prepare_engine("auto") == 0.0
-    with pytest.raises(ModuleNotFoundError, match="numba"):
-        prepare_engine("numba")
+    y0 = RimCurve().nodes(M)
+    rot = Rotation.from_rotvec([0.2, -0.1, 0.4]).as_matrix()
+    moved = y0 @ rot.T + np.array([0.01, -0.02, 0.03])
+    hidden = np.zeros(M, dtype=bool)
+    hidden[5:17] = True
+    hidden[30:33] = True
+    y = moved.copy()
+    y[hidden] = 0.0
+    _Completion(y0)(y, hidden)
+    np.testing.assert_allclose(y, moved, atol=1e-9)

@@ -9,11 +9,6 @@ Cases (the same clouds for both methods, warm-started from the previous frame's 
   frames by :class:`soibag.sim.SimDepthCamera` (noise-free, an arm-like box passing over
   the rim in frames 40–59): perception (:func:`soibag.perception.rim_cloud`) + :class:`SPRTracker`.
 
-Both engines of :class:`SPRConfig` (``"numpy"`` and, when numba is installed, ``"numba"``)
-run on the same clouds in the same process: their times, their largest node difference
-and whether their EM iteration counts are equal.  The quality columns and the tracking
-metrics are the numba engine's when it runs (the default ``"auto"``), else numpy's.
-
 pycpd's ``DeformableRegistration`` (an optional ``bench`` extra) is run with the same
 outlier weight, initial σ² and kernel width, once to convergence and once stopped at our
 iteration count.  Reported per case: time, node-to-rim RMS (mm), node RMS against the
@@ -28,13 +23,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from soibag.accel import numba_available
 from soibag.benchmarks.report import format_table, median_time
 from soibag.geometry import Box, nearest_both, spacing_cv
 from soibag.hardware.protocols import CameraIntrinsics
 from soibag.perception import rim_cloud
 from soibag.sim.camera import SimDepthCamera, StaticRim, look_at
-from soibag.spr_gmm import SPRConfig, SPRResult, SPRTracker, spr_register
+from soibag.spr_gmm import SPRConfig, SPRTracker, spr_register
 from soibag.synthetic import RimCurve, sample_rim_cloud
 
 __all__ = ["run"]
@@ -46,10 +40,6 @@ TUBE_RADIUS = 0.004
 DEPTH_OFFSET = 0.25 * np.pi * TUBE_RADIUS
 #: The tracking scene's table: a grey floor under the rim (low chroma, not rim-coloured).
 GREY_TABLE = (110, 110, 100)
-
-
-def _engines() -> tuple[str, ...]:
-    return ("numpy", "numba") if numba_available() else ("numpy",)
 
 
 def _rim_rms(nodes: FloatArray, dense: FloatArray) -> float:
@@ -119,8 +109,7 @@ def _registration_rows(quick: bool) -> tuple[list[list[str]], list[str]]:
     prev, now = _scene()
     init = prev.nodes(N_NODES)
     sigma2 = 0.01**2
-    engines = _engines()
-    cfgs = {e: SPRConfig(sigma2_init=sigma2, engine=e) for e in engines}
+    cfg = SPRConfig(sigma2_init=sigma2)
     cases = [
         ("5.5k", 5000, 500, None),
         ("22k", 20000, 2000, None),
@@ -137,24 +126,13 @@ def _registration_rows(quick: bool) -> tuple[list[list[str]], list[str]]:
             now, n_rim, n_outliers=n_out, n_nodes=N_NODES, noise=0.002, occlusion=occ, rng=7
         )
         pts = cloud.points
-        results = {e: spr_register(pts, init, c) for e, c in cfgs.items()}
-        res = results[engines[-1]]
-        entries = []
-        for e, c in cfgs.items():
+        res = spr_register(pts, init, cfg)
 
-            def ours_call(pts: FloatArray = pts, c: SPRConfig = c) -> object:
-                return spr_register(pts, init, c)
+        def ours_call(pts: FloatArray = pts) -> object:
+            return spr_register(pts, init, cfg)
 
-            t_ours = median_time(ours_call, repeat=3 if quick else 21)
-            entries.append((f"soibag spr ({e})", results[e].nodes, t_ours, results[e].iterations))
-        if len(engines) == 2:
-            a, b = results["numpy"], results["numba"]
-            notes.append(
-                f"{name}: engines numpy vs numba: max |node difference| "
-                f"{float(np.abs(a.nodes - b.nodes).max()):.1e} m, iterations "
-                f"{a.iterations} / {b.iterations}, numba {entries[0][2] / entries[1][2]:.2f}x "
-                "faster"
-            )
+        t_ours = median_time(ours_call, repeat=3 if quick else 21)
+        entries = [("soibag spr", res.nodes, t_ours, res.iterations)]
         hidden_truth = ~cloud.node_visible
         n_ours = len(entries)
         if have_pycpd:
@@ -231,11 +209,7 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         frames.append(camera.capture())
         truths.append(curve.nodes(N_NODES))
         denses.append(curve.points(2048))
-    engines = _engines()
-    trackers = {e: SPRTracker(N_NODES, SPRConfig(engine=e)) for e in engines}
-    t_by_engine: dict[str, list[float]] = {e: [] for e in engines}
-    max_diff = 0.0
-    same_iters = 0
+    tracker = SPRTracker(N_NODES)
     t_perc: list[float] = []
     t_track: list[float] = []
     errs: list[float] = []
@@ -252,20 +226,10 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         t0 = time.perf_counter()
         pts = rim_cloud(frame, depth_offset=DEPTH_OFFSET)
         t1 = time.perf_counter()
-        by_engine: dict[str, SPRResult] = {}
-        for e, tracker in trackers.items():
-            ta = time.perf_counter()
-            by_engine[e] = tracker.update(pts)
-            if k > 0:
-                t_by_engine[e].append(time.perf_counter() - ta)
-        res = by_engine[engines[-1]]
-        if k > 0:
+        res = tracker.update(pts)
+        if k > 0:  # frame 0 builds the ring (init_ring), not a tracking step
             t_perc.append(t1 - t0)
-            t_track.append(t_by_engine[engines[-1]][-1])
-        ref = by_engine["numpy"]
-        same_iters += int(ref.iterations == res.iterations)
-        if ref.nodes.shape == res.nodes.shape:
-            max_diff = max(max_diff, float(np.abs(ref.nodes - res.nodes).max(initial=0.0)))
+            t_track.append(time.perf_counter() - t1)
         n_pts.append(pts.shape[0])
         lost += int(res.lost)
         reinit += int(res.reinitialised and k > 0)
@@ -288,33 +252,16 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
     tp = np.array(t_perc) * 1e3
     tt = np.array(t_track) * 1e3
     tot = tp + tt
-    engine_rows = []
-    for e in engines:
-        te = np.array(t_by_engine[e]) * 1e3
-        engine_rows.append(
-            [
-                f"tracking time, {e} engine, median / p95 / max (ms)",
-                f"{np.median(te):.2f} / {np.percentile(te, 95):.2f} / {te.max():.2f}",
-            ]
-        )
-    if len(engines) == 2:
-        ratio = np.median(t_by_engine["numpy"]) / np.median(t_by_engine["numba"])
-        engine_rows += [
-            ["tracking speed-up numba / numpy (ratio of medians)", f"{ratio:.2f}x"],
-            ["engines: max node difference (m)", f"{max_diff:.1e}"],
-            ["engines: frames with equal EM iterations", f"{same_iters} / {n_frames}"],
-        ]
     rows = [
         ["frames", str(n_frames)],
         ["rim points per frame (mean)", f"{np.mean(n_pts):.0f}"],
-        *engine_rows,
+        [
+            "tracking time median / p95 / max (ms)",
+            f"{np.median(tt):.2f} / {np.percentile(tt, 95):.2f} / {tt.max():.2f}",
+        ],
         [
             "perception time mean / median / min / max (ms)",
             f"{tp.mean():.2f} / {np.median(tp):.2f} / {tp.min():.2f} / {tp.max():.2f}",
-        ],
-        [
-            f"tracking time ({engines[-1]}) mean / median / min / max (ms)",
-            f"{tt.mean():.2f} / {np.median(tt):.2f} / {tt.min():.2f} / {tt.max():.2f}",
         ],
         [
             "per-frame total mean / median / min / max (ms)",
