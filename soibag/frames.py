@@ -7,12 +7,14 @@ expressed in the frame to world coordinates, ``p_world = R @ p_frame + origin``.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._validate import (
+    check_array,
     check_direction,
     check_int,
     check_points,
@@ -29,9 +31,85 @@ __all__ = [
     "plane_frame",
     "resample_ring",
     "ring_alignment",
+    "rotvec_matrices",
+    "rotvec_matrix",
+    "rotvec_rows",
 ]
 
 FloatArray = NDArray[np.float64]
+
+
+
+def rotvec_rows(
+    x: float, y: float, z: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """Rows of the rotation matrix ``exp([w]×)`` of the rotation vector ``w = (x, y, z)``.
+
+    Rodrigues' formula ``I + (sin θ/θ) [w]× + ((1 − cos θ)/θ²) [w]×²``, ``θ = |w|`` (the
+    series near ``θ = 0``), in plain floats: the hot loops (the loop's guards, the
+    tracker's rigid fit, the projection's solver) turn one or two rotation vectors per
+    call, where this is several times cheaper than ``scipy.spatial.transform.Rotation``
+    (which it equals to rounding; every other use of rotations goes through scipy).
+
+    Parameters
+    ----------
+    x, y, z : float
+        The rotation vector, radians (finite; not checked).
+
+    Returns
+    -------
+    tuple of three tuples of three floats
+        The matrix's rows.
+    """
+    th2 = x * x + y * y + z * z
+    if th2 < 1e-12:
+        s, c1 = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = math.sqrt(th2)
+        s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
+    return (
+        (1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y),
+        (c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x),
+        (c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)),
+    )
+
+
+def rotvec_matrix(rotvec: ArrayLike) -> FloatArray:
+    """The rotation matrix of one rotation vector (:func:`rotvec_rows`).
+
+    Parameters
+    ----------
+    rotvec : array_like, shape (3,)
+        Axis times angle, radians.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+
+    Raises
+    ------
+    ValueError
+        Not 3 finite numbers.
+    """
+    x, y, z = check_array(rotvec, "rotvec", shape=(3,)).tolist()
+    return np.array(rotvec_rows(x, y, z))
+
+
+def rotvec_matrices(rotvecs: FloatArray) -> FloatArray:
+    """The rotation matrices of a few rotation vectors, for trusted arrays (unchecked).
+
+    Parameters
+    ----------
+    rotvecs : ndarray, shape (k, 3)
+        Finite rotation vectors, radians (the caller's own; not validated).
+
+    Returns
+    -------
+    ndarray, shape (k, 3, 3)
+        ``exp([w_i]×)`` each (:func:`rotvec_rows`).
+    """
+    return np.array([rotvec_rows(*w) for w in rotvecs.tolist()]).reshape(-1, 3, 3)
 
 
 def _points_or_point(points: ArrayLike) -> tuple[FloatArray, bool]:

@@ -43,7 +43,6 @@ from typing import IO, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
 
 from soibag._format import summary_repr
 from soibag._validate import (
@@ -57,7 +56,7 @@ from soibag.broyden import BroydenJacobian, probe_jacobian
 from soibag.control import ShapeController, make_controller
 from soibag.ellipse_fit import BaggingSOI, bagging_soi
 from soibag.errors import PlanningFailed, SoibagError
-from soibag.frames import align_ring, ring_alignment
+from soibag.frames import align_ring, ring_alignment, rotvec_matrices
 from soibag.geometry import points_in_polygon
 from soibag.hardware.protocols import DepthCamera, DualArm, RGBDFrame
 from soibag.hardware.safety import SafetyLimits, saturate
@@ -826,8 +825,8 @@ def keep_tools_clear(
     turned = np.zeros_like(pts0)
     if held is not None:
         phi = np.stack([r[3:6], r[9:12]])
-        r_old = Rotation.from_rotvec(phi).as_matrix()
-        r_new = Rotation.from_rotvec(phi + np.stack([du[3:6], du[9:12]])).as_matrix()
+        r_old = rotvec_matrices(phi)
+        r_new = rotvec_matrices(phi + np.stack([du[3:6], du[9:12]]))
         body = np.einsum("kji,kj->ki", r_old[arm], lever)  # R_oldᵀ (q − p)
         turned = np.einsum("kij,kj->ki", r_new[arm], body) - lever
 
@@ -1385,7 +1384,7 @@ class BaggingController:
         offsets = self._held_offsets
         if offsets is None:  # pragma: no cover - callers check
             raise ControlFault("no held points configured")
-        rot = Rotation.from_rotvec(np.stack([r[3:6], r[9:12]])).as_matrix()
+        rot = rotvec_matrices(np.stack([r[3:6], r[9:12]]))
         out: FloatArray = np.stack([r[0:3], r[6:9]])[:, None, :] + np.einsum(
             "gij,gkj->gki", rot, offsets
         )

@@ -60,7 +60,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
-from scipy.spatial.transform import Rotation
 
 from soibag._format import summary_repr
 from soibag._validate import (
@@ -71,7 +70,7 @@ from soibag._validate import (
     check_unit_interval,
     warn_length_scale,
 )
-from soibag.frames import align_ring, plane_frame, resample_ring
+from soibag.frames import align_ring, plane_frame, resample_ring, rotvec_rows
 from soibag.geometry import spacing_cv
 from soibag.perception import voxel_downsample
 
@@ -552,7 +551,7 @@ def _rigid_fit(
     _, step, info = lapack.dposv(h, -g)  # h is positive definite (damped)
     if info != 0:  # pragma: no cover
         raise np.linalg.LinAlgError(f"rigid fit: singular normal matrix (posv info {info})")
-    d_rot = Rotation.from_rotvec(step[:3]).as_matrix()
+    d_rot = np.array(rotvec_rows(*step[:3].tolist()))
     return np.dot(d_rot, rot), np.dot(d_rot, trans) + step[3:]
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
@@ -273,3 +275,28 @@ class TestAlignRing:
             align_ring(ring, np.where(np.eye(3) > 0, np.nan, 0.0))
         with pytest.raises(ValueError, match="ring"):
             align_ring(np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+# -- rotation vectors to matrices (the hot paths' Rodrigues formula) ------------------------
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-6, 1e-3, 0.5, 3.0, math.pi])
+def test_rotvec_matrix_matches_scipy(angle: float) -> None:
+    from soibag.frames import rotvec_matrices, rotvec_matrix
+
+    rng = np.random.default_rng(int(angle * 1e6) % 1000)
+    axes = rng.normal(size=(5, 3))
+    w = axes / np.linalg.norm(axes, axis=1, keepdims=True) * angle
+    want = Rotation.from_rotvec(w).as_matrix()
+    np.testing.assert_allclose(rotvec_matrices(w), want, rtol=0, atol=1e-15)
+    for k in range(5):
+        np.testing.assert_allclose(rotvec_matrix(w[k]), want[k], rtol=0, atol=1e-15)
+    assert rotvec_matrices(np.zeros((0, 3))).shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize("bad", [[0.0, 0.0], [0.0, np.nan, 0.0], [[0.0, 0.0, 0.0]], "x"])
+def test_rotvec_matrix_bad_input(bad: object) -> None:
+    from soibag.frames import rotvec_matrix
+
+    with pytest.raises((ValueError, TypeError), match="rotvec"):
+        rotvec_matrix(bad)  # type: ignore[arg-type]
