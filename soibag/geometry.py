@@ -238,8 +238,10 @@ def spacing_cv(x: ArrayLike, *, check: bool = True) -> float:
         standard deviation); 0 when all points coincide.
     """
     r = check_ring(x, "x") if check else np.asarray(x)
-    d = np.roll(r, -1, axis=0) - r
-    e = np.sqrt(dot_rows(d, d))
+    d = np.empty_like(r)
+    np.subtract(r[1:], r[:-1], out=d[:-1])
+    np.subtract(r[0], r[-1], out=d[-1])
+    e: FloatArray = np.sqrt(np.einsum("ij,ij->i", d, d))
     m = float(e.sum()) / e.size
     if not m > 0.0:
         return 0.0

@@ -429,7 +429,7 @@ def _fixed_parts(
 _COMPLETION_EPS = 1e-6
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _completion_operators(
     key: bytes,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp], FloatArray, FloatArray]:
@@ -547,7 +547,8 @@ def _rigid_fit(
     rows = bmat.reshape(3 * kq, 6)
     h = np.dot(rows.T, rows)
     g = np.dot(rows.T, (q - pts).reshape(-1))
-    h.flat[::7] += 1e-6 * float(np.trace(h)) + 1e-12
+    diag = h.reshape(-1)[::7]  # a view: h is contiguous
+    diag += 1e-6 * float(diag.sum()) + 1e-12
     _, step, info = lapack.dposv(h, -g)  # h is positive definite (damped)
     if info != 0:  # pragma: no cover
         raise np.linalg.LinAlgError(f"rigid fit: singular normal matrix (posv info {info})")
@@ -612,7 +613,8 @@ def _even_spacing(nodes: FloatArray, anchors: FloatArray | None = None) -> Float
     base = np.arange(m) * (total / m)
     # circular mean of the offsets s_old - base
     ang = (s_old - base) * (2.0 * np.pi / total)
-    off = math.atan2(float(np.sin(ang).sum()), float(np.cos(ang).sum())) * total / (2.0 * np.pi)
+    mean_dir = complex(np.exp(1j * ang).sum())
+    off = math.atan2(mean_dir.imag, mean_dir.real) * total / (2.0 * np.pi)
     s_new = (base + off) % total
     idx = np.searchsorted(cum, s_new, side="right") - 1  # s_new in [0, total): idx >= 0
     np.minimum(idx, dense.shape[0] - 1, out=idx)
@@ -750,9 +752,10 @@ def _register(
     x_scaled = np.empty_like(x_one32)
     y_aug = np.empty((m, _D + 2), dtype=np.float32)
     near = np.empty((m, n_pts), dtype=np.float32)
-    ones_m = np.ones(m, dtype=np.float32)
+    vis_w = np.ones((2, m), dtype=np.float32)  # [1; not hidden]
     cw32 = cw.astype(np.float32)
     motion = np.empty((2, m, _D))  # a step's node motion and the nodes' tangents
+    prods = np.empty((3, m, _D))  # their products: motion², motion·tangent, tangent²
     central = _ring_operators(m)[1]
 
     if cfg.sigma2_init is not None:
@@ -795,15 +798,15 @@ def _register(
         np.exp(e, out=e)  # unnormalised Gaussian responses
         # Hidden nodes keep competing for the points near them (so a node at the edge of
         # an occlusion is not pulled onto the visible side) but get no data term.
-        gsum = np.dot(ones_m, e)
-        den = gsum + np.float64((2.0 * np.pi * sigma2) ** (_D / 2) * c_out)  # float64
-        if n_hidden:
-            e[hidden] = 0.0
-            gsum = np.dot(ones_m, e)
+        # rows of `sums`: every node's response (the denominator) and the visible ones'
+        np.logical_not(hidden, out=vis_w[1])
+        sums = np.dot(vis_w, e)
+        den = sums[0] + np.float64((2.0 * np.pi * sigma2) ** (_D / 2) * c_out)  # float64
         scale_n = cw / den
-        pt1 = gsum * scale_n
+        pt1 = sums[1] * scale_n
         np.multiply(x_one32, scale_n[:, None], out=x_scaled)  # P = e·diag(scale_n)
-        pxo = np.dot(e, x_scaled).astype(np.float64)
+        # P·[X 1] with the hidden nodes' rows zeroed (float32 products are exact in float64)
+        pxo = np.multiply(np.dot(e, x_scaled), vis_w[1][:, None], dtype=np.float64)
         px = pxo[:, :_D]
         p1 = pxo[:, _D]
         n_p = float(p1.sum())
@@ -834,8 +837,14 @@ def _register(
         # |dy|² − (dy·t)²/|t|² is the squared motion normal to the tangent t
         np.subtract(y_new, y, out=motion[0])
         np.matmul(central, y_new, out=motion[1])
-        (dd, dt), (_, tt) = np.einsum("imd,jmd->ijm", motion, motion)
-        step = math.sqrt(max(float((dd - dt * dt / np.maximum(tt, 1e-24)).max()), 0.0))
+        np.multiply(motion[0], motion, out=prods[:2])
+        np.multiply(motion[1], motion[1], out=prods[2])
+        dd, dt, tt = prods.sum(axis=2)
+        np.maximum(tt, 1e-24, out=tt)
+        dt *= dt
+        dt /= tt
+        dd -= dt
+        step = math.sqrt(max(dd.max().item(), 0.0))
         y = y_new
         if step < cfg.tol:
             converged = True
@@ -844,7 +853,7 @@ def _register(
             logger.debug("spr_register: time budget reached after %d iterations", it)
             break
 
-    if not np.all(np.isfinite(y)):  # defensive: never hand back NaN
+    if not math.isfinite(float(y.sum())):  # defensive: never hand back NaN (or inf)
         logger.warning("spr_register: non-finite nodes, returning the template")
         y = y0s
         converged = False
