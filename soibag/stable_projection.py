@@ -37,9 +37,11 @@ of the IRLS majoriser along each residual).  The Jacobians are analytic and line
 point's frame coordinates, so the whole system comes from one weighted product of the
 points' rows with themselves.  Marquardt damping with step rejection handles the kinks
 of the Chamfer distance (pairings that switch).  Convergence is linear (the optimum
-usually passes through a keypoint, a kink of ``‖r_i‖``), so the solver stops when the
-model's predicted decrease, the last step's decrease, or the decrease still to come at
-the observed rate (``d_k·r/(1 − r)``, ``r = d_k/d_{k−1}``) is below ``tol``.  The start
+usually passes through a keypoint, a kink of ``‖r_i‖``), so each iteration first solves
+with the last step's factored matrix (a chord step) and builds a new matrix only when
+that step fails; the solver stops when the model's predicted decrease, the last step's
+decrease, or the decrease still to come at the observed rate (``d_k·r/(1 − r)``,
+``r = d_k/d_{k−1}``) is below ``tol`` (the last two for steps on a new matrix).  The start
 is the closed-form fit on the least-squares plane.  The cost it minimises is ``CD²`` with
 the keypoint→ellipse term exact (each keypoint's foot point on the continuous ellipse,
 refined by a Newton step per iteration) and the ellipse→keypoint term on ``n_samples``
@@ -58,6 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dgesv as _dgesv
+from scipy.linalg.lapack import dgetrs as _dgetrs
 from scipy.linalg.lapack import dsyevd as _dsyevd
 from scipy.special import ellipe, ellipk
 
@@ -100,8 +103,6 @@ _MAX_REJECT = 4
 # before the rim and the perimeter count as given in different units.
 _SIZE_RATIO_MAX = 10.0
 _LENGTH_LO, _LENGTH_HI = BAG_LENGTH_RANGE
-
-
 
 
 def _perimeter_exact(a: float, b: float) -> float:
@@ -215,7 +216,6 @@ def _plane(pts: FloatArray, name: str) -> _Plane:
     return _Plane(
         centroid, centroid.tolist(), centred, [e1x, e1y, e1z], [e2x, e2y, e2z], n, xy, rms
     )
-
 
 
 _Conic = tuple[float, float, float, float, float, float]
@@ -361,7 +361,6 @@ def _conic_from_scatter(sc: list[list[float]], scale: float) -> _Conic | None:
     return scale * x0, scale * y0, scale * a, scale * b, vx / nv, vy / nv
 
 
-
 def _fit_conic_2d(xy: FloatArray) -> _Conic | None:
     """Halir–Flusser direct least-squares ellipse fit of planar points.
 
@@ -383,7 +382,6 @@ def _fit_conic_2d(xy: FloatArray) -> _Conic | None:
     np.multiply(z, z[:, 0:1], out=design[:, 0:2])  # x², x·y
     np.multiply(z[:, 1], z[:, 1], out=design[:, 2])  # y²
     return _conic_from_scatter((design.T @ design).tolist(), scale)
-
 
 
 def fit_ellipse3d(points: ArrayLike) -> Ellipse3D:
@@ -531,16 +529,13 @@ def _rotvec_rows(
     )
 
 
-
 def _rotvec_matrix(w: FloatArray) -> FloatArray:
     """Rotation matrix ``exp([w]×)`` of a rotation vector ``w`` (3,): :func:`_rotvec_rows`."""
     x, y, z = w.tolist()
     return np.array(_rotvec_rows(x, y, z))
 
 
-def _clip_center_rows(
-    c: list[float], centroid: list[float], radius: float
-) -> list[float]:
+def _clip_center_rows(c: list[float], centroid: list[float], radius: float) -> list[float]:
     """``c`` moved radially into the closed ball of ``radius`` about ``centroid`` (C5)."""
     dx, dy, dz = c[0] - centroid[0], c[1] - centroid[1], c[2] - centroid[2]
     r = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -578,15 +573,17 @@ class _Eval:
     (ellipse→keypoint term, each paired with its nearest keypoint), ``M..P-1`` to the
     keypoints (keypoint→ellipse term, each paired with its foot point).  Rows ``0..5``
     are ``v = (l_x, l_y, 1, p_x, p_y, p_z)`` (ellipse point ``ℓ`` and keypoint ``p`` in
-    the ellipse frame), rows ``6..8`` the residual ``r = ℓ − p``.
+    the ellipse frame), rows ``6..8`` the residual ``r = ℓ − p``.  ``foot`` (11, n)
+    holds the keypoints' foot-point rows: ``a·p_x·cos t, b·p_y·cos t, a·p_x·sin t,
+    b·p_y·sin t`` (0..3, scratch of the next step), ``cos t, cos 2t, sin t, sin 2t``
+    (4..7), 1 (8), and ``t, 2t`` (9, 10).
     """
 
     cd: float  # Chamfer distance (keypoint→ellipse exact + ellipse→keypoint sampled)
     a: float
     b: float
     kappa: float  # d ln k / dη
-    t: FloatArray  # (n,) foot parameters of the keypoints
-    cs: FloatArray  # (2, n) their (cos t, sin t)
+    foot: FloatArray  # (11, n), see above; row 9 the foot parameters t
     buf: FloatArray  # (9, P), see above
     dist: FloatArray  # (P,) residual norms
 
@@ -617,14 +614,13 @@ def _sample_tables(m: int) -> tuple[FloatArray, FloatArray]:
     return _DEFAULT_TABLES if m == _DEFAULT_M else _make_sample_tables(m)
 
 
-def _jacobian_tables() -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Constant tables of :meth:`_Problem.system`: ``B`` (8, 18) at ``κ = 0``, ``R``, ``I₃``.
+def _jacobian_tables() -> tuple[FloatArray, FloatArray]:
+    """Constant tables of :meth:`_Problem.hessian`: ``B`` (8, 18) at ``κ = 0`` and ``I₃``.
 
     A residual's Jacobian ``J = [I, −[p]×, μ, ℓ]`` (3, 8) is linear in
     ``v = (l_x, l_y, 1, p_x, p_y, p_z)``: ``J = Σ_k v_k A_k``, so ``Jᵀs = B·(v ⊗ s)`` for
     any 3-vector ``s`` with ``B[c, 3k + j] = A_k[j, c]``.  ``μ = ((κ+1)·l_x, (κ−1)·l_y,
-    0)`` puts ``κ ± 1`` at ``B[6, 0]`` and ``B[6, 4]``, set per call.  ``R`` (3, 6) maps
-    ``v`` to ``r = ℓ − p``.
+    0)`` puts ``κ ± 1`` at ``B[6, 0]`` and ``B[6, 4]``, set per call.
     """
     a = np.zeros((6, 3, 8))
     a[2, :, 0:3] = np.eye(3)  # the centre step
@@ -633,24 +629,21 @@ def _jacobian_tables() -> tuple[FloatArray, FloatArray, FloatArray]:
         e[j] = 1.0
         a[3 + j, :, 3:6] = np.cross(np.eye(3), e).T
     a[0, 0, 7] = a[1, 1, 7] = 1.0  # ℓ (the ζ column); μ (the η column) is set per call
-    r = np.zeros((3, 6))
-    r[0, 0] = r[1, 1] = 1.0
-    r[0, 3] = r[1, 4] = r[2, 5] = -1.0
     b0 = np.ascontiguousarray(a.transpose(2, 0, 1).reshape(8, 18))
-    for arr in (b0, r):
-        arr.setflags(write=False)
-    return b0, r, np.eye(3)
+    b0.setflags(write=False)
+    return b0, np.eye(3)
 
 
-_B0, _R, _I3 = _jacobian_tables()
+_B0, _I3 = _jacobian_tables()
+_ONES3 = np.ones(3)
 
 
 class _Problem:
     """Cost, gradient and Gauss–Newton matrix of the Chamfer cost in the ellipse frame.
 
-    Every array operation works on a whole block of rows at once: at ``n_x = 30`` the
-    arrays have ~160 columns and a numpy call costs about a microsecond whatever it does,
-    so the number of calls, not the arithmetic, sets the time.
+    Every array operation works on a whole block of rows at once, into buffers and views
+    made once here: at ``n_x = 30`` the arrays have ~160 columns and a numpy call costs
+    about a microsecond whatever it does, so the number of calls sets the time.
     """
 
     def __init__(
@@ -679,23 +672,33 @@ class _Problem:
         self.cs3, self.cs2 = _sample_tables(m)
         self.wgrad = np.full(p, 1.0 / n)
         self.wgrad[:m] = 1.0 / m
-        # two work buffers (see _Eval): an iterate and a trial step; row 2 is constant
-        self._bufs = (np.ones((9, p)), np.ones((9, p)))
-        # system(): rows 0..5 the moment rows √w·v (zero in the tangent columns), rows
-        # 6..23 the Kronecker rows v ⊗ s, over the P distance and n tangent columns
-        self._z = np.zeros((24, p + n))
-        self._kron = self._z[6:].reshape(6, 3, p + n)
-        self._s = np.zeros((3, p + n))  # the directions s (τ_z = 0 in the tangent columns)
+        # one block: two iterates' (buf, foot) (see _Eval; row 2 of buf and row 8 of foot
+        # are 1), then the work rows of hessian(): 0..5 √w·v (zero in the tangent
+        # columns), 6..8 the directions s, 9..26 v ⊗ s, over the P distance and n tangent
+        # columns
+        block = np.empty(18 * p + 22 * n + 27 * (p + n) + 2)
+        bufs = block[: 18 * p].reshape(2, 9, p)
+        bufs[:, 2] = 1.0
+        foots = block[18 * p : 18 * p + 22 * n].reshape(2, 11, n)
+        foots[:, 8] = 1.0
+        self._pairs = ((bufs[0], foots[0]), (bufs[1], foots[1]))
+        z = block[18 * p + 22 * n : -2].reshape(27, p + n)
+        z[0:6, p:] = 0.0
+        z[8, p:] = 0.0  # τ_z = 0
+        self._z = z
+        self._kron = z[9:].reshape(6, 3, p + n)
+        self._ab = block[-2:].reshape(2, 1)
+        self._idx = np.arange(-m, n, dtype=np.intp)
+        self._sq = np.empty((3, p))
+        # the foot-point step's rows to (g', g'', 0.1·‖e'‖²), set per call (see evaluate)
+        self._lmat = np.zeros((3, 9))
+        self._lmat[0, 1:3] = 1.0, -1.0
+        self._lmat[1, 0] = self._lmat[1, 3] = 1.0
         self._b = _B0.copy()
-        self.keep = 1.0 - beta
         self.sqrt_keep = math.sqrt(1.0 - beta)
         self._eta = math.nan
         self._k = (math.nan, math.nan)
-
-    def buffer(self, avoid: _Eval | None) -> FloatArray:
-        """The work buffer that ``avoid``'s arrays do not live in."""
-        first, second = self._bufs
-        return second if avoid is not None and avoid.buf is first else first
+        self._w = self._sd = self.wgrad
 
     def scale(self, eta: float) -> tuple[float, float]:
         """``(k, κ)`` of :func:`_shape_scale` for ``χ = ω``, cached for the last ``η``."""
@@ -710,20 +713,19 @@ class _Problem:
         rot: list[list[float]],
         eta: float,
         zeta: float,
-        t: FloatArray | None,
-        cs: FloatArray | None,
+        base: _Eval | None,
         avoid: _Eval | None = None,
     ) -> _Eval:
         """Cost and the pieces the Gauss–Newton step needs at one iterate.
 
         The ellipse has centre ``c`` and axes ``R[:, 0], R[:, 1]`` (plain floats: ``c`` a
-        3-list, ``R`` a list of rows), log axis ratio ``η`` and perimeter ``ω·e^ζ``.
-        ``t`` and ``cs = (cos t, sin t)`` (shape (2, n)) are the previous foot parameters
-        (``None``: the radial guess ``atan2(a·y, b·x)``); one Newton step on
-        ``½‖q − e(t)‖²`` refines them.  The result is written to the work buffer that
-        ``avoid`` (an iterate still in use) does not hold.
+        3-list, ``R`` a list of rows), log axis ratio ``η`` and perimeter ``ω·e^ζ``.  The
+        foot parameters start from ``base``'s (``None``: the radial guess
+        ``atan2(a·y, b·x)``); one Newton step on ``½‖q − e(t)‖²`` refines them.  The
+        result is written to the work buffers that ``avoid`` (an iterate still in use)
+        does not hold.
         """
-        m, n = self.m, self.n
+        m = self.m
         k, kappa = self.scale(eta)
         k *= math.exp(zeta)
         a = k * math.exp(eta)
@@ -746,103 +748,110 @@ class _Problem:
                 cx, cy, cz, hc, -1.0,
             ]
         ).reshape(6, 5)  # fmt: skip
-        buf = self.buffer(avoid)
+        first, second = self._pairs
+        buf, foot = second if avoid is not None and avoid.buf is first[0] else first
         # keypoints in the ellipse frame (rows 0..2) and the score rows (a·p_x, b·p_y,
         # −½|p|²) (rows 3..5); contiguous, so that both products below are BLAS calls
         kp = mat @ self.xh
-        buf[3:6, m:] = kp[0:3]
-        # nearest keypoint of each sample: one (M, n) product and an argmax
-        kp[0:3].take((self.cs3 @ kp[3:6]).argmax(axis=1), axis=1, out=buf[3:6, :m])
-        q2 = buf[3:5, m:]  # (q_x, q_y)
-        ab = np.array(((a,), (b,)))
-        if t is None or cs is None:
-            t = np.arctan2(q2[1] * a, q2[0] * b)
-            cs = np.array((np.cos(t), np.sin(t)))
-        # the foot points (exact term): one Newton step on g(t) = ½‖q − e(t)‖²,
-        # g' = −d·e', g'' = ‖e'‖² + d·e  (d = q − e, e'' = −e); curvature floored
-        e = cs * ab  # (a cos t, b sin t)
-        d = q2 - e
-        tan = cs[::-1] * np.array(((-a,), (b,)))  # e' = (−a sin t, b cos t)
-        e *= d
-        d *= tan
-        tan *= tan
-        sp2 = tan[0] + tan[1]
-        curv = e[0] + e[1]
-        curv += sp2
-        sp2 *= 0.1
-        np.maximum(curv, sp2, out=curv)
-        num = d[0] + d[1]
-        num /= curv
-        t = t + num
-        cs = np.empty((2, n))
-        np.cos(t, out=cs[0])
-        np.sin(t, out=cs[1])
+        # nearest keypoint of each sample: one (M, n) product and an argmax (the keypoint
+        # columns take the keypoints themselves)
+        idx = self._idx
+        (self.cs3 @ kp[3:6]).argmax(axis=1, out=idx[:m])
+        kp[0:3].take(idx, axis=1, out=buf[3:6])
+        if base is None:
+            np.arctan2(kp[1] * (a / b), kp[0], out=foot[9])
+            np.add(foot[9], foot[9], out=foot[10])
+            np.cos(foot[9:11], out=foot[4:6])
+            np.sin(foot[9:11], out=foot[6:8])
+            prev = foot
+        else:
+            prev = base.foot
+        # the foot points (exact term): one Newton step on g(t) = ½‖q − e(t)‖², g' = −d·e',
+        # g'' = ‖e'‖² + d·e (d = q − e, e'' = −e): linear in the rows of ``foot``;
+        # curvature floored at 0.1·‖e'‖²
+        np.multiply(kp[3:5], prev[4], out=prev[0:2])
+        np.multiply(kp[3:5], prev[6], out=prev[2:4])
+        h = a * a - b * b
+        lmat = self._lmat
+        lmat[0, 7] = 0.5 * h
+        lmat[1, 5] = -h
+        lmat[2, 5] = -0.05 * h
+        lmat[2, 8] = 0.05 * (a * a + b * b)
+        newton = lmat @ prev[0:9]
+        np.maximum(newton[1], newton[2], out=newton[1])
+        np.divide(newton[0], newton[1], out=newton[0])
+        np.add(prev[9], newton[0], out=foot[9])
+        np.add(foot[9], foot[9], out=foot[10])
+        np.cos(foot[9:11], out=foot[4:6])
+        np.sin(foot[9:11], out=foot[6:8])
+        ab = self._ab
+        ab[0, 0], ab[1, 0] = a, b
         np.multiply(self.cs2, ab, out=buf[0:2, :m])
-        np.multiply(cs, ab, out=buf[0:2, m:])
+        np.multiply(foot[4:7:2], ab, out=buf[0:2, m:])
         np.subtract(buf[0:2], buf[3:5], out=buf[6:8])
         np.negative(buf[5], out=buf[8])
-        dist = np.hypot(buf[6], buf[7])
-        np.hypot(dist, buf[8], out=dist)
-        return _Eval(float(dist @ self.wgrad), a, b, kappa, t, cs, buf, dist)
+        np.square(buf[6:9], out=self._sq)
+        dist = np.sqrt(_ONES3 @ self._sq)
+        return _Eval(float(dist @ self.wgrad), a, b, kappa, foot, buf, dist)
 
-    def system(self, ev: _Eval, floor: float) -> tuple[FloatArray, FloatArray]:
-        """Gauss–Newton matrix ``H (8, 8)`` and exact gradient ``g (8,)`` of the CD.
+    def gradient(self, ev: _Eval, floor: float) -> FloatArray:
+        """Exact gradient ``g (8,)`` of the CD at ``ev`` (and the weights for :meth:`hessian`).
 
         Parameters, in the ellipse frame: ``(δc_u, δc_v, δc_n, δψ_u, δψ_v, δψ_n, η, ζ)``
         with ``c ← c + R·δc``, ``R ← R·exp([δψ]×)``, ``η ← η + δη`` (log axis ratio) and
         ``ζ ← ζ + δζ`` (log perimeter ratio ``χ/ω``).  A residual ``r = ℓ − p`` (ellipse
         point ``ℓ = (l_x, l_y, 0)`` minus keypoint ``p``, both in the frame) has the
         Jacobian ``J = [I, −[p]×, μ, ℓ]`` with ``μ = ((κ+1)·l_x, (κ−1)·l_y, 0)`` and
-        ``κ = d ln k / dη``.  The gradient of a distance is ``Jᵀr/‖r‖`` (envelope
-        theorem for the nearest-point and foot-point pairings) and
+        ``κ = d ln k / dη``; the gradient of a distance is ``Jᵀr/‖r‖`` (envelope theorem
+        for the nearest-point and foot-point pairings).  ``J`` is linear in ``v``
+        (:func:`_jacobian_tables`), so ``g = Σ w·Jᵀr = B·vec(Σ w·v rᵀ)``,
+        ``w = weight / ‖r‖``.
+        """
+        buf = ev.buf
+        self._sd = sd = np.maximum(ev.dist, floor)
+        self._w = w = np.divide(self.wgrad, sd)
+        bmat = self._b
+        bmat[6, 0] = ev.kappa + 1.0
+        bmat[6, 4] = ev.kappa - 1.0
+        grad: FloatArray = bmat @ (buf[0:6] @ (buf[6:9] * w).T).reshape(18)
+        return grad
 
-        ``H = Σ w·Jᵀ(I − (1 − β)·u uᵀ)J − Σ_foot w·Jᵀτ̂ τ̂ᵀJ``,  ``w = weight / ‖r‖``:
+    def hessian(self, ev: _Eval) -> FloatArray:
+        """Gauss–Newton matrix ``H (8, 8)`` of the CD at ``ev``, after :meth:`gradient`.
 
+        ``H = Σ w·Jᵀ(I − (1 − β)·u uᵀ)J − Σ_foot w·Jᵀτ̂ τ̂ᵀJ`` (see :meth:`gradient`):
         the curvature of a distance lies across ``u = r/‖r‖`` (``β = 0``; a small ``β``
         keeps part of the IRLS majoriser along ``u`` for robustness) and a keypoint's foot
-        point slides freely along the unit tangent ``τ̂``.  ``J`` is linear in ``v``
-        (:func:`_jacobian_tables`), so with ``M = Σ w·v vᵀ`` and
+        point slides freely along the unit tangent ``τ̂``.  With ``M = Σ w·v vᵀ`` and
         ``X = Σ w·(v ⊗ s)(v ⊗ s)ᵀ`` over the directions ``s = √(1 − β)·u`` and ``τ̂``:
-        ``H = B·(M ⊗ I₃ − X)·Bᵀ`` and ``g = Σ w·Jᵀr = B·vec(M Rᵀ)`` — one product of
-        the weighted rows with themselves gives both ``M`` and ``X``.
+        ``H = B·(M ⊗ I₃)·Bᵀ − (B·K)(B·K)ᵀ`` with ``K`` the rows ``√w·v ⊗ s``
+        (``B·K`` are the rows ``√w·Jᵀs``, smaller than ``X``).
         """
         m, big = self.m, self.m + self.n
-        buf, z, s = ev.buf, self._z, self._s
-        sd = np.maximum(ev.dist, floor)
-        sw = np.divide(self.wgrad, sd)
-        np.sqrt(sw, out=sw)  # √w
+        buf, z = ev.buf, self._z
+        sw = np.sqrt(self._w)  # √w
         np.multiply(buf[0:6], sw, out=z[0:6, :big])
         # distance columns: √w·√(1 − β)·r/‖r‖; tangent columns: √w·τ/‖τ‖ of the foot
-        sd = np.divide(sw, sd, out=sd)
+        sd = np.divide(sw, self._sd)
         sd *= self.sqrt_keep
-        np.multiply(buf[6:9], sd, out=s[:, :big])
-        tan = s[0:2, big:]
-        np.multiply(ev.cs[::-1], np.array(((-ev.a,), (ev.b,))), out=tan)
+        np.multiply(buf[6:9], sd, out=z[6:9, :big])
+        tan = z[6:8, big:]
+        ab = self._ab
+        ab[0, 0], ab[1, 0] = -ev.a, ev.b
+        np.multiply(ev.foot[6:3:-2], ab, out=tan)
         norm = np.hypot(tan[0], tan[1])
         np.divide(sw[m:], norm, out=norm)
         tan *= norm
         kron = self._kron
-        np.multiply(buf[0:6, None, :], s[None, :, :big], out=kron[:, :, :big])
-        np.multiply(buf[0:6, None, m:], s[None, :, big:], out=kron[:, :, big:])
-        prod = z @ z.T
-        mom = prod[0:6, 0:6]
-        inner = np.multiply(mom[:, None, :, None], _I3[None, :, None, :]).reshape(18, 18)
-        inner -= prod[6:, 6:]
+        np.multiply(buf[0:6, None, :], z[None, 6:9, :big], out=kron[:, :, :big])
+        np.multiply(buf[0:6, None, m:], z[None, 6:9, big:], out=kron[:, :, big:])
         bmat = self._b
-        bmat[6, 0] = ev.kappa + 1.0
-        bmat[6, 4] = ev.kappa - 1.0
+        jts = bmat @ z[9:]  # the rows Jᵀs
+        mom = z[0:6] @ z[0:6].T
+        inner = np.multiply(mom[:, None, :, None], _I3[None, :, None, :]).reshape(18, 18)
         hess: FloatArray = bmat @ inner @ bmat.T
-        grad: FloatArray = bmat @ (mom @ _R.T).reshape(18)
-        return hess, grad
-
-
-def _solve8(mat: FloatArray, grad: FloatArray) -> FloatArray:
-    """The step ``mat⁻¹·(−grad)`` of an 8×8 system (LAPACK ``gesv`` without the ~5 µs of
-    ``np.linalg.solve``'s wrapper; least squares if ``mat`` is singular)."""
-    _, _, step, info = _dgesv(mat, -grad)
-    if info != 0:
-        return np.asarray(np.linalg.lstsq(mat, -grad, rcond=None)[0], dtype=np.float64)
-    return np.asarray(step, dtype=np.float64)
+        hess -= jts @ jts.T
+        return hess
 
 
 def _canonical(
@@ -890,7 +899,7 @@ def _solve(
         zeta0 = min(max(math.log(_perimeter_exact(a0, b0) / omega), zeta_lo), zeta_hi)
         c0l = _clip_center_rows(c0, centroid_l, radius)
         # foot parameters: the radial guess, then one Newton step (each evaluation adds one)
-        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, None, avoid)
+        ev0 = prob.evaluate(c0l, rot0l, eta0, zeta0, None, avoid)
         return c0l, rot0l, eta0, zeta0, ev0
 
     c, rot, eta, zeta, ev = _start(*starts[0], None)
@@ -904,28 +913,52 @@ def _solve(
     residual = 0.0
     success = False
     message = "iteration budget exhausted"
+    lu_piv: tuple[FloatArray, FloatArray] | None = None  # LU of the last step's matrix
     for iterations in range(1, max_iter + 1):  # noqa: B007
-        hess, grad = prob.system(ev, floor)
-        if (zeta >= zeta_hi and grad[7] <= 0.0) or (zeta <= zeta_lo and grad[7] >= 0.0):
-            # C4 active: hold the perimeter at its bound (active set)
-            hess[7, :] = 0.0
-            hess[:, 7] = 0.0
-            hess[7, 7] = 1.0
+        grad = prob.gradient(ev, floor)
+        # C4 active: hold the perimeter at its bound (active set)
+        active = (zeta >= zeta_hi and grad[7] <= 0.0) or (zeta <= zeta_lo and grad[7] >= 0.0)
+        if active:
             grad[7] = 0.0
+        chord = lu_piv is not None
+        if lu_piv is not None:
+            # the step on the last step's matrix and its predicted decrease: below the
+            # tolerance, stop; else try that step before building a new matrix
+            step, _ = _dgetrs(*lu_piv, -grad)
+            if -0.5 * float(grad @ step) <= tol * ev.cd:
+                success = True
+                message = "converged (predicted decrease below tol)"
+                break
+        hess: FloatArray | None = None
         scale_len = max(ev.a, ev.b)
         accepted = False
         stop = "converged (no decrease along the damped step)"
-        for trial in range(_MAX_REJECT):
-            # Marquardt: diag(H) scaled by 1 + μ (plus a floor of μ·1e-12)
-            damped = hess.copy()
-            diag = damped.reshape(64)[::9]
-            diag *= 1.0 + mu
-            diag += mu * 1e-12
-            step = _solve8(damped, grad)
-            if trial == 0:
+        for _ in range(_MAX_REJECT + chord):
+            if not chord:
+                fresh = hess is None
+                if hess is None:
+                    hess = prob.hessian(ev)
+                    if active:
+                        hess[7, :] = 0.0
+                        hess[:, 7] = 0.0
+                        hess[7, 7] = 1.0
+                # Marquardt: diag(H) scaled by 1 + μ (plus a floor of μ·1e-12); LAPACK gesv
+                # straight (least squares if singular)
+                damped = hess.copy()
+                diag = damped.reshape(64)[::9]
+                diag *= 1.0 + mu
+                diag += mu * 1e-12
+                lu, piv, step, info = _dgesv(damped, -grad, overwrite_a=1)
+                lu_piv = (lu, piv)
+                if info != 0:
+                    step, lu_piv = np.linalg.lstsq(damped, -grad, rcond=None)[0], None
                 # the quadratic model's predicted decrease; below the tolerance, stop
-                # without spending an evaluation on the step
-                pred = -float(grad @ step) - 0.5 * float(step @ (hess @ step))
+                # without spending an evaluation on the step (below 0, the model is not
+                # convex along the step: damp more)
+                pred = -float(grad @ step) - 0.5 * float(step @ (hess @ step)) if fresh else 1.0
+                if pred < 0.0:
+                    mu = max(4.0 * mu, 0.25)
+                    continue
                 if pred <= tol * ev.cd:
                     stop = "converged (predicted decrease below tol)"
                     break
@@ -951,10 +984,13 @@ def _solve(
             ]
             eta_new = min(max(eta + deta, -_ETA_MAX), _ETA_MAX)
             zeta_new = min(max(zeta + dzeta, zeta_lo), zeta_hi)
-            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev.t, ev.cs, ev)
+            ev_new = prob.evaluate(c_new, rot_new, eta_new, zeta_new, ev, ev)
             if ev_new.cd <= ev.cd:
                 accepted = True
                 break
+            if chord:
+                chord = False
+                continue
             mu = max(4.0 * mu, 0.25)
             if move < 0.1 * tol * omega:
                 stop = "converged (step below tol)"
@@ -967,23 +1003,25 @@ def _solve(
         c, rot, eta, zeta, ev = c_new, rot_new, eta_new, zeta_new, ev_new
         residual = move
         mu = max(mu / 4.0, 1e-6)
+        done = ""
         if decrease <= tol * ev.cd or move <= 0.1 * tol * omega:
-            success = True
-            message = "converged"
-            break
-        if 0.0 < decrease < last_decrease < math.inf:
+            done = "converged"
+        elif 0.0 < decrease < last_decrease < math.inf:
             # linear convergence at the rate r = d_k / d_{k-1}: what is left to gain is
             # about d_k·r / (1 − r); below the tolerance, another iteration is not worth it
             rate = decrease / last_decrease
             if decrease * rate <= 0.25 * (1.0 - rate) * tol * ev.cd:
-                success = True
-                message = "converged (remaining decrease below tol)"
-                break
+                done = "converged (remaining decrease below tol)"
+        if done and chord:
+            lu_piv = None  # a step on an old matrix decides nothing: take one on a new one
+        elif done:
+            success, message = True, done
+            break
         last_decrease = decrease
         if time.perf_counter() > deadline:
             message = "time budget exhausted"
             break
-    return _Solved(c, rot, ev.a, ev.b, ev.t, ev.cd, iterations, residual, success, message)
+    return _Solved(c, rot, ev.a, ev.b, ev.foot[9], ev.cd, iterations, residual, success, message)
 
 
 @dataclass(frozen=True, slots=True)

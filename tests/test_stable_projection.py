@@ -300,7 +300,10 @@ def test_project_warm_start() -> None:
     warm = project_stable(x, OMEGA, init=cold.ellipse)
     assert warm.success
     assert warm.iterations <= 2
-    np.testing.assert_allclose(warm.x, cold.x, atol=1e-5)
+    # the same optimum: the cost to a relative 1e-5, the rim to the tens of µm that a
+    # cost tolerance of 1e-4 leaves along a flat direction of the Chamfer distance
+    assert warm.cost <= cold.cost * (1.0 + 1e-5)
+    np.testing.assert_allclose(warm.x, cold.x, atol=5e-5)
     # a warm start from a neighbouring shape (a tree node one step away) is as good
     step = np.random.default_rng(10).normal(scale=0.003, size=x.shape)
     other = project_stable(x + step, OMEGA)
