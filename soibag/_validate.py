@@ -236,7 +236,7 @@ def check_finite_scalar(value: object, name: str) -> float:
         else:
             raise TypeError(f"{name} must be a real number, got {type(value).__name__}")
     try:
-        out = float(value)  # type: ignore[arg-type]
+        out = float(value)
     except OverflowError:  # a Python int beyond float64's range
         raise ValueError(f"{name} must be finite, got an integer too large for float64") from None
     if not np.isfinite(out):

@@ -89,7 +89,7 @@ def load_calibration(path: str | Path) -> FloatArray:
             data = data["T_world_camera"]
     else:
         raise ValueError(f"calibration file must be .npy or .json, got {p.name!r}")
-    return check_rigid_transform(data, f"T_world_camera in {p.name}")  # type: ignore[arg-type]
+    return check_rigid_transform(data, f"T_world_camera in {p.name}")
 
 
 class RealSenseCamera:
