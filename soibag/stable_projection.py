@@ -73,6 +73,7 @@ from soibag._validate import (
     check_ring,
     warn_length_scale,
 )
+from soibag.frames import rotvec_rows
 from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
@@ -505,34 +506,6 @@ class StableProjection:
     message: str = ""
 
     __repr__ = summary_repr
-
-
-def _rotvec_rows(
-    x: float, y: float, z: float
-) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
-    """Rows of the rotation matrix ``exp([w]×)``, ``w = (x, y, z)`` (Rodrigues' formula).
-
-    Plain floats: the solver composes its 3×3 rotations in Python, cheaper than numpy
-    calls at this size (and ~25 µs cheaper than ``scipy.spatial.transform.Rotation``).
-    """
-    th2 = x * x + y * y + z * z
-    if th2 < 1e-12:
-        s, c1 = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        th = math.sqrt(th2)
-        s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    # I + s·[w]× + c1·[w]×², with [w]×² = w wᵀ − |w|² I
-    return (
-        (1.0 + c1 * (x * x - th2), c1 * x * y - s * z, c1 * x * z + s * y),
-        (c1 * x * y + s * z, 1.0 + c1 * (y * y - th2), c1 * y * z - s * x),
-        (c1 * x * z - s * y, c1 * y * z + s * x, 1.0 + c1 * (z * z - th2)),
-    )
-
-
-def _rotvec_matrix(w: FloatArray) -> FloatArray:
-    """Rotation matrix ``exp([w]×)`` of a rotation vector ``w`` (3,): :func:`_rotvec_rows`."""
-    x, y, z = w.tolist()
-    return np.array(_rotvec_rows(x, y, z))
 
 
 def _clip_center_rows(c: list[float], centroid: list[float], radius: float) -> list[float]:
@@ -973,7 +946,7 @@ def _solve(
                 centroid_l,
                 radius,
             )
-            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _rotvec_rows(s3, s4, s5)
+            (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = rotvec_rows(s3, s4, s5)
             rot_new = [
                 [
                     ri0 * e00 + ri1 * e10 + ri2 * e20,

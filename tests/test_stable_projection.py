@@ -16,7 +16,6 @@ from soibag.benchmarks.projection import measure, reference_project_stable, sadd
 from soibag.scenarios import realistic_rim
 from soibag.stable_projection import (
     Ellipse3D,
-    _rotvec_matrix,
     _shape_scale,
     chamfer_distance,
     fit_ellipse3d,
@@ -202,14 +201,6 @@ def test_fit_is_ellipse_specific() -> None:
 
 
 # ---------------------------------------------------------------- project_stable
-
-
-def test_rotvec_matrix_matches_scipy() -> None:
-    rng = np.random.default_rng(0)
-    for w in [*rng.normal(size=(5, 3)), np.zeros(3), np.full(3, 1e-8)]:
-        np.testing.assert_allclose(
-            _rotvec_matrix(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-14
-        )
 
 
 @pytest.mark.parametrize(("ratio", "n_x"), [(1.0, 32), (0.7, 32), (0.45, 20), (0.9, 64)])
