@@ -278,10 +278,9 @@ class BagRimSim:
     depends on the machine; :attr:`last_step` says when it happened).
 
     Typical cost (64 nodes): a control increment of a few mm converges in about three
-    Newton iterations (about 1.5 ms on one core); a step that brings the rim into
-    contact, or pulls it taut past the point where the symmetric shape buckles, takes
-    10–25 (20–30 ms in contact, where the object's signed-distance queries and the
-    eigenvalues of indefinite Hessians add to each iteration).
+    Newton iterations; a step that brings the rim into contact, or pulls it taut past the
+    point where the symmetric shape buckles, takes 10–25 (the ``sim`` benchmark times
+    them).
     """
 
     def __init__(
