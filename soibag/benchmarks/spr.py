@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from soibag.benchmarks.report import format_table, median_time
+from soibag.frames import ring_alignment
 from soibag.geometry import Box, nearest_both, spacing_cv
 from soibag.hardware.protocols import CameraIntrinsics
 from soibag.perception import rim_cloud
@@ -55,18 +56,6 @@ def _node_dist(nodes: FloatArray, dense: FloatArray) -> FloatArray:
 
 def _node_rms(nodes: FloatArray, truth: FloatArray) -> float:
     return float(np.sqrt(np.mean(np.sum((nodes - truth) ** 2, axis=1))))
-
-
-def _best_shift(nodes: FloatArray, truth: FloatArray) -> tuple[int, bool]:
-    n = nodes.shape[0]
-    best = (np.inf, 0, False)
-    for rev in (False, True):
-        src = nodes[::-1] if rev else nodes
-        for s in range(n):
-            c = float(np.sum((np.roll(src, -s, axis=0) - truth) ** 2))
-            if c < best[0]:
-                best = (c, s, rev)
-    return best[1], best[2]
 
 
 def _scene() -> tuple[RimCurve, RimCurve]:
@@ -238,10 +227,10 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         d = _node_dist(res.nodes, denses[k])
         errs.append(float(np.sqrt(np.mean(d**2))))
         max_err = max(max_err, float(d.max()))
-        sh = _best_shift(res.nodes, truths[k])
+        sh = ring_alignment(res.nodes, truths[k])
         if shift0 is None:
             shift0 = sh
-        if prev_nodes is not None and _best_shift(res.nodes, prev_nodes) != (0, False):
+        if prev_nodes is not None and ring_alignment(res.nodes, prev_nodes) != (0, False):
             flips += 1  # node identities jumped or the ring reversed between frames
         prev_nodes = res.nodes
         if sh != shift0:
