@@ -312,10 +312,10 @@ def _ring_operators(m: int) -> tuple[FloatArray, FloatArray, FloatArray]:
     Returns
     -------
     curve : ndarray, shape (12M, M)
-        Three stacked maps ``nodes ↦`` the closed uniform Catmull–Rom curve through the
-        nodes sampled at ``t = 0, ¼, ½, ¾`` of each segment (rows ``[:4M]``; segment ``i``
-        runs from node ``i`` to ``i+1``), its steps ``c[j+1] − c[j]`` (``[4M:8M]``) and its
-        central differences ``c[j+1] − c[j−1]`` (``[8M:]``).
+        Three stacked maps ``nodes ↦`` the steps ``c[j+1] − c[j]`` (rows ``[:4M]``) of the
+        closed uniform Catmull–Rom curve ``c`` through the nodes sampled at
+        ``t = 0, ¼, ½, ¾`` of each segment (``[4M:8M]``; segment ``i`` runs from node ``i``
+        to ``i+1``) and its central differences ``c[j+1] − c[j−1]`` (``[8M:]``).
     central : ndarray, shape (M, M)
         The nodes' central differences ``y[i+1] − y[i−1]``: ``S − Sᵀ``, ``S`` the cyclic
         shift.
@@ -338,7 +338,7 @@ def _ring_operators(m: int) -> tuple[FloatArray, FloatArray, FloatArray]:
     for c in range(4):
         np.add.at(pts, (rows, (rows // 4 + c - 1) % m), coef[rows % 4, c])
     nxt = np.roll(pts, -1, axis=0)
-    curve = np.concatenate([pts, nxt - pts, nxt - np.roll(pts, 1, axis=0)])
+    curve = np.concatenate([nxt - pts, pts, nxt - np.roll(pts, 1, axis=0)])
     shift = np.roll(np.eye(m), 1, axis=1)  # (S y)[i] = y[i+1]
     lap = np.eye(m) - 0.5 * (shift + shift.T)
     ops = (curve, shift - shift.T, lap.T @ lap)
@@ -347,11 +347,13 @@ def _ring_operators(m: int) -> tuple[FloatArray, FloatArray, FloatArray]:
     return ops
 
 
-def _curve(nodes: FloatArray) -> FloatArray:
-    """The nodes' closed Catmull–Rom curve (:func:`_ring_operators`): samples, steps and
-    central differences, shape (3, 4M, 3)."""
+def _curve(nodes: FloatArray, first: int) -> FloatArray:
+    """Two consecutive parts of the nodes' closed Catmull–Rom curve (:func:`_ring_operators`):
+    ``first = 0`` its steps and samples, ``first = 1`` its samples and central differences,
+    shape (2, 4M, 3)."""
     m = nodes.shape[0]
-    out: FloatArray = np.dot(_ring_operators(m)[0], nodes).reshape(3, 4 * m, 3)
+    ops = _ring_operators(m)[0][4 * m * first : 4 * m * (first + 2)]
+    out: FloatArray = np.dot(ops, nodes).reshape(2, 4 * m, 3)
     return out
 
 
@@ -457,6 +459,9 @@ def _completion_operators(
     return h_idx, v_idx, ops, f_c
 
 
+_Prepared = tuple[NDArray[np.intp], NDArray[np.intp], FloatArray, FloatArray, FloatArray]
+
+
 class _Completion:
     """Place hidden nodes so that the ring keeps the template's local shape.
 
@@ -473,32 +478,30 @@ class _Completion:
     ``C = ε/n_V − Q_HV``, and the Kabsch cross-covariance is ``(Wᵀ Y0)ᵀ Y_V`` with ``Wᵀ``
     the centring of the visible rows: the operators depend on the hidden set only
     (:func:`_completion_operators`, cached), ``F Bop Y0`` and ``Wᵀ Y0`` on the template
-    too (kept for the last hidden set: it rarely changes between EM iterations).
+    too (kept per hidden set met in the registration).
     """
 
     def __init__(self, y0: FloatArray) -> None:
         self.y0 = y0
-        self.key = b""  # of the hidden set prepared for (none yet)
-        self.h_idx = self.v_idx = np.zeros(0, dtype=np.intp)
-        self.src_t = self.rhs_op = self.stack = np.zeros((0, 3))
+        # per hidden set: its indices, Wᵀ Y0 transposed, [F Bop Y0 | F C], [Rᵀ; Y_V]
+        self.prepared: dict[bytes, _Prepared] = {}
 
     def __call__(self, y: FloatArray, hidden: BoolArray) -> None:
         """Overwrite the hidden rows of ``y`` (M, 3) in place."""
         key = hidden.tobytes()
-        if key != self.key:
-            self.h_idx, self.v_idx, ops, f_c = _completion_operators(key)
-            n_h = self.h_idx.size
+        prep = self.prepared.get(key)
+        if prep is None:
+            h_idx, v_idx, ops, f_c = _completion_operators(key)
             kb_src = ops @ self.y0
-            self.src_t = kb_src[n_h:].T
-            self.rhs_op = np.concatenate([kb_src[:n_h], f_c], axis=1)  # [F Bop Y0 | F C]
-            self.stack = np.empty((3 + self.v_idx.size, 3))  # [Rᵀ; Y_V]
-            self.stack[:3] = np.eye(3)
-            self.key = key
-        stack = self.stack
-        yv = np.take(y, self.v_idx, axis=0, out=stack[3:])
-        if self.v_idx.size >= 3:
-            stack[:3] = _rotation(np.dot(self.src_t, yv)).T
-        y[self.h_idx] = np.dot(self.rhs_op, stack)
+            stack = np.empty((3 + v_idx.size, 3))
+            stack[:3] = _EYE3
+            rhs_op = np.concatenate([kb_src[: h_idx.size], f_c], axis=1)
+            prep = self.prepared[key] = (h_idx, v_idx, kb_src[h_idx.size :].T, rhs_op, stack)
+        h_idx, v_idx, src_t, rhs_op, stack = prep
+        yv = y.take(v_idx, axis=0, out=stack[3:], mode="clip")  # unbuffered
+        if v_idx.size >= 3:
+            stack[:3] = _rotation(np.dot(src_t, yv)).T
+        y[h_idx] = np.dot(rhs_op, stack)
 
 
 def _rotation(h: FloatArray) -> FloatArray:
@@ -530,11 +533,11 @@ def _rigid_fit(
     cs = src.sum(axis=0) / use.size
     rot = _rotation(np.dot((src - cs).T, pts))
     trans = pts.sum(axis=0) / use.size - np.dot(rot, cs)
-    curve = _curve(y0)
+    curve = _curve(y0, 1)
     moved = np.dot(curve[0], rot.T) + trans
     j = _nearest(pts, moved)
     q = moved[j]  # (K, 3) closest curve samples
-    tq = np.dot(_unit_rows(curve[2, j]), rot.T)
+    tq = np.dot(_unit_rows(curve[1, j]), rot.T)
     # Gauss–Newton on Σ‖P_k (q_k − p_k)‖², P_k = I − t_k t_kᵀ the normal-plane projector:
     # rows B_k = P_k J_k with J_k = d(q_k)/d(ω, δ) = [−[q_k]×, I], so h = Σ BᵀB and,
     # P_k being a projector, g = Σ Bᵀ(q_k − p_k).
@@ -594,7 +597,7 @@ def _even_spacing(nodes: FloatArray, anchors: FloatArray | None = None) -> Float
     rotate along itself and node identity is preserved.
     """
     m = nodes.shape[0]
-    dense, step = _curve(nodes)[:2]
+    step, dense = _curve(nodes, 0)
     seg = np.sqrt(np.einsum("ij,ij->i", step, step))
     cum = np.empty(seg.size + 1)
     cum[0] = 0.0
@@ -879,7 +882,6 @@ def _register(
         n_points=n_pts,
         spacing_cv=spacing_cv(out, check=False),
     )
-
 
 
 # ---------------------------------------------------------------------------- init_ring

@@ -559,8 +559,11 @@ def test_hidden_completion_reproduces_a_rigid_motion() -> None:
     moved = y0 @ rot.T + np.array([0.01, -0.02, 0.03])
     hidden = np.zeros(M, dtype=bool)
     hidden[5:17] = True
+    other = hidden.copy()
     hidden[30:33] = True
-    y = moved.copy()
-    y[hidden] = 0.0
-    _Completion(y0)(y, hidden)
-    np.testing.assert_allclose(y, moved, atol=1e-9)
+    complete = _Completion(y0)  # one instance: the sets' prepared operators are reused
+    for h in (hidden, other, hidden):
+        y = moved.copy()
+        y[h] = 0.0
+        complete(y, h)
+        np.testing.assert_allclose(y, moved, atol=1e-9)
