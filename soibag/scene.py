@@ -165,8 +165,8 @@ def _band_indices(n: int, with_band: bool) -> tuple[NDArray[np.intp], NDArray[np
 
 def _polygon_edges_cross(p: FloatArray, q: FloatArray) -> bool:
     """Whether any edge of closed 2-D polygon ``p`` (N,2) properly crosses one of ``q`` (M,2)."""
-    a, b = p, np.roll(p, -1, axis=0)
-    c, d = q, np.roll(q, -1, axis=0)
+    a, b = p, np.concatenate((p[1:], p[:1]))
+    c, d = q, np.concatenate((q[1:], q[:1]))
 
     def orient(o: FloatArray, s: FloatArray, t: FloatArray) -> FloatArray:
         out: FloatArray = (s[..., 0] - o[..., 0]) * (t[..., 1] - o[..., 1]) - (
@@ -412,9 +412,10 @@ class Scene:
         """
         r: FloatArray = check_ring(x, "x") if check else np.asarray(x)
         c = self._cache
-        pts, seg_idx, tri_idx = self._band_points(r)
-        lo = pts.min(axis=0)
-        hi = pts.max(axis=0)
+        lo, hi = r.min(axis=0), r.max(axis=0)
+        if self.bag_depth > 0.0:  # the lower rim's bounds (rounding is monotone: exact)
+            drop = self.bag_depth * np.asarray(self.up)
+            lo, hi = np.minimum(lo, lo - drop), np.maximum(hi, hi - drop)
         seg: FloatArray | None = None
         tri: FloatArray = np.zeros((0, 3, 3))
         if self.obj is not None:
@@ -423,8 +424,7 @@ class Scene:
             obj_lo, obj_hi = c["obj_aabb"]
             implied = self.footprint_rule and c["up_aligned"]
             if not implied and bool(np.all(lo <= obj_hi)) and bool(np.all(hi >= obj_lo)):
-                seg = pts[seg_idx]
-                tri = pts[tri_idx]
+                seg, tri = self._band(r)
                 if self._hits_object(seg, tri):
                     return "object"
         if self.obstacles:
@@ -434,8 +434,7 @@ class Scene:
             )
             if cand.size:
                 if seg is None:
-                    seg = pts[seg_idx]
-                    tri = pts[tri_idx]
+                    seg, tri = self._band(r)
                 for k in self._hit_boxes(seg, tri, cand):
                     return f"obstacle {k}"
         return None
@@ -448,9 +447,10 @@ class Scene:
         axes: FloatArray = c["plane_axes"]
         poly = r @ axes
         foot: FloatArray = c["footprint"]
-        e = np.roll(poly, -1, axis=0) - poly  # (n,2) edges
-        turn = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
-        if bool(np.all(turn > 0.0)) or bool(np.all(turn < 0.0)):
+        e = np.concatenate((poly[1:], poly[:1])) - poly  # (n,2) edges
+        nxt = np.concatenate((e[1:], e[:1]))
+        turn = e[:, 0] * nxt[:, 1] - e[:, 1] * nxt[:, 0]
+        if float(turn.min()) > 0.0 or float(turn.max()) < 0.0:
             # Convex rim polygon: the footprint is inside iff each of its vertices lies on
             # the inner side of every rim edge.
             w_x = foot[None, :, 0] - poly[:, None, 0]

@@ -11,6 +11,7 @@ displacement limit of its neighbour.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -19,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from soibag._validate import check_finite_scalar, check_positive
-from soibag.geometry import Ellipse3D, cross3, ellipse_perimeter
-from soibag.planning.space import RimNode, RimSpace, max_displacement, rim_normal, rotate_about
+from soibag.geometry import Ellipse3D, ellipse_perimeter
+from soibag.planning.space import RimNode, RimSpace, max_displacement, rim_normal
 
 __all__ = [
     "RimParams",
@@ -63,9 +64,30 @@ class RimParams(NamedTuple):
     perimeter: float
 
 
-def _signed_angle(p: FloatArray, q: FloatArray, axis: FloatArray) -> float:
+Vec = tuple[float, float, float]
+
+
+def _dot(p: Vec, q: Vec) -> float:
+    """``p · q`` of plain-float 3-vectors (numpy calls on 3-vectors cost more)."""
+    return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
+
+
+def _cross(p: Vec, q: Vec) -> Vec:
+    """``p × q`` of plain-float 3-vectors."""
+    return (p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0])
+
+
+def _rotate(v: Vec, axis: Vec, angle: float) -> Vec:
+    """:func:`~soibag.planning.space.rotate_about` on plain-float 3-vectors."""
+    ca, sa = math.cos(angle), math.sin(angle)
+    c, d, w = _cross(axis, v), _dot(axis, v), 1.0 - ca
+    x, y, z = (v[i] * ca + c[i] * sa + axis[i] * d * w for i in range(3))
+    return x, y, z
+
+
+def _signed_angle(p: Vec, q: Vec, axis: Vec) -> float:
     """Angle from ``p`` to ``q`` about ``axis`` (both perpendicular to it), radians."""
-    return math.atan2(float(cross3(p, q) @ axis), float(p @ q))
+    return math.atan2(_dot(_cross(p, q), axis), _dot(p, q))
 
 
 def rim_params(q: RimNode) -> RimParams | None:
@@ -93,7 +115,7 @@ def rim_params(q: RimNode) -> RimParams | None:
     if norm < 1e-12:
         return None
     k = k / norm
-    alpha = _signed_angle(k, e.u, n)
+    alpha = _signed_angle(tuple(k.tolist()), tuple(e.u.tolist()), tuple(n.tolist()))
     return RimParams(e.center, n, k, alpha, e.b / e.a, e.perimeter)
 
 
@@ -165,19 +187,19 @@ def interpolate_params(
     """
     if pa is None or pb is None:
         return None
-    ca, na, ka, alpha_a, ra, perim_a = pa
-    cb, nb, kb, alpha_b, rb, perim_b = pb
-    cos_n = float(np.clip(na @ nb, -1.0, 1.0))
+    ca, na_, ka_, alpha_a, ra, perim_a = pa
+    cb, nb_, kb_, alpha_b, rb, perim_b = pb
+    na, ka, nb, kb = (tuple(w.tolist()) for w in (na_, ka_, nb_, kb_))
+    cos_n = min(max(_dot(na, nb), -1.0), 1.0)
     if cos_n <= 0.0:
         return None
-    axis = cross3(na, nb)
-    s_ax = float(np.linalg.norm(axis))
+    axis = _cross(na, nb)
+    s_ax = math.sqrt(_dot(axis, axis))
     ang = math.atan2(s_ax, cos_n)
-    axis = axis / s_ax if s_ax > 1e-15 else na
-    n_t = rotate_about(na, axis, t * ang)
-    k_full = rotate_about(ka, axis, ang)
-    psi = _signed_angle(k_full, kb, nb)
-    k_t = rotate_about(rotate_about(ka, axis, t * ang), n_t, t * psi)
+    axis = (axis[0] / s_ax, axis[1] / s_ax, axis[2] / s_ax) if s_ax > 1e-15 else na
+    n_t = _rotate(na, axis, t * ang)
+    psi = _signed_angle(_rotate(ka, axis, ang), kb, nb)
+    k_t = _rotate(_rotate(ka, axis, t * ang), n_t, t * psi)
     d_alpha = (alpha_b - alpha_a + 0.5 * math.pi) % math.pi - 0.5 * math.pi
     alpha = alpha_a + t * d_alpha
     ratio = (1.0 - t) * ra + t * rb
@@ -185,10 +207,12 @@ def interpolate_params(
     chi = (1.0 - t) * perim_a + t * perim_b
     major = chi / ellipse_perimeter(1.0, ratio)
     minor = ratio * major
-    u = rotate_about(k_t, n_t, alpha)
-    u = u - float(u @ n_t) * n_t
-    u /= np.linalg.norm(u)
-    v = cross3(n_t, u)
+    w = _rotate(k_t, n_t, alpha)
+    d = _dot(w, n_t)
+    w = (w[0] - d * n_t[0], w[1] - d * n_t[1], w[2] - d * n_t[2])
+    norm = math.sqrt(_dot(w, w))
+    u = np.array(w) / norm
+    v = np.array(_cross(n_t, tuple(u.tolist())))
     center = (1.0 - t) * ca + t * cb
     phi = -alpha  # direction of keypoint 0 in the (u, v) frame
     theta0 = math.atan2(major * math.sin(phi), minor * math.cos(phi))
@@ -234,10 +258,8 @@ class _Resampler:
         self.path = path
         self.limit = space.config.max_keypoint_step
         self.cache: dict[int, tuple[RimNode, RimParams | None]] = {}
-        self.seg = np.array(
-            [max_displacement(path[k].x, path[k + 1].x) for k in range(len(path) - 1)]
-        )
-        self.cum = np.concatenate([[0.0], np.cumsum(self.seg)])
+        self.seg = [max_displacement(path[k].x, path[k + 1].x) for k in range(len(path) - 1)]
+        self.cum = [0.0, *np.cumsum(self.seg).tolist()]
 
     def run(self) -> list[RimNode] | None:
         path = self.path
@@ -264,7 +286,7 @@ class _Resampler:
     def at(self, s: float) -> RimNode | None:
         """The valid manifold rim at arc parameter ``s`` of the path, or ``None``."""
         path, cum, seg = self.path, self.cum, self.seg
-        k = int(np.searchsorted(cum, s, side="right") - 1)
+        k = bisect.bisect_right(cum, s) - 1
         k = min(max(k, 0), len(path) - 2)
         t = (s - cum[k]) / seg[k] if seg[k] > 0.0 else 0.0
         t = min(max(t, 0.0), 1.0)
