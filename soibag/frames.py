@@ -39,7 +39,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-
 def rotvec_rows(
     x: float, y: float, z: float
 ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:

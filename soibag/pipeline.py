@@ -170,7 +170,6 @@ class BaggingTask:
         return self.scene if self.scene is not None else Scene(self.obj)
 
 
-
 @dataclass(frozen=True, repr=False)
 class LoopConfig:
     """How the closed loop runs (lengths in metres, one control period per step).

@@ -456,3 +456,19 @@ def test_rim_space_projection_skips_checks_only_for_trusted_rims() -> None:
     assert space.project(RimNode(bad)) is None
     assert space.project(RimNode(x0[:, :2].copy())) is None
     assert space.n_projections == 4
+
+
+def test_rotate_vec_and_rotate_about_match_scipy() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from soibag.planning.space import rotate_about, rotate_vec
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        v, angle = rng.normal(size=3), float(rng.uniform(-4.0, 4.0))
+        want = Rotation.from_rotvec(angle * axis).apply(v)
+        got = rotate_vec(tuple(v.tolist()), tuple(axis.tolist()), angle)  # type: ignore[arg-type]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+        np.testing.assert_array_equal(rotate_about(v, axis, angle), np.array(got))

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from soibag._validate import check_finite_scalar, check_positive
 from soibag.geometry import Ellipse3D, ellipse_perimeter
-from soibag.planning.space import RimNode, RimSpace, max_displacement, rim_normal
+from soibag.planning.space import RimNode, RimSpace, max_displacement, rim_normal, rotate_vec
 
 __all__ = [
     "RimParams",
@@ -75,14 +75,6 @@ def _dot(p: Vec, q: Vec) -> float:
 def _cross(p: Vec, q: Vec) -> Vec:
     """``p × q`` of plain-float 3-vectors."""
     return (p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0])
-
-
-def _rotate(v: Vec, axis: Vec, angle: float) -> Vec:
-    """:func:`~soibag.planning.space.rotate_about` on plain-float 3-vectors."""
-    ca, sa = math.cos(angle), math.sin(angle)
-    c, d, w = _cross(axis, v), _dot(axis, v), 1.0 - ca
-    x, y, z = (v[i] * ca + c[i] * sa + axis[i] * d * w for i in range(3))
-    return x, y, z
 
 
 def _signed_angle(p: Vec, q: Vec, axis: Vec) -> float:
@@ -197,9 +189,9 @@ def interpolate_params(
     s_ax = math.sqrt(_dot(axis, axis))
     ang = math.atan2(s_ax, cos_n)
     axis = (axis[0] / s_ax, axis[1] / s_ax, axis[2] / s_ax) if s_ax > 1e-15 else na
-    n_t = _rotate(na, axis, t * ang)
-    psi = _signed_angle(_rotate(ka, axis, ang), kb, nb)
-    k_t = _rotate(_rotate(ka, axis, t * ang), n_t, t * psi)
+    n_t = rotate_vec(na, axis, t * ang)
+    psi = _signed_angle(rotate_vec(ka, axis, ang), kb, nb)
+    k_t = rotate_vec(rotate_vec(ka, axis, t * ang), n_t, t * psi)
     d_alpha = (alpha_b - alpha_a + 0.5 * math.pi) % math.pi - 0.5 * math.pi
     alpha = alpha_a + t * d_alpha
     ratio = (1.0 - t) * ra + t * rb
@@ -207,7 +199,7 @@ def interpolate_params(
     chi = (1.0 - t) * perim_a + t * perim_b
     major = chi / ellipse_perimeter(1.0, ratio)
     minor = ratio * major
-    w = _rotate(k_t, n_t, alpha)
+    w = rotate_vec(k_t, n_t, alpha)
     d = _dot(w, n_t)
     w = (w[0] - d * n_t[0], w[1] - d * n_t[1], w[2] - d * n_t[2])
     norm = math.sqrt(_dot(w, w))

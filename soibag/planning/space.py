@@ -34,7 +34,14 @@ from soibag.planning.config import PlannerConfig
 from soibag.scene import Scene
 from soibag.stable_projection import project_stable
 
-__all__ = ["RimNode", "RimSpace", "max_displacement", "rim_normal", "rotate_about"]
+__all__ = [
+    "RimNode",
+    "RimSpace",
+    "max_displacement",
+    "rim_normal",
+    "rotate_about",
+    "rotate_vec",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -108,9 +115,34 @@ def rotate_about(v: FloatArray, axis: FloatArray, angle: float) -> FloatArray:
     -------
     ndarray, shape (3,)
     """
+    return np.array(rotate_vec(tuple(v.tolist()), tuple(axis.tolist()), angle))
+
+
+def rotate_vec(
+    v: tuple[float, float, float], axis: tuple[float, float, float], angle: float
+) -> tuple[float, float, float]:
+    """:func:`rotate_about` on plain-float 3-vectors (the planner's hot paths: numpy calls
+    on 3-vectors cost more than the arithmetic).
+
+    Parameters
+    ----------
+    v, axis : tuple of three floats
+        The vector and the unit rotation axis (not validated).
+    angle : float
+        Radians, right-handed about ``axis``.
+
+    Returns
+    -------
+    tuple of three floats
+    """
     ca, sa = math.cos(angle), math.sin(angle)
-    out: FloatArray = v * ca + cross3(axis, v) * sa + axis * float(axis @ v) * (1.0 - ca)
-    return out
+    (a0, a1, a2), (v0, v1, v2) = axis, v
+    d, w = a0 * v0 + a1 * v1 + a2 * v2, 1.0 - ca
+    return (
+        v0 * ca + (a1 * v2 - a2 * v1) * sa + a0 * d * w,
+        v1 * ca + (a2 * v0 - a0 * v2) * sa + a1 * d * w,
+        v2 * ca + (a0 * v1 - a1 * v0) * sa + a2 * d * w,
+    )
 
 
 def _chamfer_batch(stack: FloatArray, q: FloatArray) -> FloatArray:
