@@ -44,8 +44,8 @@ from soibag.frames import Frame
 from soibag.hardware.cr5 import CR5Client, DualCR5
 from soibag.hardware.cr5_server import FakeCR5Server
 from soibag.hardware.safety import SafetyLimits
+from soibag.loop import BaggingTask, GuardConfig, LoopConfig, run_bagging
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, LoopConfig, run_bagging
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -214,7 +214,7 @@ def bagging_on_fakes(args: argparse.Namespace) -> int:
               f"(arms at the simulator's grasps within {gap * 1e3:.3f} mm)")
         report = run_bagging(TwinArm(driver, sim), SimDepthCamera(sim, rng=args.seed),
                              BaggingTask(obj, 0.68), rng=args.seed,
-                             config=LoopConfig(held_points=sim.held_offsets()))
+                             config=LoopConfig(guards=GuardConfig(held_points=sim.held_offsets())))
         print(report)
         drift = float(np.abs(driver.poses() - sim.poses()).max())
         print(f"{'SUCCESS' if report.success else 'FAILED'}: {report.reason} after "

@@ -28,8 +28,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from soibag.loop import BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingTask, LoopConfig, RunRecorder, run_bagging
 from soibag.plot import plot_bagging_run
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
@@ -60,7 +60,7 @@ def main(argv: list[str]) -> int:
     task = BaggingTask(obj, PERIMETER)
     with RunRecorder(out / "run.jsonl") as recorder:
         # the grippers' geometry: the rim nodes each one clamps, in its tool frame
-        config = LoopConfig(held_points=sim.held_offsets())
+        config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
         report = run_bagging(sim, camera, task, controller=args.controller, config=config,
                              max_steps=args.max_steps, rng=args.seed, recorder=recorder)
     print(report)

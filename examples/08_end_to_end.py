@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
+from soibag.loop import BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
 from soibag.objects import catalogue, load_object
 from soibag.perception import rim_cloud
-from soibag.pipeline import BaggingTask, LoopConfig, RunRecorder, run_bagging
 from soibag.plot import plot_bagging_run, plot_bagging_sois, plot_estimate, plot_plan
 from soibag.scenarios import bagging_start
 from soibag.scene import Scene
@@ -79,8 +79,8 @@ def main(argv: list[str]) -> int:
     # 3. the closed loop, recorded
     task = BaggingTask(obj, PERIMETER, n_x=N_X)
     with RunRecorder(out / "run.jsonl") as recorder:
-        report = run_bagging(sim, camera, task, config=LoopConfig(held_points=sim.held_offsets()),
-                             rng=args.seed, recorder=recorder)
+        config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
+        report = run_bagging(sim, camera, task, config=config, rng=args.seed, recorder=recorder)
     plan = report.plan
     if plan is not None:
         print(f"3. plan: {len(plan.waypoints)} waypoints in {plan.time_s:.2f} s; loop: "

@@ -82,9 +82,9 @@ if TYPE_CHECKING:
     from soibag.frames import Frame, plane_frame
     from soibag.geometry import Box, Ellipse3D, ellipse_perimeter
     from soibag.hardware.safety import SafetyLimits, saturate
+    from soibag.loop import BaggingController, BaggingTask, run_bagging
     from soibag.objects import BaggableObject, catalogue, load_object
     from soibag.perception import rim_cloud
-    from soibag.pipeline import BaggingController, BaggingTask, run_bagging
     from soibag.planning import PlannerConfig, SOIPlan, plan_soi_path
     from soibag.scene import Scene
     from soibag.sim import BagRimSim, SimDepthCamera

@@ -78,8 +78,10 @@ def check_array(
         A float64 copy-or-view with the required shape.
     """
     # a float64 array is taken as it is (np.asarray would return it unchanged)
-    arr = value if type(value) is np.ndarray and value.dtype == np.float64 else (
-        _as_float_array(value, name)
+    arr = (
+        value
+        if type(value) is np.ndarray and value.dtype == np.float64
+        else (_as_float_array(value, name))
     )
     if arr.ndim != len(shape) or any(
         s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)

@@ -117,7 +117,7 @@ def _add_demo_parser(sub: Any, verbose: argparse.ArgumentParser) -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from soibag.pipeline import STAGES, BaggingTask, LoopConfig, RunRecorder, run_bagging
+    from soibag.loop import STAGES, BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -147,7 +147,9 @@ def _demo(args: argparse.Namespace) -> int:
             camera,
             BaggingTask(obj, 0.68),
             controller=args.controller,
-            config=LoopConfig(held_points=sim.held_offsets()),  # as the benchmark's
+            config=LoopConfig(
+                guards=GuardConfig(held_points=sim.held_offsets())
+            ),  # as the benchmark's
             max_steps=args.max_steps,
             rng=args.seed,
             recorder=recorder,
@@ -316,11 +318,13 @@ def _population(args: argparse.Namespace) -> int:
 
     from soibag.benchmarks.population import PopulationTrial, run_population
 
-    for flag, value, low in (("--starts", args.starts, 1), ("--workers", args.workers, 1),
-                             ("--first", args.first, 0)):
+    for flag, value, low in (
+        ("--starts", args.starts, 1),
+        ("--workers", args.workers, 1),
+        ("--first", args.first, 0),
+    ):
         if value < low:
-            print(f"soibag bench population: {flag} must be >= {low}, got {value}",
-                  file=sys.stderr)
+            print(f"soibag bench population: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
     out = None if args.out is None else Path(args.out)
     if out is not None and not out.parent.is_dir():
@@ -331,12 +335,17 @@ def _population(args: argparse.Namespace) -> int:
     def progress(trial: PopulationTrial) -> None:
         done[0] += 1
         s = trial.start
-        print(f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: "
-              f"{'bagged' if trial.success else 'FAILED'} ({trial.steps} steps)",
-              file=sys.stderr, flush=True)
+        print(
+            f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: "
+            f"{'bagged' if trial.success else 'FAILED'} ({trial.steps} steps)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     kwargs: dict[str, Any] = {
-        "controller": args.controller, "options": dict(args.option), "first": args.first,
+        "controller": args.controller,
+        "options": dict(args.option),
+        "first": args.first,
         "on_result": progress,
     }
     if args.workers == 1:
@@ -401,11 +410,16 @@ def _parser() -> argparse.ArgumentParser:
     kernels.add_argument("--quick", action="store_true", help="smoke run, fewer repetitions")
     kernels.set_defaults(func=_bench)
     t2 = bench_sub.add_parser(
-        "table2", parents=[verbose],
+        "table2",
+        parents=[verbose],
         help="the paper's Table 2: planning and closed-loop trials, ours beside the paper's",
     )
     t2.add_argument(
-        "--trials", type=int, nargs="+", default=[10, 8], metavar="N",
+        "--trials",
+        type=int,
+        nargs="+",
+        default=[10, 8],
+        metavar="N",
         help="trials per cell: planning and manipulation (one N sets both; the paper: 10 8)",
     )
     t2.add_argument("--planning-trials", type=int, default=None, help="overrides --trials")
@@ -413,24 +427,42 @@ def _parser() -> argparse.ArgumentParser:
     t2.add_argument("--seed", type=int, default=0, help="the table's seed")
     t2.add_argument("--workers", type=int, default=1, help="worker processes (a process pool)")
     t2.add_argument("--out", default=None, help="write every trial as JSON, the table, a figure")
-    t2.add_argument("--objects", nargs="+", default=None, help="catalogue objects (default: the "
-                    "paper's four); planning-only scenes beyond the paper are then left out")
+    t2.add_argument(
+        "--objects",
+        nargs="+",
+        default=None,
+        help="catalogue objects (default: the "
+        "paper's four); planning-only scenes beyond the paper are then left out",
+    )
     t2.add_argument("--planners", nargs="+", default=None, help="default: ffg_rrt ts_rrt cbirrt")
     t2.add_argument("--controllers", nargs="+", default=None, help="default: ibvs ssvs mpc")
-    t2.add_argument("--no-hard-scenes", action="store_true",
-                    help="leave out the narrow-passage and cluttered-shelf planning scenes")
+    t2.add_argument(
+        "--no-hard-scenes",
+        action="store_true",
+        help="leave out the narrow-passage and cluttered-shelf planning scenes",
+    )
     t2.set_defaults(func=_table2)
     pop = bench_sub.add_parser(
-        "population", parents=[verbose],
+        "population",
+        parents=[verbose],
         help="the closed loop over many hard starts, success by the simulator's ground truth",
     )
     pop.add_argument("--starts", type=int, default=160, help="number of bags (default 160)")
     pop.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     pop.add_argument("--first", type=int, default=0, help="offset of the seeds (default 0)")
-    pop.add_argument("--controller", default="mpc",
-                     help="mpc, ibvs, ssvs, raise or a registered name (default mpc)")
-    pop.add_argument("--option", type=_option, action="append", default=[], metavar="KEY=VALUE",
-                     help="a controller option, e.g. horizon=5 (repeatable; JSON values)")
+    pop.add_argument(
+        "--controller",
+        default="mpc",
+        help="mpc, ibvs, ssvs, raise or a registered name (default mpc)",
+    )
+    pop.add_argument(
+        "--option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a controller option, e.g. horizon=5 (repeatable; JSON values)",
+    )
     pop.add_argument("--out", default=None, help="write every run and the summary as JSON")
     pop.set_defaults(func=_population)
     return parser

@@ -5,7 +5,8 @@ estimate ``Ĵ_t`` (3 n_x, 12) of eq4/eq41 and the next ``h`` waypoints of the pl
 ``G`` (h, n_x, 3) to the arm command ``u_t`` (12,) of eq4.  This module sits below every
 controller: :class:`~soibag.mpc.ShapeMPC` (eq42–eq45) and the Table 2 baselines
 :class:`~soibag.servo.IBVSController` and :class:`~soibag.servo.SSVSController` all
-implement :class:`ShapeController` and return :class:`MPCSolution`, and none of them
+implement :class:`ShapeController` (the MPC returns :class:`MPCSolution`, the servo laws
+their own :class:`~soibag.servo.ServoSolution`), and none of them
 imports another.
 
 The pipeline looks controllers up by name in a registry that users can add to::
@@ -35,11 +36,14 @@ from soibag._format import summary_repr
 from soibag._validate import check_array, check_finite_scalar, check_int
 
 __all__ = [
+    "CONTROLLER_MEMBERS",
     "DEFAULT_U_MAX",
+    "ControllerSolution",
     "MPCSolution",
     "ShapeController",
     "as_command_bound",
     "available_controllers",
+    "check_controller",
     "make_controller",
     "register_controller",
     "target_window",
@@ -129,16 +133,61 @@ class MPCSolution:
     __repr__ = summary_repr
 
 
+class ControllerSolution(Protocol):
+    """What every controller's ``solve`` returns (:class:`MPCSolution`, the servo laws'
+    :class:`~soibag.servo.ServoSolution`, a user's own type with these attributes).
+
+    Attributes
+    ----------
+    u : ndarray, shape (12,)
+        The command to apply now, m and rad per control period.
+    status : str
+        The solver's status (``"optimal"``, ``"closed_form"``, ...).
+    """
+
+    @property
+    def u(self) -> FloatArray:
+        """The command to apply now, shape (12,)."""
+        ...
+
+    @property
+    def status(self) -> str:
+        """The solver's status."""
+        ...
+
+
 @runtime_checkable
 class ShapeController(Protocol):
     """Anything that turns the rim, the Jacobian and the next waypoints into a command.
 
-    Implementations may also carry an integer ``horizon`` attribute: the number of
-    waypoints ``h`` they want in ``targets`` (callers fall back to their own default when
-    it is missing), and a ``reset()`` method that forgets any warm start.
+    The closed loop (:class:`soibag.loop.BaggingController`) uses exactly these members
+    and refuses, when it is built, a controller that lacks one.
+
+    Attributes
+    ----------
+    horizon : int
+        The number of waypoints ``h`` ≥ 1 it wants in ``targets``.
+    follows_path : bool
+        True for a controller that follows the planned path ``G`` (our supervisor
+        paces targets along it); False for a servo law driven to static goals (the
+        servo supervisor hands it ``x†``, then ``x*``).
     """
 
-    def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> MPCSolution:
+    @property
+    def horizon(self) -> int:
+        """Targets per solve."""
+        ...
+
+    @property
+    def follows_path(self) -> bool:
+        """Whether the controller follows ``G`` (else static goals)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget any warm start (called after each (re-)plan)."""
+        ...
+
+    def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> ControllerSolution:
         """Compute the command for this control period.
 
         Parameters
@@ -153,9 +202,43 @@ class ShapeController(Protocol):
 
         Returns
         -------
-        MPCSolution
+        ControllerSolution
         """
         ...
+
+
+#: The members of :class:`ShapeController`, what the loop uses of a controller.
+CONTROLLER_MEMBERS: tuple[str, ...] = ("solve", "reset", "horizon", "follows_path")
+
+
+def check_controller(ctrl: object) -> None:
+    """Refuse an object that does not implement :class:`ShapeController`.
+
+    Parameters
+    ----------
+    ctrl : object
+        A controller.
+
+    Raises
+    ------
+    TypeError
+        A member of :data:`CONTROLLER_MEMBERS` is missing (the message names each), not
+        callable, or of the wrong type (``horizon`` an int ≥ 1, ``follows_path`` a bool).
+    """
+    missing = [m for m in CONTROLLER_MEMBERS if not hasattr(ctrl, m)]
+    if missing:
+        raise TypeError(
+            f"controller {type(ctrl).__name__} does not implement the ShapeController "
+            f"protocol: missing {', '.join(missing)}"
+        )
+    for m in ("solve", "reset"):
+        if not callable(getattr(ctrl, m)):
+            raise TypeError(f"controller {type(ctrl).__name__}: {m} must be callable")
+    h = getattr(ctrl, "horizon")  # noqa: B009 - ctrl is any object here
+    if isinstance(h, bool) or not isinstance(h, int) or h < 1:
+        raise TypeError(f"controller {type(ctrl).__name__}: horizon must be an int >= 1, got {h!r}")
+    if not isinstance(getattr(ctrl, "follows_path"), bool):  # noqa: B009
+        raise TypeError(f"controller {type(ctrl).__name__}: follows_path must be a bool")
 
 
 #: Built-in controllers, name -> "module:attribute" (resolved on use, never at import).
@@ -283,12 +366,11 @@ def make_controller(name: str, n_x: int, **options: Any) -> ShapeController:
         )
     n_x = check_int(n_x, "n_x", minimum=3)
     controller = _resolve(name)(n_x, **options)
-    if not isinstance(controller, ShapeController):
-        raise TypeError(
-            f"controller {name!r} factory returned {type(controller).__name__}, "
-            "which has no solve(x, J, targets) method"
-        )
-    return controller
+    try:
+        check_controller(controller)
+    except TypeError as exc:
+        raise TypeError(f"controller {name!r} factory returned: {exc}") from None
+    return controller  # type: ignore[no-any-return]
 
 
 def target_window(waypoints: ArrayLike, index: int, horizon: int) -> FloatArray:

@@ -59,6 +59,7 @@ logger = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
+
 class Lambdas(NamedTuple):
     """The three bounds of C1–C3 as one named set (eq23, eq22, eq26).
 

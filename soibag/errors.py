@@ -10,6 +10,7 @@ from __future__ import annotations
 
 __all__ = [
     "CameraError",
+    "ControlFault",
     "InfeasibleError",
     "PlanningFailed",
     "RobotAlarm",
@@ -32,6 +33,30 @@ __all__ = [
 
 class SoibagError(Exception):
     """Base class of every exception raised by soibag on purpose."""
+
+
+class ControlFault(SoibagError, RuntimeError):
+    """The closed loop cannot compute a safe command; the arms must be stopped.
+
+    Raised by :meth:`soibag.loop.BaggingController.step` on bad data (a lost track, NaN,
+    a wrong shape) or a failed plan, instead of returning a command.
+
+    Parameters
+    ----------
+    reason : str
+        What went wrong, for the report.
+    kind : {"fault", "lost_track", "plan_failed"}, optional
+        The run's outcome this fault makes (:class:`soibag.loop.Outcome`'s value).
+    """
+
+    KINDS = ("fault", "lost_track", "plan_failed")
+
+    def __init__(self, reason: str, *, kind: str = "fault") -> None:
+        super().__init__(reason)
+        if kind not in self.KINDS:
+            raise ValueError(f"kind must be one of {', '.join(self.KINDS)}, got {kind!r}")
+        self.reason = reason
+        self.kind = kind
 
 
 class InfeasibleError(SoibagError, ValueError):

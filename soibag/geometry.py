@@ -7,6 +7,8 @@ The one public home of the geometry that several modules use:
   :meth:`Ellipse3D.equal_arc_keypoints`) that both the projection onto the stable manifold
   and the planner's on-manifold interpolation use;
 * :func:`ellipse_perimeter` — ``4·a·E(1 − b²/a²)``;
+* polygon helpers in the horizontal plane: :func:`points_in_polygon`,
+  :func:`polygon_distance`, :func:`signed_clearance`, :func:`encircle_placement`;
 * ring and point-set helpers: :func:`ring_length`, :func:`winding_normal`,
   :func:`spacing_cv`, :func:`nearest_both` (the Chamfer pairings), :func:`cross3`,
   :func:`cross_rows`, :func:`dot_rows`, :data:`COLLINEAR_RTOL`;
@@ -51,9 +53,12 @@ __all__ = [
     "cross_rows",
     "dot_rows",
     "ellipse_perimeter",
+    "encircle_placement",
     "nearest_both",
     "points_in_polygon",
+    "polygon_distance",
     "ring_length",
+    "signed_clearance",
     "spacing_cv",
     "winding_normal",
 ]
@@ -249,10 +254,7 @@ def spacing_cv(x: ArrayLike, *, check: bool = True) -> float:
     return float(np.sqrt(float(dev @ dev) / e.size)) / m
 
 
-
-def points_in_polygon(
-    points: ArrayLike, polygon: ArrayLike, *, check: bool = True
-) -> BoolArray:
+def points_in_polygon(points: ArrayLike, polygon: ArrayLike, *, check: bool = True) -> BoolArray:
     """Which 2-D points lie inside a closed polygon (even–odd rule).
 
     Parameters
@@ -294,6 +296,177 @@ def points_in_polygon(
     crossings = straddle & (p[:, None, 0] < x_cross)
     inside: BoolArray = (np.count_nonzero(crossings, axis=1) % 2) == 1
     return inside
+
+
+def _edge_distances(p: FloatArray, a: FloatArray) -> FloatArray:
+    """Distance of each point of ``p`` (N, 2) to the nearest edge of polygon ``a`` (M, 2)."""
+    ab = np.roll(a, -1, axis=0) - a
+    den = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
+    rel = p[:, None] - a[None]  # (N, M, 2): memory N × M, once
+    t = np.clip(np.einsum("nmk,mk->nm", rel, ab) / den, 0.0, 1.0)
+    rel -= t[..., None] * ab[None]
+    out: FloatArray = np.sqrt(np.min(np.einsum("nmk,nmk->nm", rel, rel), axis=1))
+    return out
+
+
+def _polygon_args(points: ArrayLike, polygon: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    p = np.asarray(points, dtype=np.float64)
+    q = np.asarray(polygon, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 1:
+        raise ValueError(f"points must have shape (N, 2) with N >= 1, got {p.shape}")
+    if q.ndim != 2 or q.shape[1] != 2 or q.shape[0] < 3:
+        raise ValueError(f"polygon must have shape (M, 2) with M >= 3, got {q.shape}")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        raise ValueError("points and polygon must be finite")
+    return p, q
+
+
+def polygon_distance(points: ArrayLike, polygon: ArrayLike, *, check: bool = True) -> float:
+    """Smallest distance from 2-D points to the edges of a closed polygon.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 2)
+        Query points, N ≥ 1.
+    polygon : array_like, shape (M, 2)
+        Polygon vertices in order (closed implicitly), M ≥ 3.
+    check : bool, optional
+        Validate both (``False``: finite float arrays of those shapes).
+
+    Returns
+    -------
+    float
+        ``min_i min_e dist(p_i, e)`` over the polygon's edges ``e`` (same units).
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, too few points or vertices, or non-finite values.
+    """
+    p, q = _polygon_args(points, polygon) if check else (np.asarray(points), np.asarray(polygon))
+    return float(np.min(_edge_distances(p, q)))
+
+
+def signed_clearance(points: ArrayLike, polygon: ArrayLike, *, check: bool = True) -> float:
+    """Smallest signed distance of 2-D points inside a closed polygon.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 2)
+        Query points (the object's bottom outline), m, N ≥ 1.
+    polygon : array_like, shape (M, 2)
+        Polygon vertices in order (the rim's horizontal projection), M ≥ 3, m.
+    check : bool, optional
+        Validate both (``False``: finite float arrays of those shapes).
+
+    Returns
+    -------
+    float
+        ``min_i s_i`` with ``s_i`` the distance of point ``i`` to the polygon's edges,
+        positive inside and negative outside (:func:`points_in_polygon`), m.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, too few points or vertices, or non-finite values.
+    """
+    p, q = _polygon_args(points, polygon) if check else (np.asarray(points), np.asarray(polygon))
+    d = _edge_distances(p, q)
+    return float(np.min(np.where(points_in_polygon(p, q, check=False), d, -d)))
+
+
+def encircle_placement(
+    ring: ArrayLike,
+    outline: ArrayLike,
+    *,
+    max_shift: float = 0.05,
+    max_angle: float = 0.5,
+    initial_step: float = 0.02,
+    tol: float = 5e-4,
+    max_iter: int = 200,
+) -> tuple[FloatArray, float, float]:
+    """The planar rigid motion of a rim that best encircles an outline (most clearance).
+
+    Pattern search over a horizontal shift ``t`` and a rotation ``θ`` about the ring's
+    centroid ``c`` of ``max_θ,t  signed_clearance(outline, R(θ)(ring − c) + c + t)``: where
+    the rim, keeping the shape it actually holds, would leave the outline's vertices
+    farthest inside it.  The held rim cannot take every shape (two grasps leave it a
+    lens, not ``x†``'s ellipse), and centring that lens on the outline's centroid — what a
+    least-squares match to a centred ``x†`` does — can leave a pointed outline's vertex on
+    the rim.
+
+    Parameters
+    ----------
+    ring : array_like, shape (n_x, 2)
+        The rim's horizontal projection, m, n_x ≥ 3.
+    outline : array_like, shape (m, 2)
+        The object's bottom vertices, m.
+    max_shift : float, optional
+        Largest shift per axis, m (> 0).
+    max_angle : float, optional
+        Largest rotation, rad (≥ 0; 0 searches shifts only).
+    initial_step : float, optional
+        The search's first step, m (a rotation step is this over 0.1 m, in rad).
+    tol : float, optional
+        The search stops when its step is below this (m; rad scaled by 0.1 m).
+    max_iter : int, optional
+        Iteration budget.
+
+    Returns
+    -------
+    shift : ndarray, shape (2,)
+        ``t``, m.
+    angle : float
+        ``θ``, rad.
+    clearance : float
+        The signed clearance there, m (never less than at ``t = 0, θ = 0``).
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, non-finite values, or a non-positive bound, step or budget.
+    """
+    x = np.asarray(ring, dtype=np.float64)
+    v = np.asarray(outline, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 2 or x.shape[0] < 3 or not np.all(np.isfinite(x)):
+        raise ValueError(f"ring must be finite with shape (n_x, 2), n_x >= 3, got {x.shape}")
+    if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < 1 or not np.all(np.isfinite(v)):
+        raise ValueError(f"outline must be finite with shape (m, 2), got {v.shape}")
+    max_shift = check_positive(max_shift, "max_shift")
+    max_angle = check_positive(max_angle, "max_angle", allow_zero=True)
+    step = check_positive(initial_step, "initial_step")
+    tol = check_positive(tol, "tol")
+    max_iter = check_int(max_iter, "max_iter", minimum=1)
+    c = x.mean(axis=0)
+    scale = np.array([1.0, 1.0, 0.1])  # a rotation step of 0.1 rad moves the rim ~1 cm
+    lim = np.array([max_shift, max_shift, max_angle])
+
+    def value(q: FloatArray) -> float:
+        cs, sn = math.cos(q[2]), math.sin(q[2])
+        rot = np.array([[cs, -sn], [sn, cs]])
+        return signed_clearance(v, (x - c) @ rot.T + c + q[:2], check=False)
+
+    q = np.zeros(3)
+    best = value(q)
+    for _ in range(max_iter):
+        if step < tol:
+            break
+        moved = False
+        for axis in range(3):
+            if lim[axis] == 0.0:
+                continue
+            for sign in (1.0, -1.0):
+                trial = q.copy()
+                trial[axis] = np.clip(
+                    trial[axis] + sign * step / scale[axis], -lim[axis], lim[axis]
+                )
+                val = value(trial)
+                if val > best + 1e-12:
+                    q, best, moved = trial, val, True
+        if not moved:
+            step *= 0.5
+    return q[:2].copy(), float(q[2]), best
+
 
 # -- ellipses ---------------------------------------------------------------------------------
 
@@ -692,7 +865,6 @@ def _foot_newton(
         if iters > 1 and float(np.abs(step).max()) < 1e-13:
             break
     return t
-
 
 
 def nearest_both(

@@ -719,6 +719,9 @@ class ShapeMPC:
         """The settings (read-only: the fast backend's tables are derived from them)."""
         return self._config
 
+    #: The MPC follows the planned path ``G`` (the loop paces its targets along it).
+    follows_path: bool = True
+
     @property
     def horizon(self) -> int:
         """``h``, the number of waypoints :meth:`solve` expects."""

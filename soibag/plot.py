@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from soibag.benchmarks.table2 import Table2
-    from soibag.pipeline import BaggingReport
+    from soibag.loop import BaggingReport
 
 __all__ = [
     "plot_bagging_run",
@@ -97,9 +97,7 @@ def _axes_3d(fig: Figure, spec: Any = 111) -> Any:
 
 def _box_faces(center: FloatArray, size: FloatArray, rotation: FloatArray) -> FloatArray:
     """The six faces (6, 4, 3) of a box, world coordinates (same unit as the input)."""
-    corners = np.array(
-        [[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]
-    )
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
     world = (corners * size) @ rotation.T + center
     quads = [
         [0, 1, 3, 2],
@@ -216,8 +214,14 @@ def plot_estimate(
     spec = fig.add_gridspec(1, 2)
     everything = np.vstack([pc, qc, cc])
     ax = _axes_3d(fig, spec[0, 0])
-    ax.scatter(*pc.T, s=1.5, color="tab:blue", alpha=0.35, depthshade=False,
-               label=f"raw cloud P_t ({len(p)} pts shown)")
+    ax.scatter(
+        *pc.T,
+        s=1.5,
+        color="tab:blue",
+        alpha=0.35,
+        depthshade=False,
+        label=f"raw cloud P_t ({len(p)} pts shown)",
+    )
     ring = _closed(qc)
     ax.plot(*ring.T, "-", color="tab:red", lw=1.0)
     ax.scatter(*qc.T, s=14, color="tab:red", depthshade=False, label=f"GMM nodes Q_t ({len(q)})")
@@ -231,8 +235,9 @@ def plot_estimate(
     ax2 = _axes_3d(fig, spec[0, 1])
     ax2.scatter(*qc.T, s=14, color="black", depthshade=False, label="Q_t")
     ax2.plot(*_closed(cc).T, "-", color="tab:red", lw=1.6, label="ProjectStableConfig ellipse")
-    ax2.scatter(*sc.T, s=10, marker="^", color="tab:red", depthshade=False,
-                label="stable keypoints")
+    ax2.scatter(
+        *sc.T, s=10, marker="^", color="tab:red", depthshade=False, label="stable keypoints"
+    )
     ratio = float(getattr(projection, "perimeter_ratio", np.nan))
     cost = float(getattr(projection, "cost", np.nan))
     ax2.set_title(
@@ -290,14 +295,21 @@ def plot_bagging_sois(
         ax.plot(xd[:, 0], xd[:, 1], "o", color="tab:red", ms=4, label="x† keypoints")
         inward = soi.ellipse.center * _CM - xd[0]
         inward = inward / max(float(np.linalg.norm(inward)), 1e-12)
-        ax.annotate("1", xd[0], textcoords="offset points", xytext=tuple(9.0 * inward),
-                    fontsize=8, ha="center", va="center")
+        ax.annotate(
+            "1",
+            xd[0],
+            textcoords="offset points",
+            xytext=tuple(9.0 * inward),
+            fontsize=8,
+            ha="center",
+            va="center",
+        )
         ax.plot(*(soi.ellipse.center * _CM), "s", color="tab:red", ms=5, label="ellipse centre")
-        ax.plot(*(v.mean(axis=0)), "s", color="tab:blue", mfc="none", ms=8,
-                label="centroid of V")
+        ax.plot(*(v.mean(axis=0)), "s", color="tab:blue", mfc="none", ms=8, label="centroid of V")
         ax.set_aspect("equal")
-        ax.set_title(f"{obj.name}\nc1={soi.c1:.3f}  c2={soi.c2 * _CM:.3f} cm  c3={soi.c3:.1e}",
-                     fontsize=9)
+        ax.set_title(
+            f"{obj.name}\nc1={soi.c1:.3f}  c2={soi.c2 * _CM:.3f} cm  c3={soi.c3:.1e}", fontsize=9
+        )
         ax.set_xlabel("x in F_m (cm)")
         ax.set_ylabel("y in F_m (cm)")
         ax.grid(alpha=0.3)
@@ -538,8 +550,9 @@ def plot_tracking_frame(
         vis, hide = front & ~hid, front & hid
         ax.plot(uv[vis, 0], uv[vis, 1], "o", ms=4, color=color, label="tracked nodes")
         if hide.any():
-            ax.plot(uv[hide, 0], uv[hide, 1], "o", ms=5, mfc="none", color=color,
-                    label="hidden nodes")
+            ax.plot(
+                uv[hide, 0], uv[hide, 1], "o", ms=5, mfc="none", color=color, label="hidden nodes"
+            )
         if front[0]:
             ax.plot(*uv[0], "s", ms=6, color="black", label="node 0")
         ax.set_xlim(extent[0], extent[1])
@@ -555,9 +568,15 @@ def plot_tracking_frame(
     ax = axes[1]
     depth = np.where(frame.depth > 0, frame.depth, np.nan)[v0:v1, u0:u1].astype(np.float64)
     finite = depth[np.isfinite(depth)]
-    lo_d, hi_d = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
-    im = ax.imshow(depth, extent=extent, cmap="viridis", vmin=lo_d, vmax=max(hi_d, lo_d + 1e-3),
-                   interpolation="nearest")
+    lo_d, hi_d = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
+    im = ax.imshow(
+        depth,
+        extent=extent,
+        cmap="viridis",
+        vmin=lo_d,
+        vmax=max(hi_d, lo_d + 1e-3),
+        interpolation="nearest",
+    )
     fig.colorbar(im, ax=ax, shrink=0.85, label="depth (m)")
     nodes_on(ax, "tab:red")
     ax.set_title("depth image (m) and tracked nodes", fontsize=10)
@@ -573,8 +592,9 @@ def plot_tracking_frame(
     ax.plot(*_closed(qc)[:, :2].T, "-", color="tab:red", lw=0.8)
     ax.plot(qc[~hid, 0], qc[~hid, 1], "o", ms=3.5, color="tab:red", label="tracked nodes")
     if hid.any():
-        ax.plot(qc[hid, 0], qc[hid, 1], "o", ms=4.5, mfc="none", color="tab:red",
-                label="hidden nodes")
+        ax.plot(
+            qc[hid, 0], qc[hid, 1], "o", ms=4.5, mfc="none", color="tab:red", label="hidden nodes"
+        )
     ax.plot(*qc[0, :2], "s", ms=6, color="black", label="node 0")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x, world (cm)")
@@ -611,7 +631,7 @@ def plot_bagging_run(
     -------
     matplotlib.figure.Figure
     """
-    from soibag.pipeline import BaggingReport, RunRecorder
+    from soibag.loop import BaggingReport, RunRecorder
 
     rep = report if isinstance(report, BaggingReport) else RunRecorder.replay(report)
     if snapshots < 2:
@@ -713,10 +733,16 @@ def plot_table2(table: Table2) -> Figure:
 
     if not isinstance(table, Table2):
         raise TypeError(f"table must be a Table2, got {type(table).__name__}")
-    planners = [("ffg_rrt", "FFG-RRT", "ffg_rrt"), ("ts_rrt", "TS-RRT", "ts_rrt"),
-                ("cbirrt", "CBiRRT (ours)", "ours")]
-    controllers = [("ibvs", "IBVS", "ibvs"), ("ssvs", "SSVS", "ssvs"),
-                   ("mpc", "MPC (ours)", "ours")]
+    planners = [
+        ("ffg_rrt", "FFG-RRT", "ffg_rrt"),
+        ("ts_rrt", "TS-RRT", "ts_rrt"),
+        ("cbirrt", "CBiRRT (ours)", "ours"),
+    ]
+    controllers = [
+        ("ibvs", "IBVS", "ibvs"),
+        ("ssvs", "SSVS", "ssvs"),
+        ("mpc", "MPC (ours)", "ours"),
+    ]
     colours = ["#8c8c8c", "#e69f00", "#0072b2"]
     fig = _figure(2, (12.0, 4.8))
     panels = (
@@ -748,11 +774,26 @@ def plot_table2(table: Table2) -> Figure:
             if not xs:
                 continue
             drawn = True
-            ax.bar(xs, rates, width * 0.9, color=colours[j], label=label,
-                   yerr=[lo_err, hi_err], capsize=2, error_kw={"lw": 0.8})
+            ax.bar(
+                xs,
+                rates,
+                width * 0.9,
+                color=colours[j],
+                label=label,
+                yerr=[lo_err, hi_err],
+                capsize=2,
+                error_kw={"lw": 0.8},
+            )
             if paper_x:
-                ax.plot(paper_x, paper_rate, "D", mfc="none", mec="black", ms=5,
-                        label="paper" if j == 0 else None)
+                ax.plot(
+                    paper_x,
+                    paper_rate,
+                    "D",
+                    mfc="none",
+                    mec="black",
+                    ms=5,
+                    label="paper" if j == 0 else None,
+                )
         ax.set_xticks(range(len(names)))
         ax.set_xticklabels([n.replace("_", " ") for n in names], rotation=25, ha="right")
         ax.set_ylim(0.0, 1.12)
@@ -764,6 +805,7 @@ def plot_table2(table: Table2) -> Figure:
             ax.axvline(edge, color="black", lw=0.8, ls=":")
             ax.text(edge + 0.05, 1.06, "beyond the paper", fontsize=8, va="center")
         if drawn:
-            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, frameon=False,
-                      fontsize=8)
+            ax.legend(
+                loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, frameon=False, fontsize=8
+            )
     return fig

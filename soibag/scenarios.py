@@ -272,8 +272,9 @@ def planning_cases(n_x: int = N_X) -> list[PlanningCase]:
     cat = catalogue()
     cases: list[PlanningCase] = []
 
-    def make_start(bottom: FloatArray, x_dagger: FloatArray, scene: Scene, fixed: bool
-                   ) -> Callable[[int], FloatArray]:
+    def make_start(
+        bottom: FloatArray, x_dagger: FloatArray, scene: Scene, fixed: bool
+    ) -> Callable[[int], FloatArray]:
         def start(seed: int) -> FloatArray:
             rng = np.random.default_rng(1000 + seed)
             for _ in range(100):
@@ -284,8 +285,14 @@ def planning_cases(n_x: int = N_X) -> list[PlanningCase]:
                     dist = float(rng.uniform(0.04, 0.10))
                     offset = dist * np.array([math.cos(ang), math.sin(ang), 0.0])
                     drop = float(rng.uniform(0.10, 0.15))
-                x0 = initial_rim(bottom, PERIMETER, n_x, drop=drop, offset=offset,
-                                 ratio=float(rng.uniform(0.8, 1.0)))
+                x0 = initial_rim(
+                    bottom,
+                    PERIMETER,
+                    n_x,
+                    drop=drop,
+                    offset=offset,
+                    ratio=float(rng.uniform(0.8, 1.0)),
+                )
                 x0 = align_ring(x0, x_dagger)
                 if scene.rim_clear(x0):
                     return x0
@@ -298,14 +305,28 @@ def planning_cases(n_x: int = N_X) -> list[PlanningCase]:
         soi = bagging_soi(obj.bottom_vertices(), PERIMETER, n_x)
         scene = Scene(obj)
         bottom = np.array([*obj.centroid[:2], obj.bottom_height])
-        cases.append(PlanningCase(name, scene, soi.x_dagger, soi.x_star,
-                                  make_start(bottom, soi.x_dagger, scene, False)))
+        cases.append(
+            PlanningCase(
+                name,
+                scene,
+                soi.x_dagger,
+                soi.x_star,
+                make_start(bottom, soi.x_dagger, scene, False),
+            )
+        )
     obj = cat["coffee_box"]
     soi = bagging_soi(obj.bottom_vertices(), PERIMETER, n_x)
     scene = Scene(obj, [OBSTACLE])
     bottom = np.array([*obj.centroid[:2], obj.bottom_height])
-    cases.append(PlanningCase("coffee_box+obstacle", scene, soi.x_dagger, soi.x_star,
-                              make_start(bottom, soi.x_dagger, scene, True)))
+    cases.append(
+        PlanningCase(
+            "coffee_box+obstacle",
+            scene,
+            soi.x_dagger,
+            soi.x_star,
+            make_start(bottom, soi.x_dagger, scene, True),
+        )
+    )
     return cases
 
 
@@ -446,14 +467,19 @@ def hard_planning_cases(n_x: int = N_X) -> list[PlanningCase]:
         soi = bagging_soi(obj.bottom_vertices(), PERIMETER, n_x)
         scene = Scene(obj, boxes)
         bottom = np.array([*obj.centroid[:2], obj.bottom_height])
-        cases.append(PlanningCase(name, scene, soi.x_dagger, soi.x_star,
-                                  _seeded_start(bottom, soi.x_dagger, scene, n_x, draw, salt)))
+        cases.append(
+            PlanningCase(
+                name,
+                scene,
+                soi.x_dagger,
+                soi.x_star,
+                _seeded_start(bottom, soi.x_dagger, scene, n_x, draw, salt),
+            )
+        )
     return cases
 
 
-def straight_path_clear(
-    case: PlanningCase, seed: int, config: PlannerConfig | None = None
-) -> bool:
+def straight_path_clear(case: PlanningCase, seed: int, config: PlannerConfig | None = None) -> bool:
     """Whether the straight deformation ``x0 → x† → x*`` of trial ``seed`` is collision-free.
 
     Where it is, the first goal-directed extension of any of the planners reaches the goal
@@ -493,8 +519,9 @@ def straight_path_clear(
     x0 = case.start(seed)
     space = RimSpace(PERIMETER, case.scene, config)
     shift, rev = ring_alignment(case.x_dagger, x0)
-    ends = [x0] + [np.roll(x[::-1] if rev else x, -shift, axis=0)
-                   for x in (case.x_dagger, case.x_star)]
+    ends = [x0] + [
+        np.roll(x[::-1] if rev else x, -shift, axis=0) for x in (case.x_dagger, case.x_star)
+    ]
     nodes = [space.project(RimNode(x)) for x in ends]
     if any(q is None or not space.valid(q) for q in nodes):
         return False

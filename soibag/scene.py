@@ -57,6 +57,7 @@ _PLANE_TOL = 1e-9
 # Samples per segment of the signed-distance prefilter.
 _PREFILTER_SAMPLES = 5
 
+
 def segments_hit_triangles(
     q0: ArrayLike, q1: ArrayLike, a: ArrayLike, b: ArrayLike, c: ArrayLike
 ) -> BoolArray:
@@ -101,9 +102,7 @@ def _segments_hit_triangles(
     e2 = c - a
     pvec = cross_rows(d, e2)
     det = dot_rows(e1, pvec)
-    scale = (
-        np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-    )
+    scale = np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
     ok = np.abs(det) > _PARALLEL_RTOL * scale
     inv = np.zeros_like(det)
     inv[ok] = 1.0 / det[ok]
@@ -153,8 +152,12 @@ def _band_indices(n: int, with_band: bool) -> tuple[NDArray[np.intp], NDArray[np
         tri = np.zeros((0, 3), dtype=np.intp)
     else:
         seg = np.concatenate(
-            [np.stack([i, j], 1), np.stack([i, n + i], 1), np.stack([j, n + i], 1),
-             np.stack([n + i, n + j], 1)]
+            [
+                np.stack([i, j], 1),
+                np.stack([i, n + i], 1),
+                np.stack([j, n + i], 1),
+                np.stack([n + i, n + j], 1),
+            ]
         )
         tri = np.concatenate([np.stack([i, j, n + i], 1), np.stack([j, n + j, n + i], 1)])
     # shared by every caller through the cache: read-only
@@ -280,9 +283,7 @@ class Scene:
         cache["convex"] = convex
         if convex:
             cache["face_normals"] = np.asarray(mesh.face_normals, dtype=np.float64)
-            cache["face_offsets"] = np.einsum(
-                "ij,ij->i", cache["face_normals"], tri[:, 0]
-            )
+            cache["face_offsets"] = np.einsum("ij,ij->i", cache["face_normals"], tri[:, 0])
         # Analytic distance prefilter: usable when the object has an analytic shape; the
         # margin bounds how far outside that shape the mesh reaches (0 for inscribed meshes).
         analytic = obj.has_analytic_distance
@@ -326,9 +327,7 @@ class Scene:
         pts, seg_idx, tri_idx = self._band_points(r)
         return pts[seg_idx], pts[tri_idx]
 
-    def _band_points(
-        self, r: FloatArray
-    ) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp]]:
+    def _band_points(self, r: FloatArray) -> tuple[FloatArray, NDArray[np.intp], NDArray[np.intp]]:
         """The rim and (with a band) the lower rim stacked (n or 2n, 3), and the indices
         of the band's segments and triangles into them."""
         n = r.shape[0]
@@ -495,12 +494,13 @@ class Scene:
         if tidx.size:
             t = tri[tidx]
             edges: FloatArray = c["obj_edges"]
-            i, j = _aabb_overlap(
-                c["obj_edge_lo"], c["obj_edge_hi"], tri_lo[tidx], tri_hi[tidx]
-            )
-            if i.size and _segments_hit_triangles(
-                edges[i, 0], edges[i, 1], t[j, 0], t[j, 1], t[j, 2]
-            ).any():
+            i, j = _aabb_overlap(c["obj_edge_lo"], c["obj_edge_hi"], tri_lo[tidx], tri_hi[tidx])
+            if (
+                i.size
+                and _segments_hit_triangles(
+                    edges[i, 0], edges[i, 1], t[j, 0], t[j, 1], t[j, 2]
+                ).any()
+            ):
                 return True
         return False
 
@@ -575,8 +575,11 @@ class Scene:
             if tri.shape[0]:
                 e = edges[12 * k : 12 * k + 12]
                 i, j = _aabb_overlap(e.min(axis=1), e.max(axis=1), tri_lo, tri_hi)
-                if i.size and _segments_hit_triangles(
-                    e[i, 0], e[i, 1], tri[j, 0], tri[j, 1], tri[j, 2]
-                ).any():
+                if (
+                    i.size
+                    and _segments_hit_triangles(
+                        e[i, 0], e[i, 1], tri[j, 0], tri[j, 1], tri[j, 2]
+                    ).any()
+                ):
                     hits.append(int(k))
         return hits

@@ -20,7 +20,7 @@ direction of ``u`` when one entry saturates, where the MPC re-optimises the othe
 the bound).  SSVS also ignores the conditioning of ``Ĵ``: poorly observed directions move
 slowly and well observed ones fast.
 
-The returned :class:`~soibag.control.MPCSolution` has ``u_seq`` of shape ``(h, 12)`` with
+The returned :class:`ServoSolution` has ``u_seq`` of shape ``(h, 12)`` with
 ``u`` in row 0 and zeros after it (the law plans one step), ``predicted`` the one-step
 prediction ``x_t + Ĵ u`` repeated over the ``h`` rows, ``cost`` ``‖x_t + Ĵ u −
 targets[0]‖²`` (m²), ``status="closed_form"`` and ``iterations=0``.
@@ -30,26 +30,64 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 
+from soibag._format import summary_repr
 from soibag._validate import check_array, check_int, check_positive, check_ring
-from soibag.control import DEFAULT_U_MAX, MPCSolution, as_command_bound
+from soibag.control import DEFAULT_U_MAX, as_command_bound
 
-__all__ = ["IBVSController", "SSVSController"]
+__all__ = ["IBVSController", "SSVSController", "ServoSolution"]
 
 FloatArray = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True, eq=False, repr=False)
+class ServoSolution:
+    """One solve of a servo law.
+
+    Attributes
+    ----------
+    u : ndarray, shape (12,)
+        The saturated command, m and rad per control period.
+    u_seq : ndarray, shape (h, 12)
+        ``u`` in row 0, zeros after it (the law plans one step).
+    predicted : ndarray, shape (h, n_x, 3)
+        The one-step prediction ``x_t + Ĵ u`` repeated over the ``h`` rows, m.
+    cost : float
+        ``‖x_t + Ĵ u − targets[0]‖²``, m².
+    status : str
+        ``"closed_form"``.
+    solve_time_s : float
+        Wall-clock time of the solve, s.
+    iterations : int
+        0 (nothing iterative).
+    success : bool
+        True.
+    """
+
+    u: FloatArray
+    u_seq: FloatArray
+    predicted: FloatArray
+    cost: float
+    status: str
+    solve_time_s: float
+    iterations: int = 0
+    success: bool = True
+
+    __repr__ = summary_repr
+
+
 class _OneStepServo:
     """Validation, saturation and the returned solution shared by the two laws."""
 
-    #: These laws servo to a static goal, not along ``G``: the pipeline hands them ``x†``
-    #: then ``x*`` (``soibag.pipeline.BaggingController`` reads this attribute).
+    #: These laws servo to a static goal, not along ``G``: the loop's servo supervisor
+    #: hands them ``x†``, then ``x*`` (:class:`soibag.control.ShapeController`).
     follows_path: bool = False
 
     def __init__(self, n_x: int, gain: float, u_max: float | ArrayLike, horizon: int) -> None:
@@ -62,9 +100,9 @@ class _OneStepServo:
         raise NotImplementedError
 
     def reset(self) -> None:
-        """Nothing to forget: the laws have no state (kept for the pipeline's sake)."""
+        """Nothing to forget: the laws have no state (the protocol's member)."""
 
-    def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> MPCSolution:
+    def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> ServoSolution:
         """The saturated command toward ``targets[0]``.
 
         Parameters
@@ -78,7 +116,7 @@ class _OneStepServo:
 
         Returns
         -------
-        MPCSolution
+        ServoSolution
             See the module notes for what each field holds.
 
         Raises
@@ -99,7 +137,7 @@ class _OneStepServo:
         u_seq[0] = u
         x1 = xr.reshape(-1) + Jm @ u
         r = x1 - T[0].reshape(-1)
-        return MPCSolution(
+        return ServoSolution(
             u=u,
             u_seq=u_seq,
             predicted=np.broadcast_to(x1.reshape(self.n_x, 3), (h, self.n_x, 3)).copy(),

@@ -131,7 +131,7 @@ def test_the_simulator_states_where_its_grippers_hold_the_rim() -> None:
 
     obj = catalogue()["coffee_box"]
     sim = BagRimSim(**bagging_start(obj, 1000))
-    cfg = LoopConfig(held_points=sim.held_offsets())
+    cfg = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
     bc = BaggingController(BaggingTask(obj, 0.68), config=cfg)
     for u in ([0, 0, 0.005, 0.03, 0, 0, 0, 0, 0.005, 0, -0.03, 0.02],
               [0.004, 0, 0, 0, 0.03, 0, -0.004, 0, 0, 0.02, 0, 0]):

@@ -25,8 +25,8 @@ from numpy.typing import ArrayLike, NDArray
 from soibag._format import summary_repr
 from soibag.benchmarks.report import format_table
 from soibag.control import MPCSolution
+from soibag.loop import BaggingTask, GuardConfig, LoopConfig, judge_bagging, run_bagging
 from soibag.objects import BaggableObject, catalogue
-from soibag.pipeline import BaggingTask, LoopConfig, judge_bagging, run_bagging
 from soibag.scenarios import PAPER_OBJECTS, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -62,10 +62,14 @@ class StraightRaise:
     """
 
     horizon = 10_000
+    follows_path = True
 
     def __init__(self, n_x: int, *, speed: float = 0.005) -> None:
         self.n_x = n_x
         self.speed = speed
+
+    def reset(self) -> None:
+        """Nothing to forget."""
 
     def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> MPCSolution:
         """Lift both arms toward the goal's mean height.
@@ -182,7 +186,7 @@ def closed_loop_trial(
     opts = dict(controller_options or {})
     ctrl: Any = StraightRaise(32, **opts) if controller == "raise" else controller
     # the loop is told the grippers' geometry, as a user states theirs
-    config = LoopConfig(held_points=sim.held_offsets())
+    config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
     rep = run_bagging(
         sim,
         camera,

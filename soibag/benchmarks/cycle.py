@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from soibag.benchmarks.report import format_table
+from soibag.loop import BaggingReport, BaggingTask, GuardConfig, LoopConfig, run_bagging
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingReport, BaggingTask, LoopConfig, run_bagging
 from soibag.scenarios import PAPER_OBJECTS, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -37,7 +37,9 @@ def _run(name: str, seed: int, backend: str) -> BaggingReport:
         BaggingTask(obj, 0.68),
         controller="mpc",
         controller_options={"backend": backend},
-        config=LoopConfig(held_points=sim.held_offsets()),  # as closed_loop_trial
+        config=LoopConfig(
+            guards=GuardConfig(held_points=sim.held_offsets())
+        ),  # as closed_loop_trial
         rng=seed,
     )
 
@@ -83,16 +85,29 @@ def run(quick: bool = False) -> str:
             medians.append(fast.timings["cycle"] * 1e3)
             p95s.append(fast.timings_p95["cycle"] * 1e3)
             ratio = ref.timings["cycle"] / fast.timings["cycle"]
-            rows.append([name, "", "ratio cvxpy/fast", "", "", "", "", "", f"{ratio:.1f}",
-                         "", "", ""])
+            rows.append(
+                [name, "", "ratio cvxpy/fast", "", "", "", "", "", f"{ratio:.1f}", "", "", ""]
+            )
     head = (
         "full cycle per frame (median ms of each run; p95 of its cycle; budget 8 ms = one "
         "CR5 feedback period); render/sim: the simulated camera and plant, not part of the "
         "cycle"
     )
     table = format_table(
-        ["object", "start", "MPC backend", "steps", "perception", "tracking", "jacobian",
-         "control", "cycle", "cycle p95", "render / sim ms", "outcome"],
+        [
+            "object",
+            "start",
+            "MPC backend",
+            "steps",
+            "perception",
+            "tracking",
+            "jacobian",
+            "control",
+            "cycle",
+            "cycle p95",
+            "render / sim ms",
+            "outcome",
+        ],
         rows,
     )
     summary = (

@@ -183,6 +183,9 @@ class _RecordingMPC:
         self.horizon = config.horizon
         self.problems: list[MPCProblem] = []
 
+    def reset(self) -> None:
+        self.mpc.reset()
+
     def solve(self, x: ArrayLike, J: ArrayLike, targets: ArrayLike) -> MPCSolution:
         self.problems.append(
             MPCProblem(np.array(x, dtype=np.float64), np.array(J), np.array(targets))
@@ -208,8 +211,8 @@ def recorded_loop_problems(
     list of MPCProblem
         Every solve of every run, in order (``n_x = 32``, the task's default).
     """
+    from soibag.loop import BaggingTask, GuardConfig, LoopConfig, run_bagging
     from soibag.objects import catalogue
-    from soibag.pipeline import BaggingTask, LoopConfig, run_bagging
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -220,7 +223,7 @@ def recorded_loop_problems(
         task = BaggingTask(obj, PERIMETER)
         rec = _RecordingMPC(task.n_x, cfg)
         sim = BagRimSim(**bagging_start(obj, 1000))
-        loop = LoopConfig(held_points=sim.held_offsets())
+        loop = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
         run_bagging(sim, SimDepthCamera(sim, rng=0), task, controller=rec, config=loop, rng=0)
         out.extend(rec.problems)
     return out

@@ -41,15 +41,28 @@ __all__ = ["PAPER_TABLE2", "run"]
 
 #: The paper's Table 2, planning columns: (success, "mean ± std s") per object and planner.
 PAPER_TABLE2: dict[str, dict[str, tuple[str, str]]] = {
-    "coffee_box": {"ffg_rrt": ("6/10", "3.87 ± 1.97"), "ts_rrt": ("7/10", "6.32 ± 1.08"),
-                   "cbirrt": ("9/10", "5.13 ± 1.26")},
-    "canned_pineapple": {"ffg_rrt": ("8/10", "2.37 ± 0.87"), "ts_rrt": ("8/10", "5.58 ± 1.13"),
-                         "cbirrt": ("10/10", "4.21 ± 0.98")},
-    "grapefruit": {"ffg_rrt": ("7/10", "3.89 ± 1.18"), "ts_rrt": ("9/10", "6.85 ± 0.56"),
-                   "cbirrt": ("10/10", "4.98 ± 1.93")},
-    "triangular_prism": {"ffg_rrt": ("6/10", "3.58 ± 1.11"), "ts_rrt": ("7/10", "7.32 ± 1.34"),
-                         "cbirrt": ("9/10", "5.32 ± 1.56")},
+    "coffee_box": {
+        "ffg_rrt": ("6/10", "3.87 ± 1.97"),
+        "ts_rrt": ("7/10", "6.32 ± 1.08"),
+        "cbirrt": ("9/10", "5.13 ± 1.26"),
+    },
+    "canned_pineapple": {
+        "ffg_rrt": ("8/10", "2.37 ± 0.87"),
+        "ts_rrt": ("8/10", "5.58 ± 1.13"),
+        "cbirrt": ("10/10", "4.21 ± 0.98"),
+    },
+    "grapefruit": {
+        "ffg_rrt": ("7/10", "3.89 ± 1.18"),
+        "ts_rrt": ("9/10", "6.85 ± 0.56"),
+        "cbirrt": ("10/10", "4.98 ± 1.93"),
+    },
+    "triangular_prism": {
+        "ffg_rrt": ("6/10", "3.58 ± 1.11"),
+        "ts_rrt": ("7/10", "7.32 ± 1.34"),
+        "cbirrt": ("9/10", "5.32 ± 1.56"),
+    },
 }
+
 
 def run(quick: bool = False) -> str:
     """Plan every scene with every planner over 10 seeds (1 when ``quick``); the report.
@@ -83,9 +96,16 @@ def run(quick: bool = False) -> str:
             why = ""
             for seed in seeds:
                 x0 = case.start(seed)
-                plan = plan_soi_path(x0, case.x_dagger, case.x_star, perimeter=PERIMETER,
-                                     scene=case.scene, planner=planner, config=config,
-                                     rng=seed)
+                plan = plan_soi_path(
+                    x0,
+                    case.x_dagger,
+                    case.x_star,
+                    perimeter=PERIMETER,
+                    scene=case.scene,
+                    planner=planner,
+                    config=config,
+                    rng=seed,
+                )
                 times.append(plan.time_s)
                 if plan.success:
                     ok += 1
@@ -97,20 +117,31 @@ def run(quick: bool = False) -> str:
                 (hard_times if case.name in HARD_SCENES else cbirrt_times).extend(times)
             std = statistics.pstdev(times) if len(times) > 1 else 0.0
             paper = PAPER_TABLE2.get(case.name, {}).get(planner, ("-", "-"))
-            rows.append([
-                case.name,
-                f"{straight}/{len(seeds)}",
-                planner,
-                f"{ok}/{len(times)}",
-                f"{statistics.median(times):.3f}",
-                f"{statistics.fmean(times):.3f} ± {std:.3f}",
-                f"{statistics.median(n_way):.0f}" if n_way else "-",
-                f"{valid}/{ok}" + (f" ({why})" if why else ""),
-                f"{paper[0]}, {paper[1]}",
-            ])
+            rows.append(
+                [
+                    case.name,
+                    f"{straight}/{len(seeds)}",
+                    planner,
+                    f"{ok}/{len(times)}",
+                    f"{statistics.median(times):.3f}",
+                    f"{statistics.fmean(times):.3f} ± {std:.3f}",
+                    f"{statistics.median(n_way):.0f}" if n_way else "-",
+                    f"{valid}/{ok}" + (f" ({why})" if why else ""),
+                    f"{paper[0]}, {paper[1]}",
+                ]
+            )
     table = format_table(
-        ["scene", "straight", "planner", "success", "median s", "mean ± std s", "waypoints",
-         "valid", "paper Table 2"],
+        [
+            "scene",
+            "straight",
+            "planner",
+            "success",
+            "median s",
+            "mean ± std s",
+            "waypoints",
+            "valid",
+            "paper Table 2",
+        ],
         rows,
     )
     overall = statistics.median(cbirrt_times)

@@ -291,7 +291,4 @@ def run_population(
         results[trial.start] = trial
         if on_result is not None:
             on_result(trial)
-    return Population(
-        tuple(results[s] for s in starts), controller, opts, time.perf_counter() - t0
-    )
-
+    return Population(tuple(results[s] for s in starts), controller, opts, time.perf_counter() - t0)

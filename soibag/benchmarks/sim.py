@@ -217,8 +217,9 @@ def run(quick: bool = False) -> str:
         # the rim raised off-centre under the coffee box until it presses on its bottom
         from soibag.objects import catalogue
 
-        touching = BagRimSim(n_nodes=n_nodes, obj=catalogue()["coffee_box"],
-                             center=(0.0, 0.07, 0.31))
+        touching = BagRimSim(
+            n_nodes=n_nodes, obj=catalogue()["coffee_box"], center=(0.0, 0.07, 0.31)
+        )
         lift = np.zeros(12)
         lift[2] = lift[8] = 5e-3
         for _ in range(34):
@@ -236,24 +237,28 @@ def run(quick: bool = False) -> str:
         # SLSQP started from the simulator's answer: does it stay (a true minimum)?
         polish = reference_step(start, u, start=result.rim())
         moved = float(np.max(np.linalg.norm(polish.rim - result.rim(), axis=1)))
-        rows.append([
-            f"step (mixed Newton), {name}",
-            f"{n_nodes}",
-            f"{t_step * 1e3:.2f}",
-            f"{t_best * 1e3:.2f}",
-            f"{info.iterations} it, {info.n_contacts} contacts",
-            f"{info.residual:.1e}",
-            "",
-        ])
-        rows.append([
-            f"SLSQP reference, {name}",
-            f"{n_nodes}",
-            f"{ref.time_s * 1e3:.1f}",
-            "",
-            f"{ref.iterations} it",
-            f"{ref.residual:.1e}",
-            f"{ref.time_s / t_step:.0f}×",
-        ])
+        rows.append(
+            [
+                f"step (mixed Newton), {name}",
+                f"{n_nodes}",
+                f"{t_step * 1e3:.2f}",
+                f"{t_best * 1e3:.2f}",
+                f"{info.iterations} it, {info.n_contacts} contacts",
+                f"{info.residual:.1e}",
+                "",
+            ]
+        )
+        rows.append(
+            [
+                f"SLSQP reference, {name}",
+                f"{n_nodes}",
+                f"{ref.time_s * 1e3:.1f}",
+                "",
+                f"{ref.iterations} it",
+                f"{ref.residual:.1e}",
+                f"{ref.time_s / t_step:.0f}×",
+            ]
+        )
         note = (
             f"{name}: largest node distance between the two equilibria {diff * 1e6:.3f} µm "
             f"(target < 1 mm); speed-up {ref.time_s / t_step:.0f}× (target ≥ 20×); "

@@ -186,14 +186,23 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
         occluders: list[Box] = []
         if 40 <= k < 60:  # an arm passing over part of the rim
             x0 = -0.20 + 0.02 * (k - 40)
-            occluders.append(Box(center=np.array([x0 + 0.03, -0.06, 0.54]),
-                                 size=np.array([0.06, 0.12, 0.12])))
+            occluders.append(
+                Box(center=np.array([x0 + 0.03, -0.06, 0.54]), size=np.array([0.06, 0.12, 0.12]))
+            )
         # the one renderer, noise-free (the tracker's error is measured, not the camera's)
         camera = SimDepthCamera(
-            StaticRim(curve.nodes(400), occluders=occluders), rng=k, intrinsics=intr,
-            T_world_camera=T, tube_radius=TUBE_RADIUS, render_grippers=False,
-            background="table", table_color=GREY_TABLE, depth_noise=0.0, dropout=0.0,
-            outliers=0.0, start_time=k / 30.0,
+            StaticRim(curve.nodes(400), occluders=occluders),
+            rng=k,
+            intrinsics=intr,
+            T_world_camera=T,
+            tube_radius=TUBE_RADIUS,
+            render_grippers=False,
+            background="table",
+            table_color=GREY_TABLE,
+            depth_noise=0.0,
+            dropout=0.0,
+            outliers=0.0,
+            start_time=k / 30.0,
         )
         frames.append(camera.capture())
         truths.append(curve.nodes(N_NODES))

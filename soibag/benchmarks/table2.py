@@ -109,6 +109,7 @@ _ROWS: tuple[tuple[str, str, str | None, str | None], ...] = (
     ("ours", "Ours (CBiRRT + MPC)", "cbirrt", "mpc"),
 )
 
+
 def wilson_interval(
     successes: int, trials: int, *, confidence: float = 0.95
 ) -> tuple[float, float]:
@@ -183,8 +184,11 @@ def table2_specs(
     -------
     list of TrialSpec
     """
-    for name, value in (("planning_trials", planning_trials),
-                        ("manipulation_trials", manipulation_trials), ("seed", seed)):
+    for name, value in (
+        ("planning_trials", planning_trials),
+        ("manipulation_trials", manipulation_trials),
+        ("seed", seed),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(f"{name} must be a non-negative int, got {value!r}")
     if planning_trials == 0 and manipulation_trials == 0:
@@ -242,7 +246,8 @@ class Table2:
     def cell(self, kind: TrialKind, obj: str, method: str) -> list[TrialResult]:
         """The trials of one cell."""
         return [
-            t for t in self.trials
+            t
+            for t in self.trials
             if t.spec.kind == kind and t.spec.obj == obj and t.spec.method == method
         ]
 
@@ -254,8 +259,9 @@ class Table2:
     def outcomes(self) -> list[tuple[str, str, str, int, bool]]:
         """``(kind, obj, method, index, success)`` of every trial: what must not depend on
         the executor."""
-        return [(t.spec.kind, t.spec.obj, t.spec.method, t.spec.index, t.success)
-                for t in self.trials]
+        return [
+            (t.spec.kind, t.spec.obj, t.spec.method, t.spec.index, t.success) for t in self.trials
+        ]
 
     def _rate(self, kind: TrialKind, obj: str, method: str | None) -> str:
         if method is None:
@@ -299,21 +305,32 @@ class Table2:
                 paper = PAPER_TABLE2.get(obj, {}).get(key, ("-", "-", "-"))
                 # FFG-RRT / TS-RRT rows: the paper executed their plans with its MPC; we
                 # run the closed loop for ours only (manipulation of their plans: "-").
-                rows.append([
-                    label,
-                    self._rate("planning", obj, planner),
-                    paper[0],
-                    self._time(obj, planner),
-                    paper[1],
-                    self._rate("manipulation", obj, ctrl),
-                    paper[2],
-                ])
+                rows.append(
+                    [
+                        label,
+                        self._rate("planning", obj, planner),
+                        paper[0],
+                        self._time(obj, planner),
+                        paper[1],
+                        self._rate("manipulation", obj, ctrl),
+                        paper[2],
+                    ]
+                )
             out.append(f"### {obj}")
-            out.append(format_table(
-                ["method", "planning success", "paper", "planning time (s)", "paper (s)",
-                 "manipulation success", "paper"],
-                rows,
-            ))
+            out.append(
+                format_table(
+                    [
+                        "method",
+                        "planning success",
+                        "paper",
+                        "planning time (s)",
+                        "paper (s)",
+                        "manipulation success",
+                        "paper",
+                    ],
+                    rows,
+                )
+            )
             out.append("")
         if self.scenes and self.planning_trials:
             out.append("### beyond the paper: scenes where the straight deformation is blocked")
@@ -322,10 +339,17 @@ class Table2:
                 for _key, label, planner, _ in _ROWS:
                     if planner is None:
                         continue
-                    rows.append([scene, label, self._rate("planning", scene, planner),
-                                 self._time(scene, planner)])
-            out.append(format_table(
-                ["scene", "planner", "planning success", "planning time (s)"], rows))
+                    rows.append(
+                        [
+                            scene,
+                            label,
+                            self._rate("planning", scene, planner),
+                            self._time(scene, planner),
+                        ]
+                    )
+            out.append(
+                format_table(["scene", "planner", "planning success", "planning time (s)"], rows)
+            )
             out.append("")
         out.append(f"wall time {self.wall_time_s:.1f} s with {self.workers} worker(s)")
         return "\n".join(out) + "\n"

@@ -237,8 +237,14 @@ def planning_trial(spec: TrialSpec) -> TrialResult:
     config = PlannerConfig(time_limit=PLANNING_BUDGET_S)
     x0 = case.start(spec.scene_seed % (2**31))
     plan = plan_soi_path(
-        x0, case.x_dagger, case.x_star, perimeter=PERIMETER, scene=case.scene,
-        planner=spec.method, config=config, rng=spec.rng(),
+        x0,
+        case.x_dagger,
+        case.x_star,
+        perimeter=PERIMETER,
+        scene=case.scene,
+        planner=spec.method,
+        config=config,
+        rng=spec.rng(),
     )
     reason = "" if plan.success else (plan.message or "no plan")
     ok = plan.success
@@ -277,7 +283,9 @@ def manipulation_trial(spec: TrialSpec) -> TrialResult:
         out = closed_loop_trial(catalogue()[spec.obj], spec.scene_seed, spec.method)
     except Exception as exc:  # a crashing trial is a failed trial, with its reason
         return TrialResult(
-            spec=spec, success=False, time_s=time.perf_counter() - t0,
+            spec=spec,
+            success=False,
+            time_s=time.perf_counter() - t0,
             reason=f"{type(exc).__name__}: {exc}",
             details={"traceback": traceback.format_exc(limit=3)},
         )
@@ -286,6 +294,5 @@ def manipulation_trial(spec: TrialSpec) -> TrialResult:
         success=bool(out.success),
         time_s=time.perf_counter() - t0,
         reason=out.reason,
-        details={"steps": out.steps, "final_error_m": out.final_error,
-                 "truth": bool(out.truth)},
+        details={"steps": out.steps, "final_error_m": out.final_error, "truth": bool(out.truth)},
     )

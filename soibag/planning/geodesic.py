@@ -209,8 +209,9 @@ def interpolate_params(
     phi = -alpha  # direction of keypoint 0 in the (u, v) frame
     theta0 = math.atan2(major * math.sin(phi), minor * math.cos(phi))
     ellipse = Ellipse3D(center, major, minor, u, v, check=False)
-    x = ellipse.equal_arc_points(n, start=float(ellipse.arc_length(theta0, check=False)[0]),
-                                 check=False)
+    x = ellipse.equal_arc_points(
+        n, start=float(ellipse.arc_length(theta0, check=False)[0]), check=False
+    )
     return RimNode(x, ellipse)
 
 

@@ -140,9 +140,7 @@ def _stack(path: Sequence[RimNode], n: int) -> FloatArray:
     return np.stack([q.x for q in path])
 
 
-def _check_waypoint_count(
-    x0: FloatArray, xd: FloatArray, xs: FloatArray, max_step: float
-) -> None:
+def _check_waypoint_count(x0: FloatArray, xd: FloatArray, xs: FloatArray, max_step: float) -> None:
     """Fail fast when even the straight path would need absurdly many waypoints."""
     reach = float(np.linalg.norm(xd - x0, axis=1).max() + np.linalg.norm(xs - xd, axis=1).max())
     need = reach / max_step

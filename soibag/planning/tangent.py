@@ -91,8 +91,9 @@ def _ratio_column(x: FloatArray, ellipse: Ellipse3D, theta: FloatArray) -> Float
     return out
 
 
-def tangent_step(basis: FloatArray, origin: FloatArray, frm: FloatArray, to: FloatArray,
-                 step: float) -> FloatArray:
+def tangent_step(
+    basis: FloatArray, origin: FloatArray, frm: FloatArray, to: FloatArray, step: float
+) -> FloatArray:
     """Step from ``frm`` toward ``to`` within the tangent plane at ``origin``.
 
     Parameters

@@ -807,8 +807,10 @@ class SimDepthCamera:
         if obj is not None:
             if verts.ndim != 2 or verts.shape[1] != 3 or not np.all(np.isfinite(verts)):
                 raise ValueError("sim.obj.mesh.vertices must be a finite (V, 3) array")
-            if faces.ndim != 2 or faces.shape[1] != 3 or (
-                faces.size and (faces.min() < 0 or faces.max() >= len(verts))
+            if (
+                faces.ndim != 2
+                or faces.shape[1] != 3
+                or (faces.size and (faces.min() < 0 or faces.max() >= len(verts)))
             ):
                 raise ValueError("sim.obj.mesh.faces must be a (F, 3) array of vertex indices")
         opts = self._options
@@ -832,9 +834,7 @@ class SimDepthCamera:
             color[hit] = self._shade(cos, opts.table_color)[0]
             labels[hit] = LABEL_TABLE
         if obj is not None and len(faces):
-            layer = self._triangle_layer(
-                verts[faces], opts.object_color, LABEL_OBJECT, cull=False
-            )
+            layer = self._triangle_layer(verts[faces], opts.object_color, LABEL_OBJECT, cull=False)
             _composite([layer], zbuf, color, labels)
         clean = np.where(np.isfinite(zbuf), zbuf, np.float32(0.0)).astype(np.float32)
         clean[(clean < opts.min_depth) | (clean > opts.max_depth)] = 0.0
@@ -953,9 +953,7 @@ class SimDepthCamera:
         A, B, zmin = A[keep], B[keep], zmin[keep]
         # Conservative footprint: the projected segment grown by the projected radius,
         # stretched by 1/cos(off-axis angle) as off-axis spheres are, plus a pixel.
-        sec = np.maximum(
-            np.linalg.norm(A, axis=1) / A[:, 2], np.linalg.norm(B, axis=1) / B[:, 2]
-        )
+        sec = np.maximum(np.linalg.norm(A, axis=1) / A[:, 2], np.linalg.norm(B, axis=1) / B[:, 2])
         margin = 1.1 * max(intr.fx, intr.fy) * r * sec / zmin + 1.0
         ua = intr.fx * A[:, 0] / A[:, 2] + intr.cx
         va = intr.fy * A[:, 1] / A[:, 2] + intr.cy
@@ -1013,9 +1011,7 @@ class SimDepthCamera:
 
 
 def _empty_layer(label: int) -> _Layer:
-    return _Layer(
-        np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8), label
-    )
+    return _Layer(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, 3), np.uint8), label)
 
 
 # Rows of the per-segment table built by _segment_terms.
@@ -1030,9 +1026,7 @@ def _segment_terms(A: FloatArray, B: FloatArray, r: float, light: FloatArray) ->
     aa = np.einsum("ij,ij->i", A, A)
     bb = np.einsum("ij,ij->i", B, B)
     cc = baba * aa - baoa * baoa - r * r * baba
-    return np.vstack(
-        [A.T, ba.T, baba, baoa, cc, aa - r * r, bb - r * r, A @ light, ba @ light]
-    )
+    return np.vstack([A.T, ba.T, baba, baoa, cc, aa - r * r, bb - r * r, A @ light, ba @ light])
 
 
 def _ray_capsule(

@@ -98,7 +98,6 @@ _NORMAL_FD = 1e-7  # m: forward-difference step of the surface normal (its curva
 _PROBE_BAND = 1e-3  # m: nodes this far past the contact margin get their normals probed
 
 
-
 @dataclass(frozen=True)
 class RimPhysics:
     """Physical parameters of a simulated bag rim.
@@ -363,9 +362,7 @@ class BagRimSim:
             centre_node = self.clamped[g, k // 2]
             handles[g] = ring[centre_node] + np.array([0.0, 0.0, phys.handle_length])
         # grasp body-frame offsets of the clamped nodes (unrotated grippers)
-        self._offsets: FloatArray = np.stack(
-            [ring[self.clamped[g]] - handles[g] for g in range(2)]
-        )
+        self._offsets: FloatArray = np.stack([ring[self.clamped[g]] - handles[g] for g in range(2)])
         self._pose: FloatArray = np.zeros(12)
         self._pose[0:3] = handles[0]
         self._pose[6:9] = handles[1]
@@ -588,8 +585,10 @@ class BagRimSim:
             keep = (rows >= 0) & (cols >= 0) & (rows <= cols)
             plans.append((keep.ravel(), rows.ravel()[keep.ravel()], cols.ravel()[keep.ravel()]))
             if keep.any():
-                self._band_u = max(self._band_u, int(np.max(cols.ravel() - rows.ravel(),
-                                                             where=keep.ravel(), initial=0)))
+                self._band_u = max(
+                    self._band_u,
+                    int(np.max(cols.ravel() - rows.ravel(), where=keep.ravel(), initial=0)),
+                )
         u = self._band_u
         # node-pair blocks (i, i), (i, i+1), (i, i+2), 3×3 each, into the upper band
         srcs, dests = [], []
@@ -869,8 +868,9 @@ class BagRimSim:
             tension = prob.ks * (st.stretch + dl)
             y = y + alpha * d
             st = trial
-            logger.debug("iteration %d: residual %.3e N, step %.3e m, alpha %.3g", it, res,
-                         big, alpha)
+            logger.debug(
+                "iteration %d: residual %.3e N, step %.3e m, alpha %.3g", it, res, big, alpha
+            )
         e = st.energy
         g = st.grad
         self._x[self._free_nodes] = y.reshape(-1, 3)
@@ -1030,9 +1030,7 @@ def _normal_probes(pts: FloatArray) -> FloatArray:
     return probes
 
 
-def _curvature_norm(
-    e0: FloatArray, e1: FloatArray, l_ref: float
-) -> tuple[FloatArray, FloatArray]:
+def _curvature_norm(e0: FloatArray, e1: FloatArray, l_ref: float) -> tuple[FloatArray, FloatArray]:
     """Smoothed magnitude of the curvature binormal and its gradient w.r.t. the edges.
 
     Parameters

@@ -1,0 +1,418 @@
+"""The embeddable core of the bagging loop: :class:`BaggingController`, one command per frame.
+
+A coordinator: each step it tracks the rim, updates the Jacobian estimate and the model
+check, asks the supervisor (:mod:`soibag.loop.supervisor`) for the targets, solves the
+controller and guards the command.  What the phases decide is in :mod:`soibag.loop.phases`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from soibag._validate import as_rng
+from soibag.broyden import BroydenJacobian
+from soibag.control import ShapeController, check_controller, make_controller
+from soibag.ellipse_fit import BaggingSOI, bagging_soi
+from soibag.errors import ControlFault, PlanningFailed, SoibagError
+from soibag.frames import align_ring
+from soibag.loop.config import LoopConfig
+from soibag.loop.guards import CommandGuard, default_limits
+from soibag.loop.judge import BaggingVerdict, Outcome, rim_penetration, rim_stretch
+from soibag.loop.model_check import ModelCheck
+from soibag.loop.phases import Phase
+from soibag.loop.state import LoopState
+from soibag.loop.supervisor import PathSupervisor, ServoSupervisor
+from soibag.loop.task import BaggingTask
+from soibag.planning import SOIPlan, plan_soi_path
+from soibag.scene import Scene
+from soibag.spr_gmm import SPRTracker
+
+__all__ = ["BaggingController"]
+
+FloatArray = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
+
+
+class BaggingController:
+    """The embeddable core of the bagging loop: one command per frame.
+
+    A robot stack drives it from its own loop::
+
+        bc = BaggingController(task)
+        bc.set_jacobian(probe_jacobian(arm, observe, limits=bc.limits))  # or any estimate
+        while not bc.finished:
+            u = bc.step(cloud, arm.poses())              # raises ControlFault on bad data
+            if bc.wants_probe:                           # the estimate stopped predicting
+                bc.offer_jacobian(probe_jacobian(arm, observe, limits=bc.limits))
+                continue                                 # u came from the old estimate
+            arm.step(u)
+
+    Parameters
+    ----------
+    task : BaggingTask
+        What to bag.
+    controller : str or ShapeController, optional
+        A name of the controller registry (``"mpc"``, ``"ibvs"``, ``"ssvs"`` or one
+        registered with :func:`soibag.control.register_controller`), or an object that
+        implements :class:`~soibag.control.ShapeController` (``solve``, ``reset``,
+        ``horizon``, ``follows_path``).
+    config : LoopConfig, optional
+        How the loop runs.
+    controller_options : mapping, optional
+        Keyword arguments of ``make_controller`` (for a registry name).
+    rng : numpy.random.Generator or int or None, optional
+        Random source of the planner.
+
+    Raises
+    ------
+    TypeError
+        A bad task, config, or a controller that does not implement the protocol (the
+        message names the missing member).
+
+    Notes
+    -----
+    The supervisor (:attr:`LoopConfig.supervisor`): ``"path"`` — ours, following ``G``
+    (:class:`~soibag.loop.supervisor.PathSupervisor`) — or ``"servo"`` — a static ``x†``
+    then ``x*`` (:class:`~soibag.loop.supervisor.ServoSupervisor`); ``"auto"`` picks by
+    the controller's ``follows_path``.  :attr:`phase` is the supervisor's phase now.
+
+    Model check: when the Jacobian estimate has kept promising progress that did not
+    come (:class:`~soibag.loop.model_check.ModelCheck`), :attr:`wants_probe` is set and
+    the caller should re-probe and pass the result to :meth:`offer_jacobian` (which
+    takes it only if it explains the recent measured motions better) or
+    :meth:`set_jacobian`; both clear it.
+    """
+
+    def __init__(
+        self,
+        task: BaggingTask,
+        *,
+        controller: str | ShapeController = "mpc",
+        config: LoopConfig | None = None,
+        controller_options: Mapping[str, Any] | None = None,
+        rng: np.random.Generator | int | None = None,
+    ) -> None:
+        if not isinstance(task, BaggingTask):
+            raise TypeError(f"task must be a BaggingTask, got {type(task).__name__}")
+        cfg = LoopConfig() if config is None else config
+        if not isinstance(cfg, LoopConfig):
+            raise TypeError(f"config must be a LoopConfig, got {type(cfg).__name__}")
+        self.task, self.config = task, cfg
+        guards = cfg.guards
+        self.limits = guards.limits if guards.limits is not None else default_limits(task.perimeter)
+        if isinstance(controller, str):
+            self.controller_name = controller
+            ctrl = make_controller(controller, task.n_x, **dict(controller_options or {}))
+        else:
+            self.controller_name = type(controller).__name__
+            ctrl = controller
+        check_controller(ctrl)
+        self.controller: ShapeController = ctrl
+        self.horizon: int = ctrl.horizon
+        kind = cfg.supervisor
+        if kind == "auto":
+            kind = "path" if ctrl.follows_path else "servo"
+        self.supervisor = PathSupervisor(self.plan) if kind == "path" else ServoSupervisor()
+        self._rng = as_rng(rng)
+        self.tracker = SPRTracker(task.n_x, cfg.tracker_config, perimeter=task.perimeter)
+        obstacles = () if task.scene is None else task.scene.obstacles
+        surface = Scene(task.obj, obstacles=obstacles).signed_distance_and_normal
+        self.guard = CommandGuard(
+            self.limits, surface, guards.tool_clearance, guards.held_points, guards.grasp_margin
+        )
+        self.model = ModelCheck(cfg.model)
+        self.jacobian: BroydenJacobian | None = None
+        self.soi: BaggingSOI | None = None
+        self.plan_result: SOIPlan | None = None
+        self.state: LoopState | None = None
+        self.estimate: FloatArray | None = None
+        self.last_status = ""
+        self.last_timings: dict[str, float] = {}
+        self._idle = 0
+        self._prev: tuple[FloatArray, FloatArray] | None = None  # (x, r) of the last step
+
+    # -- what the loop is doing ----------------------------------------------------------
+    @property
+    def phase(self) -> Phase:
+        """The supervisor's phase now."""
+        return self.supervisor.phase
+
+    @property
+    def finished(self) -> bool:
+        """The supervisor reached DONE or FAILED, or the commands stayed idle."""
+        return self.phase.terminal or self._idle >= self.config.guards.idle_steps
+
+    @property
+    def outcome(self) -> Outcome | None:
+        """Why the loop finished (None while it runs)."""
+        if self.phase.terminal and self.state is not None:
+            return self.state.outcome
+        return Outcome.IDLE if self.finished else None
+
+    @property
+    def verdict(self) -> BaggingVerdict | None:
+        """The success test at the goal's last judgement (None before the goal)."""
+        return None if self.state is None else self.state.verdict
+
+    @property
+    def wants_probe(self) -> bool:
+        """The Jacobian estimate has stopped predicting the plant: re-probe it."""
+        return self.model.wants_probe
+
+    @property
+    def n_reprobes(self) -> int:
+        """Re-probes asked for so far."""
+        return self.model.n_reprobes
+
+    @property
+    def n_replans(self) -> int:
+        """Re-plans so far."""
+        return 0 if self.state is None else self.state.n_replans
+
+    @property
+    def n_skips(self) -> int:
+        """Waypoints skipped so far."""
+        return 0 if self.state is None else self.state.n_skips
+
+    @property
+    def index(self) -> int:
+        """The current waypoint of ``G``."""
+        return 0 if self.state is None else self.state.index
+
+    @property
+    def error(self) -> float:
+        """Mean keypoint distance to the current target, m."""
+        return float("inf") if self.state is None else self.state.error
+
+    @property
+    def goal_error(self) -> float:
+        """Mean keypoint distance to the goal, m."""
+        return float("inf") if self.state is None else self.state.goal_error
+
+    # -- set-up --------------------------------------------------------------------------
+    def observe(self, cloud: ArrayLike) -> FloatArray:
+        """Track the rim in one cloud and return the estimate, shape (n_x, 3), m.
+
+        Parameters
+        ----------
+        cloud : array_like, shape (N, 3)
+            One frame's rim points (``rim_cloud``), m.
+
+        Raises
+        ------
+        ControlFault
+            The track is lost or the estimate is not finite.
+        """
+        try:
+            res = self.tracker.update(cloud)
+        except ValueError as exc:
+            raise ControlFault(f"bad cloud: {exc}", kind="lost_track") from exc
+        if res.lost or res.nodes.shape != (self.task.n_x, 3):
+            raise ControlFault(
+                f"lost track of the rim ({res.n_points} points in the frame)", kind="lost_track"
+            )
+        return self._checked(res.nodes, "the tracked rim")
+
+    def _checked(
+        self, value: ArrayLike, what: str, shape: tuple[int, ...] | None = None
+    ) -> FloatArray:
+        a = np.asarray(value, dtype=np.float64)
+        shape = (self.task.n_x, 3) if shape is None else shape
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise ControlFault(f"{what} has shape {a.shape} or non-finite values, expected {shape}")
+        return a
+
+    def set_jacobian(self, J0: ArrayLike) -> None:
+        """Start the Broyden estimate from ``J0``, shape (3 n_x, 12) (m per m / rad).
+
+        Raises
+        ------
+        ControlFault
+            Wrong shape or not finite.
+        """
+        J = self._checked(J0, "the Jacobian", (3 * self.task.n_x, 12))
+        jc = self.config.jacobian
+        self.jacobian = BroydenJacobian(J, gain=jc.broyden_gain, min_step=jc.broyden_min_step)
+        self._prev = None  # no Broyden update across the probing motions
+        self.model.restart()
+
+    def offer_jacobian(self, J: ArrayLike) -> bool:
+        """Take a re-probed estimate ``J`` only if it explains the recent motions better.
+
+        ``J`` replaces the estimate (as :meth:`set_jacobian`) only if its residual over the
+        model check's measured motions, ``Σ_t ‖Δx_t − J Δr_t‖`` (eq41's secant
+        condition), is no larger than the current estimate's.  Either way the request is
+        cleared, the model-check window restarts and no Broyden update spans the probe.
+
+        Parameters
+        ----------
+        J : array_like, shape (3 n_x, 12)
+            The re-probed Jacobian, m per m or rad.
+
+        Returns
+        -------
+        bool
+            True if ``J`` was taken.
+
+        Raises
+        ------
+        ControlFault
+            Wrong shape or not finite, or no current estimate.
+        """
+        Jn = self._checked(J, "the Jacobian", (3 * self.task.n_x, 12))
+        if self.jacobian is None:
+            raise ControlFault("no current Jacobian estimate: call set_jacobian() first")
+        new, cur = self.model.residuals(Jn, np.asarray(self.jacobian.J, dtype=np.float64))
+        take = new <= cur
+        logger.info("re-probed Jacobian: residual over the last %d motions %.1f mm vs %.1f mm: %s",
+                    self.model.n_motions, new * 1e3, cur * 1e3,
+                    "taken" if take else "kept the current estimate")  # fmt: skip
+        if take:
+            self.set_jacobian(Jn)
+        else:
+            self._prev = None
+            self.model.restart()
+        return take
+
+    def bagging_soi(self) -> BaggingSOI:
+        """The task's bagging SOI ``x†``, ``x*`` (eq16–eq46), computed once.
+
+        Raises
+        ------
+        ControlFault
+            No bagging SOI satisfies C1–C3 for this object and perimeter.
+        """
+        if self.soi is None:
+            t = self.task
+            try:
+                self.soi = bagging_soi(t.obj.bottom_vertices(), t.perimeter, t.n_x,
+                                       lambda1=t.lambda1, lambda2=t.lambda2,
+                                       lambda3=t.lambda3, gamma=t.gamma)  # fmt: skip
+            except (SoibagError, ValueError) as exc:
+                raise ControlFault(f"no bagging SOI: {exc}", kind="plan_failed") from exc
+        return self.soi
+
+    def plan(self, x0: ArrayLike) -> SOIPlan:
+        """Plan ``G`` from the tracked rim ``x0`` (bagging SOI, then ``plan_soi_path``).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x, 3)
+            The tracked rim, m; the waypoints come in its keypoint order.
+
+        Returns
+        -------
+        SOIPlan
+
+        Raises
+        ------
+        ControlFault
+            No bagging SOI (infeasible), or the planner failed.
+        """
+        x = self._checked(x0, "x0")
+        soi, task = self.bagging_soi(), self.task
+        try:
+            plan = plan_soi_path(x, align_ring(soi.x_dagger, x), align_ring(soi.x_star, x),
+                                 perimeter=task.perimeter, scene=task.planning_scene,
+                                 planner=self.config.planner, config=self.config.planner_config,
+                                 rng=self._rng)  # fmt: skip
+        except (PlanningFailed, ValueError) as exc:
+            raise ControlFault(f"planning failed: {exc}", kind="plan_failed") from exc
+        if not plan.success:
+            raise ControlFault(f"planning failed: {plan.message}", kind="plan_failed")
+        self.plan_result = plan
+        self.controller.reset()  # a warm start from the old path would be wrong for the new one
+        return plan
+
+    def start(self, x0: ArrayLike) -> None:
+        """Set the loop up on the first tracked rim: the bagging SOI, ``G`` if the supervisor
+        follows one, the supervisor's first phase.  :meth:`step` calls it if needed.
+
+        Raises
+        ------
+        ControlFault
+            No bagging SOI, or the planner failed.
+        """
+        x = self._checked(x0, "x0")
+        state = LoopState.start(self.config, self.task.obj.bottom_vertices(), self.task.gamma,
+                                self.horizon, self.bagging_soi())  # fmt: skip
+        if isinstance(self.supervisor, PathSupervisor):
+            state.new_plan(self.plan_result if self.plan_result is not None else self.plan(x))
+        self.state = state
+        self.supervisor.start(state, x)
+
+    # -- the loop ------------------------------------------------------------------------
+    def step(
+        self, cloud_or_rim: ArrayLike, poses: ArrayLike, *, estimated: bool = False
+    ) -> FloatArray:
+        """One control period: track, update Ĵ, supervise, solve, guard.
+
+        Parameters
+        ----------
+        cloud_or_rim : array_like, shape (N, 3) or (n_x, 3)
+            This frame's rim cloud (``rim_cloud``), m; or, with ``estimated=True``, a rim
+            estimate the caller tracked itself (keypoint order kept between calls).
+        poses : array_like, shape (12,)
+            The arms' current pose ``r = [p_L, φ_L, p_R, φ_R]``, m and rad.
+        estimated : bool, optional
+            ``cloud_or_rim`` is already the tracked rim.
+
+        Returns
+        -------
+        ndarray, shape (12,)
+            The guarded command ``u`` for this period (eq4), m and rad.
+
+        Raises
+        ------
+        ControlFault
+            Bad data anywhere (lost track, NaN, a wrong shape from the controller or the
+            Jacobian), no Jacobian estimate yet, or a failed (re-)plan.  No command is
+            returned: stop the arms.
+        """
+        t0 = time.perf_counter()
+        r = self._checked(poses, "poses", (12,))
+        x = (
+            self._checked(cloud_or_rim, "the rim estimate")
+            if estimated
+            else self.observe(cloud_or_rim)
+        )
+        t1 = time.perf_counter()
+        if self.jacobian is None:
+            raise ControlFault("no Jacobian estimate: call set_jacobian() first")
+        if self._prev is not None:
+            dx, dr = (x - self._prev[0]).ravel(), r - self._prev[1]
+            self.model.add_motion(dx, dr)
+            self.jacobian.update(dx, dr)
+        J = self._checked(self.jacobian.J, "the Jacobian estimate", (3 * self.task.n_x, 12))
+        self.model.check(x)
+        t2 = time.perf_counter()
+        if self.state is None:
+            self.start(x)
+        state = self.state
+        assert state is not None  # start() sets it
+        state.max_penetration = max(state.max_penetration, rim_penetration(x, self.task.obj))
+        state.max_stretch = max(state.max_stretch, rim_stretch(x, self.task.perimeter))
+        targets = self.supervisor.update(state, x)
+        if state.plan is not None:
+            self.plan_result = state.plan
+        sol = self.controller.solve(x, J, targets)
+        self.last_status = str(sol.status)
+        u = np.asarray(sol.u, dtype=np.float64)
+        if u.shape != (12,) or not np.all(np.isfinite(u)):
+            raise ControlFault(f"the controller returned a bad command (shape {u.shape})")
+        u = self.guard.apply(u, r)
+        quiet = float(np.abs(u).max()) < self.config.guards.idle_command
+        self._idle = self._idle + 1 if quiet else 0
+        self.model.expect(x, x + (J @ u).reshape(-1, 3), targets[0])
+        self._prev = (x, r)
+        self.estimate = x
+        t3 = time.perf_counter()
+        self.last_timings = {"tracking": t1 - t0, "jacobian": t2 - t1, "control": t3 - t2}
+        return u

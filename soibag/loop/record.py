@@ -1,0 +1,355 @@
+"""A run's record and report: :class:`RunRecorder` (JSON lines) and :class:`BaggingReport`.
+
+A live run and a replay build the report with the same code from the same records, so a
+replayed report equals the live one field by field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from soibag._format import summary_repr
+from soibag.frames import align_ring
+from soibag.loop.judge import BaggingVerdict, Outcome, judge_bagging
+from soibag.loop.phases import Phase
+from soibag.planning import SOIPlan
+
+__all__ = ["CYCLE_STAGES", "STAGES", "BaggingReport", "RunRecorder", "build_report", "jsonable",
+           "plan_from_dict", "plan_to_dict"]  # fmt: skip
+
+FloatArray = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
+
+#: Per-frame stages timed by :func:`~soibag.loop.run.run_bagging` (seconds each, in this
+#: order).  ``capture`` is the camera read and ``arm`` the time ``arm.step`` took (on the
+#: simulator: the render and the plant).
+STAGES: tuple[str, ...] = ("capture", "perception", "tracking", "jacobian", "control", "arm")
+#: The stages of a frame's ``cycle``: what the controller computes once a frame is in.
+CYCLE_STAGES: tuple[str, ...] = ("perception", "tracking", "jacobian", "control")
+
+# why a run that did not bag stopped, before the success test's own reason
+_WHY = {
+    Outcome.NEVER_ENCIRCLED: "gave up below the gate: placed, the rim never came to "
+    "encircle the object's bottom outline",
+    Outcome.STALLED_AT_GOAL: "stopped at the goal",
+    Outcome.IDLE: "the commands stayed zero",
+}
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy arrays and scalars turned into lists and Python numbers."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, tuple | list):
+        return [jsonable(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    return value
+
+
+def plan_to_dict(plan: SOIPlan) -> dict[str, Any]:
+    """Every field of a plan, JSON-serialisable."""
+    return {f.name: jsonable(getattr(plan, f.name)) for f in dataclasses.fields(plan)}
+
+
+def plan_from_dict(data: Mapping[str, Any]) -> SOIPlan:
+    """The plan :func:`plan_to_dict` wrote."""
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(SOIPlan):
+        v = data[f.name]
+        if f.name in ("pre_bagging", "bagging", "waypoints"):
+            v = np.asarray(v, dtype=np.float64)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[f.name] = v
+    return SOIPlan(**kwargs)
+
+
+@dataclass(frozen=True, repr=False)
+class BaggingReport:
+    """Outcome of one closed-loop run (``run_bagging``, :meth:`RunRecorder.replay`).
+
+    Attributes
+    ----------
+    success : bool
+        The bag ended around the object (:attr:`verdict`) and no fault stopped the run.
+    outcome : Outcome
+        What the run came to.
+    reason : str
+        ``"bagged"``; or why the run stopped, then every failed criterion of the success
+        test on the last tracked rim; or the fault.
+    steps : int
+        Control steps sent to the arms.
+    phases : tuple of Phase
+        The supervisor's phase at each step (the one whose targets the command served).
+    final_error : float
+        Mean keypoint distance of the last tracked rim to ``x*``, m (inf without one).
+    plan : SOIPlan or None
+        The (last) planned path ``G`` (None for the servo supervisor).
+    timings : dict of str to float
+        Median time per frame of each stage of :data:`STAGES` and of the ``cycle``, s.
+    timings_p95 : dict of str to float
+        The same, 95th percentile.
+    setup_s : dict of str to float
+        One-off times: ``first_frame``, ``probe`` (the Jacobian probe) and ``plan``, s.
+    verdict : BaggingVerdict or None
+        The success test on the last tracked rim (None when no rim was ever tracked).
+    controller : str
+        The controller's registry name (or class name).
+    n_replans : int
+        Re-plans during the run.
+    estimates : ndarray, shape (T + 1, n_x, 3)
+        The tracked rim before each step and at the end, m (``T`` fewer after a fault).
+    errors : ndarray, shape (T,)
+        Mean keypoint distance to the current target at each step, m.
+    commands : ndarray, shape (T, 12)
+        The commands sent, m and rad.
+    time_s : float
+        Wall-clock time of the whole run, s.
+    """
+
+    success: bool
+    outcome: Outcome
+    reason: str
+    steps: int
+    phases: tuple[Phase, ...]
+    final_error: float
+    plan: SOIPlan | None
+    timings: dict[str, float]
+    timings_p95: dict[str, float]
+    setup_s: dict[str, float]
+    verdict: BaggingVerdict | None
+    controller: str
+    n_replans: int
+    estimates: FloatArray
+    errors: FloatArray
+    commands: FloatArray
+    time_s: float
+
+    __repr__ = summary_repr
+
+
+def _verdict(header: Mapping[str, Any], observed: Sequence[Mapping[str, Any]],
+             last: FloatArray) -> BaggingVerdict:  # fmt: skip
+    pen = max([float(header.get("x0_penetration", 0.0))] + [s["penetration"] for s in observed])
+    st = max([float(header.get("x0_stretch", -1.0))] + [s["stretch"] for s in observed])
+    return judge_bagging(
+        last, np.asarray(header["bottom_vertices"], dtype=np.float64), gamma=float(header["gamma"]),
+        penetration=pen, stretch=st, penetration_tol=float(header["penetration_tol"]),
+        max_stretch=float(header["max_stretch"]),
+        enclose_margin=float(header.get("enclose_margin", 0.0)),
+    )  # fmt: skip
+
+
+def build_report(
+    header: Mapping[str, Any],
+    plan: SOIPlan | None,
+    steps: Sequence[Mapping[str, Any]],
+    final: Mapping[str, Any] | None,
+    end: Mapping[str, Any] | None,
+) -> BaggingReport:
+    """The report of a run from its records (the same code for a live run and a replay).
+
+    Parameters
+    ----------
+    header, steps, final, end : mapping
+        The run's ``start`` record, its ``step`` records, its ``final`` and ``end``
+        records (None when missing).
+    plan : SOIPlan or None
+        The last ``plan`` record's plan.
+
+    Returns
+    -------
+    BaggingReport
+    """
+    n_x = int(header["n_x"])
+    observed = [*steps, final] if final is not None else list(steps)
+    estimates = np.asarray([s["estimate"] for s in observed], dtype=np.float64).reshape(-1, n_x, 3)
+    timings: dict[str, float] = {}
+    timings_p95: dict[str, float] = {}
+    for name in (*STAGES, "cycle") if steps else ():
+        keys = CYCLE_STAGES if name == "cycle" else (name,)
+        vals = np.asarray([sum(s["timings"][k] for k in keys) for s in steps])
+        timings[name] = float(np.median(vals))
+        timings_p95[name] = float(np.percentile(vals, 95))
+    verdict = _verdict(header, observed, estimates[-1]) if estimates.shape[0] else None
+    final_error = math.inf
+    goal = header.get("x_star", plan.waypoints[-1] if plan is not None else None)
+    if verdict is not None and goal is not None:
+        last = estimates[-1]
+        aligned = align_ring(np.asarray(goal, dtype=np.float64), last)  # nodes slide
+        final_error = float(np.linalg.norm(last - aligned, axis=1).mean())
+    fault = None if end is None else end.get("fault")
+    if end is None:
+        outcome = Outcome.INTERRUPTED
+        reason = "the record ends without an end record (the run was interrupted)"
+    elif fault is not None:
+        outcome, reason = Outcome(end.get("outcome", "fault")), str(fault)
+    elif verdict is None:
+        outcome, reason = Outcome.FAULT, "no rim was tracked"
+    elif verdict.success:
+        outcome, reason = Outcome.BAGGED, "bagged"
+    else:
+        outcome = Outcome(end.get("outcome", Outcome.OUT_OF_STEPS.value))
+        if outcome is Outcome.BAGGED:  # bagged at the goal, not on the final frame
+            outcome = Outcome.STALLED_AT_GOAL
+        why = _WHY.get(outcome, f"out of steps ({len(steps)} sent)")
+        reason = f"{why}; the last tracked rim: {verdict.reason}"
+    return BaggingReport(
+        success=outcome is Outcome.BAGGED,
+        outcome=outcome,
+        reason=reason,
+        steps=len(steps),
+        phases=tuple(Phase(s["phase"]) for s in steps),
+        final_error=final_error,
+        plan=plan,
+        timings=timings,
+        timings_p95=timings_p95,
+        setup_s={k: float(v) for k, v in (end or {}).get("setup_s", {}).items()},
+        verdict=verdict,
+        controller=str(header["controller"]),
+        n_replans=int((end or {}).get("n_replans", 0)),
+        estimates=estimates,
+        errors=np.asarray([s["error"] for s in steps], dtype=np.float64),
+        commands=np.asarray([s["command"] for s in steps], dtype=np.float64).reshape(-1, 12),
+        time_s=float(end["time_s"]) if end is not None else math.nan,
+    )
+
+
+class RunRecorder:
+    """Appends every step of a run to a JSON-lines file as it happens.
+
+    Each line is one JSON object with a ``"type"``: ``"start"`` (the task, the controller,
+    the loop's tolerances, ``x*``), ``"plan"`` (every field of the :class:`SOIPlan`, after
+    each (re-)plan), ``"step"`` (time, phase, poses, command, estimate, errors, stage
+    timings), ``"final"`` (the rim the run was judged on) and ``"end"`` (the outcome, the
+    fault if any, the set-up times).  The file is flushed after every line, so a crash
+    loses nothing already recorded; :meth:`replay` rebuilds the :class:`BaggingReport`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write (truncated when opened).
+
+    Notes
+    -----
+    Use as a context manager, or call :meth:`close`; ``run_bagging`` opens it if it is
+    not open yet.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._fh: IO[str] | None = None
+
+    def open(self) -> None:
+        """Open (truncate) the file; a no-op when already open."""
+        if self._fh is None:
+            self._fh = self.path.open("w", encoding="utf-8")
+
+    def close(self) -> None:
+        """Close the file."""
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self) -> RunRecorder:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        """Append one record (a mapping with a ``"type"``) and flush.
+
+        Parameters
+        ----------
+        record : mapping
+            JSON-serialisable after numpy arrays are turned into lists.
+        """
+        self.open()
+        fh = self._fh
+        if fh is None:  # pragma: no cover - open() sets it
+            raise RuntimeError("the recorder is not open")
+        fh.write(json.dumps(jsonable(record)) + "\n")
+        fh.flush()
+
+    @staticmethod
+    def load(path: str | Path) -> list[dict[str, Any]]:
+        """Read a recorded run's records (a truncated last line is ignored).
+
+        Parameters
+        ----------
+        path : str or Path
+            A file written by a :class:`RunRecorder`.
+
+        Returns
+        -------
+        list of dict
+            Each with its 1-based line number under ``"line"``.
+        """
+        out: list[dict[str, Any]] = []
+        with Path(path).open(encoding="utf-8") as fh:
+            for n, line in enumerate(fh, start=1):
+                try:
+                    out.append({**json.loads(line), "line": n})
+                except json.JSONDecodeError:
+                    logger.warning("RunRecorder.load: skipping unreadable line %d", n)
+        return out
+
+    @staticmethod
+    def replay(path: str | Path) -> BaggingReport:
+        """Rebuild the :class:`BaggingReport` of a recorded run.
+
+        Parameters
+        ----------
+        path : str or Path
+            A file written by a :class:`RunRecorder`.
+
+        Returns
+        -------
+        BaggingReport
+            Equal, field by field, to the one ``run_bagging`` returned; a record without
+            its end (a crash) gives ``outcome=INTERRUPTED``.
+
+        Raises
+        ------
+        ValueError
+            The file has no ``"start"`` record, or a step names an unknown phase or the
+            end an unknown outcome (the message gives the line).
+        """
+        records = RunRecorder.load(path)
+        header = next((r for r in records if r.get("type") == "start"), None)
+        if header is None:
+            raise ValueError(f"{path}: no 'start' record: not a RunRecorder file")
+        phases, outcomes = {p.value for p in Phase}, {o.value for o in Outcome}
+        for r in records:
+            if r.get("type") == "step" and r.get("phase") not in phases:
+                raise ValueError(f"{path}:{r['line']}: unknown phase {r.get('phase')!r}")
+            if r.get("type") == "end" and r.get("outcome", "fault") not in outcomes:
+                raise ValueError(f"{path}:{r['line']}: unknown outcome {r.get('outcome')!r}")
+        plans = [r for r in records if r.get("type") == "plan"]
+        steps = [r for r in records if r.get("type") == "step"]
+        end = next((r for r in records if r.get("type") == "end"), None)
+        final = next((r for r in records if r.get("type") == "final"), None)
+        plan = plan_from_dict(plans[-1]["plan"]) if plans else None
+        return build_report(header, plan, steps, final, end)

@@ -1,0 +1,284 @@
+"""The closed loop over any arm and camera: :func:`run_bagging` (paper Sec. IV-D).
+
+It uses only ``arm.poses()``, ``arm.step(u)``, ``arm.stop()`` and ``camera.capture()``.
+Faults (a lost track, NaN in an estimate, a Jacobian, target or command of the wrong
+shape, an arm or camera that raises, a camera that stops delivering frames, a plan that
+fails) stop the arms and end the run with ``success=False`` and the reason: no command
+computed from bad data is ever sent.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from soibag._validate import check_int
+from soibag.broyden import probe_jacobian
+from soibag.control import ShapeController
+from soibag.errors import ControlFault
+from soibag.hardware.protocols import DepthCamera, DualArm, RGBDFrame
+from soibag.loop.config import LoopConfig
+from soibag.loop.controller import BaggingController
+from soibag.loop.judge import Outcome, rim_penetration, rim_stretch
+from soibag.loop.record import (
+    BaggingReport,
+    RunRecorder,
+    build_report,
+    jsonable,
+    plan_from_dict,
+    plan_to_dict,
+)
+from soibag.loop.task import BaggingTask
+from soibag.perception import rim_cloud
+from soibag.planning import SOIPlan
+
+__all__ = ["FrameReader", "run_bagging"]
+
+FloatArray = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
+
+
+class FrameReader:
+    """Camera reads: a frame whose stamp does not advance is not a new frame.
+
+    Parameters
+    ----------
+    camera : DepthCamera
+        The camera.
+    patience : int
+        Reads without a new stamp before the camera counts as stopped.
+    """
+
+    def __init__(self, camera: DepthCamera, patience: int) -> None:
+        self.camera = camera
+        self.patience = check_int(patience, "patience", minimum=0)
+        self.last_stamp = -math.inf
+
+    def capture(self) -> RGBDFrame:
+        """The next new frame.
+
+        Raises
+        ------
+        ControlFault
+            The camera returned something else than an ``RGBDFrame``, or no new frame in
+            ``patience + 1`` reads.
+        """
+        for _ in range(self.patience + 1):
+            frame = self.camera.capture()
+            if not isinstance(frame, RGBDFrame):
+                raise ControlFault(f"the camera returned {type(frame).__name__}, not an RGBDFrame")
+            stamp = float(frame.stamp)
+            if stamp > self.last_stamp:
+                self.last_stamp = stamp
+                return frame
+        raise ControlFault(
+            f"the camera stopped delivering frames ({self.patience + 1} reads without a new one)"
+        )
+
+
+def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
+    """The record as a replay will read it."""
+    out: dict[str, Any] = json.loads(json.dumps(jsonable(record)))
+    return out
+
+
+def run_bagging(
+    arm: DualArm,
+    camera: DepthCamera,
+    task: BaggingTask,
+    *,
+    controller: str | ShapeController = "mpc",
+    max_steps: int = 300,
+    rng: np.random.Generator | int | None = None,
+    recorder: RunRecorder | None = None,
+    config: LoopConfig | None = None,
+    controller_options: Mapping[str, Any] | None = None,
+    on_step: Callable[[int, FloatArray], None] | None = None,
+) -> BaggingReport:
+    """Bag ``task.obj`` with two arms and a depth camera: the closed loop of Sec. IV-D.
+
+    First frame: track the rim, compute the bagging SOI, probe the Jacobian (each of the
+    12 DoF in turn, the arms returned to their start), plan ``G`` (for our supervisor).
+    Then each period: capture, ``rim_cloud``, track, Broyden update, supervisor,
+    controller, guards, ``arm.step`` — until the supervisor is done or gives up,
+    ``max_steps`` is reached, or a fault.  The arms are stopped at the end whatever
+    happened; success is :func:`~soibag.loop.judge.judge_bagging` of the last tracked rim.
+
+    Parameters
+    ----------
+    arm : DualArm
+        Anything with ``poses() -> (12,)``, ``step(u)`` and ``stop()``.
+    camera : DepthCamera
+        Anything with ``capture() -> RGBDFrame`` seeing the rim (green, as ``rim_cloud``
+        segments it).
+    task : BaggingTask
+        The object and the bag.
+    controller : str or ShapeController, optional
+        ``"mpc"`` (the paper's), ``"ibvs"``, ``"ssvs"``, any registered name, or an
+        object implementing :class:`~soibag.control.ShapeController`.
+    max_steps : int, optional
+        Control periods allowed after the set-up.
+    rng : numpy.random.Generator or int or None, optional
+        Random source of the planner.
+    recorder : RunRecorder, optional
+        Receives every record as it happens.
+    config : LoopConfig, optional
+        How the loop runs.
+    controller_options : mapping, optional
+        Keyword arguments of ``make_controller``.
+    on_step : callable, optional
+        Called as ``on_step(k, u)`` after each command is sent (progress display).
+
+    Returns
+    -------
+    BaggingReport
+        Never raises for a fault of the arm, the camera, the tracker or the planner: the
+        report says what happened.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Bad arguments (checked before anything moves).
+    """
+    t_run = time.perf_counter()
+    if not isinstance(task, BaggingTask):
+        raise TypeError(f"task must be a BaggingTask, got {type(task).__name__}")
+    max_steps = check_int(max_steps, "max_steps", minimum=0)
+    if recorder is not None and not isinstance(recorder, RunRecorder):
+        raise TypeError(f"recorder must be a RunRecorder, got {type(recorder).__name__}")
+    for name in ("poses", "step", "stop"):
+        if not callable(getattr(arm, name, None)):
+            raise TypeError(f"arm must have a callable {name}() (a DualArm)")
+    if not callable(getattr(camera, "capture", None)):
+        raise TypeError("camera must have a callable capture() (a DepthCamera)")
+    bc = BaggingController(
+        task, controller=controller, config=config, controller_options=controller_options, rng=rng
+    )
+    cfg = bc.config
+    frames = FrameReader(camera, cfg.perception.stale_frames)
+    header: dict[str, Any] = {
+        "type": "start",
+        "object": task.obj.name,
+        "perimeter": task.perimeter,
+        "n_x": task.n_x,
+        "gamma": task.gamma,
+        "controller": bc.controller_name,
+        "supervisor": type(bc.supervisor).__name__,
+        "bottom_vertices": task.obj.bottom_vertices(),
+        "penetration_tol": cfg.judge.penetration_tol,
+        "max_stretch": cfg.judge.max_stretch,
+        "enclose_margin": cfg.judge.enclose_margin,
+        "max_steps": max_steps,
+    }
+    steps: list[dict[str, Any]] = []
+    final: dict[str, Any] | None = None
+    plan: SOIPlan | None = None
+    setup: dict[str, float] = {}
+    fault: ControlFault | None = None
+
+    def emit(record: dict[str, Any]) -> None:
+        if recorder is not None:
+            recorder.write(record)
+
+    def observe_now() -> FloatArray:
+        return bc.observe(rim_cloud(frames.capture(), depth_offset=cfg.perception.depth_offset))
+
+    def measures(x: FloatArray) -> dict[str, float]:
+        return {"penetration": rim_penetration(x, task.obj),
+                "stretch": rim_stretch(x, task.perimeter)}  # fmt: skip
+
+    try:
+        t0 = time.perf_counter()
+        x0 = observe_now()
+        setup["first_frame"] = time.perf_counter() - t0
+        m0 = measures(x0)
+        header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"])
+        header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
+        emit(header)
+        t0 = time.perf_counter()
+        jc = cfg.jacobian
+        probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
+        bc.set_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+        setup["probe"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        x = observe_now()
+        bc.start(x)
+        setup["plan"] = time.perf_counter() - t0
+        t_start = time.perf_counter()
+        for k in range(max_steps + 1):
+            if bc.plan_result is not plan and bc.plan_result is not None:
+                plan = bc.plan_result
+                emit({"type": "plan", "plan": plan_to_dict(plan)})
+            tc = time.perf_counter()
+            frame = frames.capture()
+            tp = time.perf_counter()
+            cloud = rim_cloud(frame, depth_offset=cfg.perception.depth_offset)
+            tt = time.perf_counter()
+            r = np.asarray(arm.poses(), dtype=np.float64)
+            u = bc.step(cloud, r)
+            if bc.plan_result is not plan and bc.plan_result is not None:
+                plan = bc.plan_result  # a re-plan in this step
+                emit({"type": "plan", "plan": plan_to_dict(plan)})
+            if bc.estimate is not None:
+                x = bc.estimate
+            if bc.wants_probe and not (bc.finished or k == max_steps):
+                # this command came from the stale estimate: probe instead of sending it
+                t0 = time.perf_counter()
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+                setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
+                logger.info("re-probed the Jacobian at step %d", k)
+                continue
+            if bc.finished or k == max_steps:
+                # judged on this fresh frame; its command is not sent
+                final = _round_trip({"type": "final", "estimate": x, **measures(x)})
+                emit(final)
+                break
+            ta = time.perf_counter()
+            arm.step(u)
+            te = time.perf_counter()
+            rec = _round_trip({
+                "type": "step", "k": k, "t": te - t_start,
+                "phase": bc.supervisor.acting.value, "poses": r, "command": u, "estimate": x,
+                "error": bc.error, "goal_error": bc.goal_error, "index": bc.index,
+                "status": bc.last_status, **measures(x),
+                "timings": {"capture": tp - tc, "perception": tt - tp, **bc.last_timings,
+                            "arm": te - ta},
+            })  # fmt: skip
+            steps.append(rec)
+            emit(rec)
+            if on_step is not None:
+                on_step(k, u)
+    except ControlFault as exc:
+        fault = exc
+    except Exception as exc:  # a robot loop stops the arms on any failure
+        fault = ControlFault(f"{type(exc).__name__}: {exc}")
+    finally:
+        try:
+            arm.stop()
+        except Exception as exc:
+            logger.error("arm.stop() failed: %s", exc)
+            fault = fault or ControlFault(f"arm.stop() failed: {type(exc).__name__}: {exc}")
+    if fault is not None:
+        logger.warning("bagging run stopped: %s", fault.reason)
+        outcome = fault.kind
+    else:
+        done = bc.outcome
+        outcome = (done if done is not None else Outcome.OUT_OF_STEPS).value
+    if "x0" not in header:
+        emit(header)
+    end = _round_trip({
+        "type": "end", "outcome": outcome, "fault": None if fault is None else fault.reason,
+        "setup_s": setup, "n_replans": bc.n_replans, "time_s": time.perf_counter() - t_run,
+    })  # fmt: skip
+    emit(end)
+    if plan is not None:
+        plan = plan_from_dict(_round_trip(plan_to_dict(plan)))
+    return build_report(_round_trip(header), plan, steps, final, end)

@@ -1,0 +1,231 @@
+"""What the supervisor's phases share: :class:`LoopState`."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from soibag.ellipse_fit import BaggingSOI
+from soibag.errors import ControlFault
+from soibag.geometry import points_in_polygon, polygon_distance
+from soibag.loop.config import LoopConfig
+from soibag.loop.judge import BaggingVerdict, Outcome, judge_bagging
+from soibag.loop.targets import gate_ceiling, mean_distance, realigned, vertical_rise
+from soibag.planning import SOIPlan
+
+__all__ = ["LoopState"]
+
+FloatArray = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class LoopState:
+    """What the phases share: the task's geometry, the plan and the rim's place on it.
+
+    Build one with :meth:`LoopState.start`; :meth:`observe` brings it up to date with
+    each tracked rim.  The fields below ``plan`` are derived per step or per plan.
+
+    Attributes
+    ----------
+    config : LoopConfig
+    bottom : ndarray, shape (n_v, 3)
+        The object's bottom outline ``V``, m.
+    gamma : float
+        ``γ`` of the task, m.
+    horizon : int
+        Targets per step.
+    soi : BaggingSOI
+        ``x†`` and ``x*``.
+    plan : SOIPlan or None
+        The path ``G`` (None for the servo supervisor).
+    """
+
+    config: LoopConfig
+    bottom: FloatArray
+    gamma: float
+    horizon: int
+    soi: BaggingSOI
+    plan: SOIPlan | None = None
+    x: FloatArray | None = None
+    path: FloatArray | None = None  # G now: re-aligned, placed, risen (K, n_x, 3)
+    index: int = 0
+    offset: FloatArray = field(default_factory=lambda: np.zeros(3))
+    placed: bool = False
+    encircles: bool = False
+    ceiling: float = math.inf
+    cap: int = 0
+    low_goal: FloatArray | None = None  # x† under the shut gate, or None when open
+    lift: float = 0.0
+    centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
+    error: float = math.inf  # to the current target, m
+    goal_error: float = math.inf  # to the goal, m
+    verdict: BaggingVerdict | None = None
+    max_penetration: float = 0.0
+    max_stretch: float = -math.inf
+    n_skips: int = 0
+    n_centred: int = 0
+    n_replans: int = 0
+    outcome: Outcome | None = None  # set by a terminal phase
+    _planned_clearance: float = math.inf
+
+    @classmethod
+    def start(
+        cls, config: LoopConfig, bottom: FloatArray, gamma: float, horizon: int, soi: BaggingSOI
+    ) -> LoopState:
+        """A state before the first rim, with no plan."""
+        return cls(config, np.asarray(bottom, dtype=np.float64), float(gamma), int(horizon), soi)
+
+    def new_plan(self, plan: SOIPlan) -> None:
+        """Take a (new) plan: the rim's place on it, the placement and the goal start afresh."""
+        self.plan = plan
+        self.index = 0
+        self.offset = np.zeros(3)
+        self.placed = False
+        self.encircles = False
+        self.lift = 0.0
+        self.centred = None
+        self._planned_clearance = polygon_distance(
+            self.bottom[:, :2], plan.pre_bagging[-1][:, :2], check=False
+        )
+
+    @property
+    def n_pre(self) -> int:
+        """Waypoints of the pre-bagging stage (``x†`` is ``G[n_pre − 1]``)."""
+        return 0 if self.plan is None else int(self.plan.pre_bagging.shape[0])
+
+    def judge(self, x: FloatArray) -> BaggingVerdict:
+        """The success test on ``x`` with the run's worst penetration and stretch."""
+        j = self.config.judge
+        self.verdict = judge_bagging(
+            x, self.bottom, gamma=self.gamma, penetration=self.max_penetration,
+            stretch=self.max_stretch, penetration_tol=j.penetration_tol,
+            max_stretch=j.max_stretch, enclose_margin=j.enclose_margin,
+        )  # fmt: skip
+        return self.verdict
+
+    @property
+    def clearance_goal(self) -> float:
+        """The lowest point's height above the bottom that ends the run bagged, m."""
+        return 0.5 * self.gamma + self.config.goal.clearance_margin
+
+    def bagged_with_margin(self) -> bool:
+        """The last verdict holds and its lowest point is ``clearance_goal`` up."""
+        v = self.verdict
+        return v is not None and v.success and v.clearance >= self.clearance_goal
+
+    def goal(self) -> FloatArray:
+        """The goal now: ``x*`` of ``G`` (or its re-centred shape) raised by the lift."""
+        if self.centred is not None:
+            shape, lift0 = self.centred
+            moved: FloatArray = shape + np.array([0.0, 0.0, self.lift - lift0])
+            return moved
+        if self.path is None:  # pragma: no cover - observe() sets it
+            raise RuntimeError("no path: observe() a rim first")
+        out: FloatArray = self.path[-1] + np.array([0.0, 0.0, self.lift])
+        return out
+
+    def encircling(self, x: FloatArray) -> bool:
+        """The gate's test on ``x`` (with hysteresis); True with the gate off."""
+        gate = self.config.gate
+        if not gate.enabled or self.plan is None:
+            return True
+        v, ring = self.bottom[:, :2], x[:, :2]
+        if not bool(np.all(points_in_polygon(v, ring, check=False))):
+            return False
+        if self.encircles:
+            return True  # once open, the gate shuts only when a vertex is out
+        return polygon_distance(v, ring, check=False) >= gate.fraction * self._planned_clearance
+
+    def _set_path(self, x: FloatArray) -> FloatArray:
+        plan = self.plan
+        if plan is None:  # pragma: no cover - the path supervisor plans first
+            raise RuntimeError("no plan")
+        cfg = self.config
+        self.ceiling = gate_ceiling(float(self.bottom[:, 2].min()), x, cfg.gate.clearance)
+        G = plan.waypoints
+        if cfg.path.realign_targets:
+            G = realigned(G, x, self.index)
+        if np.any(self.offset):
+            G = G + self.offset
+        if cfg.gate.enabled:
+            G = vertical_rise(G, self.n_pre, self.ceiling)
+        self.path = G
+        return G
+
+    def observe(self, x: FloatArray, replan: Callable[[FloatArray], SOIPlan]) -> bool:
+        """Bring the path, the index and the gate up to date with the rim ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n_x, 3)
+            The tracked rim, m.
+        replan : callable
+            ``replan(x) -> SOIPlan``, called when the rim strayed ``replan_distance``
+            from every remaining waypoint (at most ``max_replans`` times).
+
+        Returns
+        -------
+        bool
+            Whether it re-planned.
+
+        Raises
+        ------
+        ControlFault
+            The rim strayed once more after the last re-plan allowed.
+        """
+        cfg = self.config
+        self.x = x
+        G = self._set_path(x)
+        remaining = mean_distance(x, G[self.index :])
+        replanned = float(remaining.min()) > cfg.path.replan_distance
+        if replanned:
+            if self.n_replans >= cfg.path.max_replans:
+                raise ControlFault(
+                    f"the rim strayed {float(remaining.min()) * 100:.1f} cm from the path "
+                    f"after {self.n_replans} re-plans"
+                )
+            self.n_replans += 1
+            logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
+            self.new_plan(replan(x))
+            G = self._set_path(x)
+            remaining = mean_distance(x, G)
+        K = G.shape[0]
+        near = int(np.argmin(remaining[: cfg.path.lookahead + 1]))
+        self.index += near
+        err = float(remaining[near])
+        if err < cfg.path.waypoint_tol and self.index < K - 1:
+            self.index += 1
+            err = float(mean_distance(x, G[self.index : self.index + 1])[0])
+        self.encircles = self.encircling(x)
+        self.low_goal, self.cap = None, K - 1
+        if cfg.gate.enabled and not self.encircles:
+            xd = G[self.n_pre - 1]
+            self.low_goal = xd + np.array(
+                [0.0, 0.0, min(0.0, self.ceiling - float(xd[:, 2].mean()))]
+            )
+            above = np.nonzero(G[:, :, 2].mean(axis=1) > self.ceiling)[0]
+            self.cap = max(int(above[0]) - 1, 0) if above.size else K - 1
+        self.goal_error = float(mean_distance(x, self.goal()[None])[0])
+        self.error = err
+        return replanned
+
+    @property
+    def held_by_gate(self) -> bool:
+        """The gate is shut and the rim has come up to its cap."""
+        return self.low_goal is not None and self.index >= self.cap
+
+    @property
+    def at_last_waypoint(self) -> bool:
+        """The index is at ``G``'s last waypoint."""
+        return self.path is not None and self.index >= self.path.shape[0] - 1
+
+    def hold(self, targets: FloatArray) -> FloatArray:
+        """``targets`` (n_x, 3) repeated over the horizon."""
+        return np.repeat(targets[None], self.horizon, axis=0)
