@@ -3,6 +3,17 @@
 A coordinator: each step it tracks the rim, updates the Jacobian estimate and the model
 check, asks the supervisor (:mod:`soibag.loop.supervisor`) for the targets, solves the
 controller and guards the command.  What the phases decide is in :mod:`soibag.loop.phases`.
+
+The supervisor (:attr:`LoopConfig.supervisor`): ``"path"`` — ours, following ``G``
+(:class:`~soibag.loop.supervisor.PathSupervisor`) — or ``"servo"`` — a static ``x†`` then
+``x*`` (:class:`~soibag.loop.supervisor.ServoSupervisor`); ``"auto"`` picks by the
+controller's ``follows_path``.  :attr:`BaggingController.phase` is its phase now.
+
+Model check: when the Jacobian estimate has kept promising progress that did not come
+(:class:`~soibag.loop.model_check.ModelCheck`), :attr:`BaggingController.wants_probe` is
+set and the caller should re-probe and pass the result to
+:meth:`~BaggingController.offer_jacobian` (which takes it only if it explains the recent
+measured motions better) or :meth:`~BaggingController.set_jacobian`; both clear it.
 """
 
 from __future__ import annotations
@@ -18,9 +29,8 @@ from numpy.typing import ArrayLike, NDArray
 from soibag._validate import as_rng
 from soibag.broyden import BroydenJacobian
 from soibag.control import ShapeController, check_controller, make_controller
-from soibag.ellipse_fit import BaggingSOI, bagging_soi
-from soibag.errors import ControlFault, PlanningFailed, SoibagError
-from soibag.frames import align_ring
+from soibag.ellipse_fit import BaggingSOI
+from soibag.errors import ControlFault
 from soibag.loop.config import LoopConfig
 from soibag.loop.guards import CommandGuard, default_limits
 from soibag.loop.judge import BaggingVerdict, Outcome, rim_penetration, rim_stretch
@@ -28,8 +38,8 @@ from soibag.loop.model_check import ModelCheck
 from soibag.loop.phases import Phase
 from soibag.loop.state import LoopState
 from soibag.loop.supervisor import PathSupervisor, ServoSupervisor
-from soibag.loop.task import BaggingTask
-from soibag.planning import SOIPlan, plan_soi_path
+from soibag.loop.task import BaggingTask, plan_task, task_soi
+from soibag.planning import SOIPlan
 from soibag.scene import Scene
 from soibag.spr_gmm import SPRTracker
 
@@ -75,19 +85,6 @@ class BaggingController:
     TypeError
         A bad task, config, or a controller that does not implement the protocol (the
         message names the missing member).
-
-    Notes
-    -----
-    The supervisor (:attr:`LoopConfig.supervisor`): ``"path"`` — ours, following ``G``
-    (:class:`~soibag.loop.supervisor.PathSupervisor`) — or ``"servo"`` — a static ``x†``
-    then ``x*`` (:class:`~soibag.loop.supervisor.ServoSupervisor`); ``"auto"`` picks by
-    the controller's ``follows_path``.  :attr:`phase` is the supervisor's phase now.
-
-    Model check: when the Jacobian estimate has kept promising progress that did not
-    come (:class:`~soibag.loop.model_check.ModelCheck`), :attr:`wants_probe` is set and
-    the caller should re-probe and pass the result to :meth:`offer_jacobian` (which
-    takes it only if it explains the recent measured motions better) or
-    :meth:`set_jacobian`; both clear it.
     """
 
     def __init__(
@@ -127,8 +124,7 @@ class BaggingController:
         self.guard = CommandGuard(
             self.limits, surface, guards.tool_clearance, guards.held_points, guards.grasp_margin
         )
-        self.model = ModelCheck(cfg.model)
-        self.jacobian: BroydenJacobian | None = None
+        self.model = ModelCheck(cfg.model, cfg.jacobian, task.n_x)
         self.soi: BaggingSOI | None = None
         self.plan_result: SOIPlan | None = None
         self.state: LoopState | None = None
@@ -136,7 +132,6 @@ class BaggingController:
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
-        self._prev: tuple[FloatArray, FloatArray] | None = None  # (x, r) of the last step
 
     # -- what the loop is doing ----------------------------------------------------------
     @property
@@ -175,11 +170,6 @@ class BaggingController:
     def n_replans(self) -> int:
         """Re-plans so far."""
         return 0 if self.state is None else self.state.n_replans
-
-    @property
-    def n_skips(self) -> int:
-        """Waypoints skipped so far."""
-        return 0 if self.state is None else self.state.n_skips
 
     @property
     def index(self) -> int:
@@ -230,106 +220,55 @@ class BaggingController:
         return a
 
     def set_jacobian(self, J0: ArrayLike) -> None:
-        """Start the Broyden estimate from ``J0``, shape (3 n_x, 12) (m per m / rad).
+        """Start the Broyden estimate (:meth:`~soibag.loop.model_check.ModelCheck.set`).
 
-        Raises
-        ------
-        ControlFault
-            Wrong shape or not finite.
+        Parameters
+        ----------
+        J0 : array_like, shape (3 n_x, 12)
+            The initial estimate (``probe_jacobian``), m per m or rad.
         """
-        J = self._checked(J0, "the Jacobian", (3 * self.task.n_x, 12))
-        jc = self.config.jacobian
-        self.jacobian = BroydenJacobian(J, gain=jc.broyden_gain, min_step=jc.broyden_min_step)
-        self._prev = None  # no Broyden update across the probing motions
-        self.model.restart()
+        self.model.set(J0)
 
     def offer_jacobian(self, J: ArrayLike) -> bool:
-        """Take a re-probed estimate ``J`` only if it explains the recent motions better.
-
-        ``J`` replaces the estimate (as :meth:`set_jacobian`) only if its residual over the
-        model check's measured motions, ``Σ_t ‖Δx_t − J Δr_t‖`` (eq41's secant
-        condition), is no larger than the current estimate's.  Either way the request is
-        cleared, the model-check window restarts and no Broyden update spans the probe.
+        """Take ``J`` if it explains the recent motions better (:meth:`ModelCheck.offer`).
 
         Parameters
         ----------
         J : array_like, shape (3 n_x, 12)
-            The re-probed Jacobian, m per m or rad.
+            A re-probed estimate, m per m or rad.
 
         Returns
         -------
         bool
-            True if ``J`` was taken.
-
-        Raises
-        ------
-        ControlFault
-            Wrong shape or not finite, or no current estimate.
+            True if it was taken.
         """
-        Jn = self._checked(J, "the Jacobian", (3 * self.task.n_x, 12))
-        if self.jacobian is None:
-            raise ControlFault("no current Jacobian estimate: call set_jacobian() first")
-        new, cur = self.model.residuals(Jn, np.asarray(self.jacobian.J, dtype=np.float64))
-        take = new <= cur
-        logger.info("re-probed Jacobian: residual over the last %d motions %.1f mm vs %.1f mm: %s",
-                    self.model.n_motions, new * 1e3, cur * 1e3,
-                    "taken" if take else "kept the current estimate")  # fmt: skip
-        if take:
-            self.set_jacobian(Jn)
-        else:
-            self._prev = None
-            self.model.restart()
-        return take
+        return self.model.offer(J)
+
+    @property
+    def jacobian(self) -> BroydenJacobian | None:
+        """The Broyden estimate (None before :meth:`set_jacobian`)."""
+        return self.model.jacobian
 
     def bagging_soi(self) -> BaggingSOI:
-        """The task's bagging SOI ``x†``, ``x*`` (eq16–eq46), computed once.
-
-        Raises
-        ------
-        ControlFault
-            No bagging SOI satisfies C1–C3 for this object and perimeter.
-        """
+        """The task's bagging SOI (:func:`~soibag.loop.task.task_soi`), computed once."""
         if self.soi is None:
-            t = self.task
-            try:
-                self.soi = bagging_soi(t.obj.bottom_vertices(), t.perimeter, t.n_x,
-                                       lambda1=t.lambda1, lambda2=t.lambda2,
-                                       lambda3=t.lambda3, gamma=t.gamma)  # fmt: skip
-            except (SoibagError, ValueError) as exc:
-                raise ControlFault(f"no bagging SOI: {exc}", kind="plan_failed") from exc
+            self.soi = task_soi(self.task)
         return self.soi
 
     def plan(self, x0: ArrayLike) -> SOIPlan:
-        """Plan ``G`` from the tracked rim ``x0`` (bagging SOI, then ``plan_soi_path``).
-
-        Parameters
-        ----------
-        x0 : array_like, shape (n_x, 3)
-            The tracked rim, m; the waypoints come in its keypoint order.
-
-        Returns
-        -------
-        SOIPlan
+        """Plan ``G`` from the tracked rim ``x0`` (n_x, 3), m (:func:`~soibag.loop.task.plan_task`).
 
         Raises
         ------
         ControlFault
-            No bagging SOI (infeasible), or the planner failed.
+            No bagging SOI, or the planner failed.
         """
-        x = self._checked(x0, "x0")
-        soi, task = self.bagging_soi(), self.task
-        try:
-            plan = plan_soi_path(x, align_ring(soi.x_dagger, x), align_ring(soi.x_star, x),
-                                 perimeter=task.perimeter, scene=task.planning_scene,
-                                 planner=self.config.planner, config=self.config.planner_config,
-                                 rng=self._rng)  # fmt: skip
-        except (PlanningFailed, ValueError) as exc:
-            raise ControlFault(f"planning failed: {exc}", kind="plan_failed") from exc
-        if not plan.success:
-            raise ControlFault(f"planning failed: {plan.message}", kind="plan_failed")
-        self.plan_result = plan
+        cfg = self.config
+        self.plan_result = plan_task(self.task, self.bagging_soi(), self._checked(x0, "x0"),
+                                     planner=cfg.planner, config=cfg.planner_config,
+                                     rng=self._rng)  # fmt: skip
         self.controller.reset()  # a warm start from the old path would be wrong for the new one
-        return plan
+        return self.plan_result
 
     def start(self, x0: ArrayLike) -> None:
         """Set the loop up on the first tracked rim: the bagging SOI, ``G`` if the supervisor
@@ -384,14 +323,7 @@ class BaggingController:
             else self.observe(cloud_or_rim)
         )
         t1 = time.perf_counter()
-        if self.jacobian is None:
-            raise ControlFault("no Jacobian estimate: call set_jacobian() first")
-        if self._prev is not None:
-            dx, dr = (x - self._prev[0]).ravel(), r - self._prev[1]
-            self.model.add_motion(dx, dr)
-            self.jacobian.update(dx, dr)
-        J = self._checked(self.jacobian.J, "the Jacobian estimate", (3 * self.task.n_x, 12))
-        self.model.check(x)
+        J = self.model.update(x, r)
         t2 = time.perf_counter()
         if self.state is None:
             self.start(x)
@@ -410,8 +342,7 @@ class BaggingController:
         u = self.guard.apply(u, r)
         quiet = float(np.abs(u).max()) < self.config.guards.idle_command
         self._idle = self._idle + 1 if quiet else 0
-        self.model.expect(x, x + (J @ u).reshape(-1, 3), targets[0])
-        self._prev = (x, r)
+        self.model.sent(x, r, J, u, targets[0])
         self.estimate = x
         t3 = time.perf_counter()
         self.last_timings = {"tracking": t1 - t0, "jacobian": t2 - t1, "control": t3 - t2}

@@ -15,9 +15,11 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
+from soibag.broyden import BroydenJacobian
+from soibag.errors import ControlFault
 from soibag.loop.fields import config_field, validate_fields
 from soibag.loop.targets import mean_distance
 
@@ -94,10 +96,18 @@ class JacobianConfig:
 class ModelCheck:
     """The window of predictions and motions that judges a Jacobian estimate.
 
+    It also holds the estimate itself (:attr:`jacobian`, eq41) and the rim and pose of
+    the last command, so that each step's measured motion both updates the estimate and
+    enters the window.
+
     Parameters
     ----------
     config : ModelCheckConfig
         The window, the least agreement, the noise floor and the re-probe budget.
+    jacobian : JacobianConfig, optional
+        The Broyden gain and least step.
+    n_x : int, optional
+        Keypoints of the rim (the estimate is ``(3 n_x, 12)``); 0 checks no shape.
 
     Attributes
     ----------
@@ -105,16 +115,117 @@ class ModelCheck:
         The estimate has stopped predicting the plant: re-probe it.
     n_reprobes : int
         Re-probes asked for so far.
+    jacobian : BroydenJacobian or None
+        The estimate (None before :meth:`set`).
     """
 
-    def __init__(self, config: ModelCheckConfig) -> None:
+    def __init__(
+        self, config: ModelCheckConfig, jacobian: JacobianConfig | None = None, n_x: int = 0
+    ) -> None:
         self.config = config
+        self.jacobian_config = JacobianConfig() if jacobian is None else jacobian
+        self.shape = (3 * n_x, 12)
+        self.jacobian: BroydenJacobian | None = None
+        self._prev: tuple[FloatArray, FloatArray] | None = None  # (x, r) of the last command
         self.wants_probe = False
         self.n_reprobes = 0
         # (predicted error after the command, the error it started from, its target)
         self._pending: tuple[float, float, FloatArray] | None = None
         self._agreement: list[tuple[float, float]] = []  # (predicted, realised) gains
         self._motions: list[tuple[FloatArray, FloatArray]] = []  # (Δx flat, Δr)
+
+    def _checked(self, J: ArrayLike, what: str) -> FloatArray:
+        a = np.asarray(J, dtype=np.float64)
+        if (self.shape[0] and a.shape != self.shape) or a.ndim != 2 or not np.all(np.isfinite(a)):
+            raise ControlFault(f"{what} has shape {a.shape} or non-finite values, "
+                               f"expected {self.shape}")  # fmt: skip
+        return a
+
+    def set(self, J0: ArrayLike) -> None:
+        """Start the Broyden estimate from ``J0`` (3 n_x, 12), m per m or rad.
+
+        No Broyden update spans the motions made before (a probe's), and the request and
+        the prediction window are cleared.
+
+        Raises
+        ------
+        ControlFault
+            Wrong shape or not finite.
+        """
+        jc = self.jacobian_config
+        J = self._checked(J0, "the Jacobian")
+        self.jacobian = BroydenJacobian(J, gain=jc.broyden_gain, min_step=jc.broyden_min_step)
+        self._prev = None
+        self.restart()
+
+    def offer(self, J: ArrayLike) -> bool:
+        """Take a re-probed estimate only if it explains the window's motions better.
+
+        ``J`` replaces the estimate (as :meth:`set`) only if its residual over the
+        measured motions, ``Σ_t ‖Δx_t − J Δr_t‖`` (eq41's secant condition), is no larger
+        than the current estimate's (:meth:`residuals`).  Either way the request is
+        cleared, the window restarts and no Broyden update spans the probe.
+
+        Returns
+        -------
+        bool
+            True if ``J`` was taken.
+
+        Raises
+        ------
+        ControlFault
+            Wrong shape or not finite, or no current estimate.
+        """
+        Jn = self._checked(J, "the Jacobian")
+        if self.jacobian is None:
+            raise ControlFault("no current Jacobian estimate: call set_jacobian() first")
+        new, cur = self.residuals(Jn, np.asarray(self.jacobian.J, dtype=np.float64))
+        take = new <= cur
+        logger.info("re-probed Jacobian: residual over the last %d motions %.1f mm vs %.1f mm: %s",
+                    self.n_motions, new * 1e3, cur * 1e3,
+                    "taken" if take else "kept the current estimate")  # fmt: skip
+        if take:
+            self.set(Jn)
+        else:
+            self._prev = None
+            self.restart()
+        return take
+
+    def update(self, x: FloatArray, r: FloatArray) -> FloatArray:
+        """The estimate after the motion since the last command, then the check on ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n_x, 3)
+            The rim now, m.
+        r : ndarray, shape (12,)
+            The pose now, m and rad.
+
+        Returns
+        -------
+        ndarray, shape (3 n_x, 12)
+            ``Ĵ_t``.
+
+        Raises
+        ------
+        ControlFault
+            No estimate yet, or it went bad.
+        """
+        if self.jacobian is None:
+            raise ControlFault("no Jacobian estimate: call set_jacobian() first")
+        if self._prev is not None:
+            dx, dr = (x - self._prev[0]).ravel(), r - self._prev[1]
+            self.add_motion(dx, dr)
+            self.jacobian.update(dx, dr)
+        J = self._checked(self.jacobian.J, "the Jacobian estimate")
+        self.check(x)
+        return J
+
+    def sent(self, x: FloatArray, r: FloatArray, J: FloatArray, u: FloatArray,
+             target: FloatArray) -> None:  # fmt: skip
+        """Record the command ``u`` sent from rim ``x`` at pose ``r`` toward ``target``."""
+        self.expect(x, x + (J @ u).reshape(-1, 3), target)
+        self._prev = (x, r)
 
     @property
     def n_motions(self) -> int:

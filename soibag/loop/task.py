@@ -4,13 +4,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
 from soibag._format import summary_repr
 from soibag._validate import check_int, check_positive
-from soibag.ellipse_fit import LAMBDAS_EXPERIMENT
+from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, BaggingSOI, bagging_soi
+from soibag.errors import ControlFault, PlanningFailed, SoibagError
+from soibag.frames import align_ring
 from soibag.objects import BaggableObject
+from soibag.planning import PlannerConfig, SOIPlan, plan_soi_path
 from soibag.scene import Scene
 
-__all__ = ["BaggingTask"]
+__all__ = ["BaggingTask", "plan_task", "task_soi"]
+
+FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True, repr=False)
@@ -66,3 +74,77 @@ class BaggingTask:
     def planning_scene(self) -> Scene:
         """The scene the planner avoids: ``scene``, or ``Scene(obj)``."""
         return self.scene if self.scene is not None else Scene(self.obj)
+
+
+def task_soi(task: BaggingTask) -> BaggingSOI:
+    """The task's bagging SOI ``x†``, ``x*`` (eq16–eq46).
+
+    Parameters
+    ----------
+    task : BaggingTask
+        The object, the perimeter, ``n_x``, ``γ`` and the bounds of C1–C3.
+
+    Returns
+    -------
+    BaggingSOI
+
+    Raises
+    ------
+    ControlFault
+        No bagging SOI satisfies C1–C3 (``kind="plan_failed"``).
+    """
+    try:
+        return bagging_soi(
+            task.obj.bottom_vertices(), task.perimeter, task.n_x, lambda1=task.lambda1,
+            lambda2=task.lambda2, lambda3=task.lambda3, gamma=task.gamma,
+        )  # fmt: skip
+    except (SoibagError, ValueError) as exc:
+        raise ControlFault(f"no bagging SOI: {exc}", kind="plan_failed") from exc
+
+
+def plan_task(
+    task: BaggingTask,
+    soi: BaggingSOI,
+    x0: FloatArray,
+    *,
+    planner: str,
+    config: PlannerConfig,
+    rng: np.random.Generator,
+) -> SOIPlan:
+    """Plan ``G`` from the tracked rim ``x0`` to the task's ``x†`` and ``x*``.
+
+    Parameters
+    ----------
+    task : BaggingTask
+        The task (its perimeter and planning scene).
+    soi : BaggingSOI
+        :func:`task_soi`.
+    x0 : ndarray, shape (n_x, 3)
+        The tracked rim, m; ``x†`` and ``x*`` are aligned to its keypoint order.
+    planner : str
+        :func:`~soibag.planning.plan_soi_path`'s planner.
+    config : PlannerConfig
+        Its settings.
+    rng : numpy.random.Generator
+        Its random source.
+
+    Returns
+    -------
+    SOIPlan
+
+    Raises
+    ------
+    ControlFault
+        The planner failed (``kind="plan_failed"``).
+    """
+    try:
+        plan = plan_soi_path(
+            x0, align_ring(soi.x_dagger, x0), align_ring(soi.x_star, x0),
+            perimeter=task.perimeter, scene=task.planning_scene, planner=planner,
+            config=config, rng=rng,
+        )  # fmt: skip
+    except (PlanningFailed, ValueError) as exc:
+        raise ControlFault(f"planning failed: {exc}", kind="plan_failed") from exc
+    if not plan.success:
+        raise ControlFault(f"planning failed: {plan.message}", kind="plan_failed")
+    return plan
