@@ -16,7 +16,7 @@ import logging
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from soibag.benchmarks.report import progress_bar
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
 from soibag.errors import SoibagError
 from soibag.objects import catalogue, load_object
+
+if TYPE_CHECKING:
+    from soibag.loop import Phase
 
 logger = logging.getLogger("soibag.cli")
 
@@ -116,6 +119,14 @@ def _add_demo_parser(sub: Any, verbose: argparse.ArgumentParser) -> None:
     demo.set_defaults(func=_demo)
 
 
+def _phase_runs(phases: Sequence[Phase]) -> str:
+    """The supervisor's phases step by step, run-length encoded: ``follow_path 31 → at_goal 2``."""
+    import itertools
+
+    runs = [f"{phase.value} {len(list(group))}" for phase, group in itertools.groupby(phases)]
+    return " → ".join(runs) if runs else "none (no command was sent)"
+
+
 def _demo(args: argparse.Namespace) -> int:
     from soibag.loop import STAGES, BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
     from soibag.scenarios import bagging_start
@@ -171,8 +182,10 @@ def _demo(args: argparse.Namespace) -> int:
             f"  verdict enclosed={v.enclosed} clearance={v.clearance * 100:.1f} cm "
             f"penetration={v.penetration * 1e3:.1f} mm stretch={v.stretch * 100:.2f} %"
         )
+    print(f"  phases  {_phase_runs(report.phases)}")
+    status = "SUCCESS" if report.success else f"FAILED ({report.outcome.value})"
     print(
-        f"{'SUCCESS' if report.success else 'FAILED'}: {report.reason} after "
+        f"{status}: {report.reason} after "
         f"{report.steps} steps ({report.time_s:.1f} s, {report.n_replans} re-plans)"
     )
     if args.plot:
@@ -301,22 +314,37 @@ def _table2(args: argparse.Namespace) -> int:
 
 def _option(text: str) -> tuple[str, Any]:
     """``KEY=VALUE`` of ``--option``: the value as JSON (numbers, true, lists), else a string."""
-    import json
-
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key, _json_value(value)
+
+
+def _loop_option(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` of ``--loop``: ``KEY`` a dotted name (``gate.enabled``), JSON values."""
+    key, sep, value = text.partition("=")
+    if not sep or not all(part.isidentifier() for part in key.split(".")):
+        raise argparse.ArgumentTypeError(
+            f"expected KEY=VALUE with KEY a loop setting (supervisor, gate.enabled), got {text!r}"
+        )
+    return key, _json_value(value)
+
+
+def _json_value(value: str) -> Any:
+    """``value`` read as JSON (numbers, true, lists, quoted strings), else as it is."""
+    import json
+
     try:
-        return key, json.loads(value)
+        return json.loads(value)
     except json.JSONDecodeError:
-        return key, value
+        return value
 
 
 def _population(args: argparse.Namespace) -> int:
     import concurrent.futures
     from pathlib import Path
 
-    from soibag.benchmarks.population import PopulationTrial, run_population
+    from soibag.benchmarks.population import PopulationTrial, check_loop_options, run_population
 
     for flag, value, low in (
         ("--starts", args.starts, 1),
@@ -330,6 +358,11 @@ def _population(args: argparse.Namespace) -> int:
     if out is not None and not out.parent.is_dir():
         print(f"soibag bench population: --out {out}: no such directory", file=sys.stderr)
         return 2
+    try:  # an unknown setting is refused before any bag runs
+        loop_options = check_loop_options(dict(args.loop))
+    except (ValueError, TypeError) as exc:
+        print(f"soibag bench population: --loop: {exc}", file=sys.stderr)
+        return 2
     done = [0]
 
     def progress(trial: PopulationTrial) -> None:
@@ -337,7 +370,7 @@ def _population(args: argparse.Namespace) -> int:
         s = trial.start
         print(
             f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: "
-            f"{'bagged' if trial.success else 'FAILED'} ({trial.steps} steps)",
+            f"{'bagged' if trial.success else 'FAILED'} ({trial.outcome}, {trial.steps} steps)",
             file=sys.stderr,
             flush=True,
         )
@@ -345,6 +378,7 @@ def _population(args: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {
         "controller": args.controller,
         "options": dict(args.option),
+        "loop_options": loop_options,
         "first": args.first,
         "on_result": progress,
     }
@@ -462,6 +496,15 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY=VALUE",
         help="a controller option, e.g. horizon=5 (repeatable; JSON values)",
+    )
+    pop.add_argument(
+        "--loop",
+        type=_loop_option,
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a loop setting by dotted name, e.g. supervisor=path (with --controller ibvs: "
+        "our supervisor, their control law) or gate.enabled=false (repeatable; JSON values)",
     )
     pop.add_argument("--out", default=None, help="write every run and the summary as JSON")
     pop.set_defaults(func=_population)

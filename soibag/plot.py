@@ -55,6 +55,17 @@ FloatArray = NDArray[np.float64]
 _CM = 100.0
 #: Colours of the three key shapes of a deformation path (the paper's Fig. 15 g–l).
 _START, _DAGGER, _GOAL = "#1f4fd8", "#d62728", "#2ca02c"
+#: Colour of each supervisor phase (by :class:`~soibag.loop.Phase` value) in a run's band.
+_PHASE_COLOURS: dict[str, str] = {
+    "follow_path": "#4c72b0",
+    "hold_gate": "#dd8452",
+    "place": "#c44e52",
+    "at_goal": "#55a868",
+    "servo_pre_bagging": "#8172b3",
+    "servo_goal": "#64b5cd",
+    "done": "#8c8c8c",
+    "failed": "#222222",
+}
 
 
 def _figure(ncols: int, size: tuple[float, float]) -> Figure:
@@ -616,7 +627,9 @@ def plot_bagging_run(
     Left: the tracked rim at ``snapshots`` instants over the run in 3-D (coloured from
     early to late), the planned path ``G`` (its keypoint 0 as a line, ``x†`` and ``x*``
     dashed) and the object's bottom outline.  Right: the mean keypoint distance to the
-    current target and the grasps' rise per step.
+    current target and the grasps' rise per step; under it a band coloured by the
+    supervisor's phase at each step (one rectangle per run of steps in one phase, a legend
+    naming the phases; empty for a run without steps).
 
     Parameters
     ----------
@@ -638,8 +651,11 @@ def plot_bagging_run(
         raise ValueError(f"snapshots must be at least 2, got {snapshots}")
     if rep.estimates.shape[0] == 0:
         raise ValueError("the report holds no tracked rim to draw")
-    fig = _figure(2, (12.0, 5.2))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    fig = _figure(2, (12.0, 5.4))
+    grid = fig.add_gridspec(1, 2)
+    # right: the error over the steps, the phase band under it, the band's legend
+    right = grid[0, 1].subgridspec(3, 1, height_ratios=(1.0, 0.07, 0.04))
+    ax = fig.add_subplot(grid[0, 0], projection="3d")
     cm = 100.0
     ks = np.unique(np.linspace(0, rep.estimates.shape[0] - 1, snapshots).round().astype(int))
     import matplotlib
@@ -692,12 +708,13 @@ def plot_bagging_run(
         fontsize=10,
     )
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.05, 1.0))
-    ax2 = fig.add_subplot(1, 2, 2)
+    ax2 = fig.add_subplot(right[0])
     steps = np.arange(rep.errors.shape[0])
     ax2.plot(steps, rep.errors * cm, color="tab:blue", label="mean keypoint error to target")
-    ax2.set_xlabel("control step")
     ax2.set_ylabel("error (cm)")
     ax2.grid(alpha=0.3)
+    _phase_band(fig.add_subplot(right[1], sharex=ax2), fig.add_subplot(right[2]), rep)
+    ax2.tick_params(labelbottom=False)
     if rep.commands.shape[0]:
         ax3 = ax2.twinx()
         rise = np.cumsum(0.5 * (rep.commands[:, 2] + rep.commands[:, 8])) * cm
@@ -705,8 +722,54 @@ def plot_bagging_run(
         ax3.set_ylabel("grasps' rise since start (cm)")
         lines = ax2.get_lines() + ax3.get_lines()
         ax2.legend(lines, [str(ln.get_label()) for ln in lines], fontsize=8, loc="upper right")
-    ax2.set_title(rep.reason, fontsize=9)
+    import textwrap
+
+    why = rep.reason if rep.success else f"{rep.outcome.value}: {rep.reason}"
+    ax2.set_title(textwrap.fill(why, 80), fontsize=9)
     return fig
+
+
+def _phase_band(band: Any, key: Any, rep: BaggingReport) -> None:
+    """The supervisor's phase per step as coloured rectangles in ``band``; legend in ``key``.
+
+    One rectangle per run of consecutive steps in one phase, step ``k`` spanning
+    ``[k - 0.5, k + 0.5)`` (the error of step ``k`` is drawn at ``x = k``).
+    """
+    import itertools
+
+    from matplotlib.patches import Patch, Rectangle
+
+    handles: dict[str, Any] = {}
+    start = 0
+    for phase, group in itertools.groupby(rep.phases):
+        n = len(list(group))
+        colour = _PHASE_COLOURS.get(phase.value, "#bbbbbb")
+        band.add_patch(
+            Rectangle((start - 0.5, 0.0), n, 1.0, facecolor=colour, edgecolor="white", lw=0.6,
+                      label=phase.value)
+        )  # fmt: skip
+        handles.setdefault(phase.value, Patch(facecolor=colour, label=phase.value))
+        start += n
+    band.set_ylim(0.0, 1.0)
+    band.set_yticks([])
+    band.set_ylabel("phase", rotation=0, ha="right", va="center", fontsize=9)
+    band.set_xlabel("control step")
+    if start:
+        band.set_xlim(-0.5, start - 0.5)
+    else:
+        band.set_xlim(-0.5, 0.5)
+        band.set_xticks([])
+        band.text(0.5, 0.5, "no control steps", ha="center", va="center", fontsize=8,
+                  color="0.4", transform=band.transAxes)  # fmt: skip
+    key.set_axis_off()
+    if handles:
+        key.legend(
+            handles=list(handles.values()),
+            loc="center",
+            ncol=len(handles),
+            fontsize=8,
+            frameon=False,
+        )
 
 
 # ---------------------------------------------------------------- Table 2

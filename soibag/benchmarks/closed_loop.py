@@ -25,7 +25,14 @@ from numpy.typing import ArrayLike, NDArray
 from soibag._format import summary_repr
 from soibag.benchmarks.report import format_table
 from soibag.control import MPCSolution
-from soibag.loop import BaggingTask, GuardConfig, LoopConfig, judge_bagging, run_bagging
+from soibag.loop import (
+    BaggingTask,
+    GuardConfig,
+    LoopConfig,
+    Outcome,
+    judge_bagging,
+    run_bagging,
+)
 from soibag.objects import BaggableObject, catalogue
 from soibag.scenarios import PAPER_OBJECTS, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
@@ -141,6 +148,8 @@ class ClosedLoopOutcome:
         The report's reason.
     final_error : float
         Mean keypoint distance to the goal at the end, m.
+    outcome : Outcome
+        What the run came to (the report's :attr:`~soibag.loop.BaggingReport.outcome`).
     """
 
     success: bool
@@ -149,6 +158,7 @@ class ClosedLoopOutcome:
     time_s: float
     reason: str
     final_error: float
+    outcome: Outcome
 
     __repr__ = summary_repr
 
@@ -160,6 +170,7 @@ def closed_loop_trial(
     *,
     start_seed: int | None = None,
     controller_options: Mapping[str, Any] | None = None,
+    loop_options: Mapping[str, Any] | None = None,
 ) -> ClosedLoopOutcome:
     """Bag ``obj`` once from a randomised hard start in the simulator.
 
@@ -176,17 +187,29 @@ def closed_loop_trial(
         ``seed``.
     controller_options : mapping, optional
         The controller's keyword arguments (``run_bagging``'s ``controller_options``).
+    loop_options : mapping, optional
+        Loop settings by dotted name (:meth:`~soibag.loop.LoopConfig.with_options`:
+        ``{"supervisor": "path", "gate.enabled": False}``), applied over the grippers'
+        geometry the loop is told.
 
     Returns
     -------
     ClosedLoopOutcome
+
+    Raises
+    ------
+    ValueError, TypeError
+        An unknown section or field in ``loop_options``, or a bad value (before anything
+        runs).
     """
     sim = BagRimSim(**bagging_start(obj, seed if start_seed is None else start_seed))
     camera = SimDepthCamera(sim, rng=seed)
     opts = dict(controller_options or {})
     ctrl: Any = StraightRaise(32, **opts) if controller == "raise" else controller
     # the loop is told the grippers' geometry, as a user states theirs
-    config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
+    config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets())).with_options(
+        dict(loop_options or {})
+    )
     rep = run_bagging(
         sim,
         camera,
@@ -203,6 +226,7 @@ def closed_loop_trial(
         time_s=float(rep.time_s),
         reason=str(rep.reason),
         final_error=float(rep.final_error),
+        outcome=rep.outcome,
     )
 
 

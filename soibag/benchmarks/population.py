@@ -10,6 +10,11 @@ simulator's ground truth (:func:`~soibag.benchmarks.closed_loop.ground_truth_ver
 the loop's own verdict from the camera stands beside it, and a run the loop called bagged
 that the ground truth does not is counted as a false success.
 
+The loop itself can be varied with loop options by dotted name
+(:meth:`~soibag.loop.LoopConfig.with_options`, ``--loop`` on the command line):
+``{"supervisor": "path"}`` with ``controller="ibvs"`` is the ablation "our supervisor, their
+control law", ``{"gate.enabled": False}`` turns the encircle gate off.
+
 Bags are independent and each is a pure function of its :class:`PopulationStart`, so a
 process pool (``workers``) or any :class:`concurrent.futures.Executor` gives the same counts
 as a serial run.
@@ -30,6 +35,7 @@ from soibag._validate import check_int
 from soibag.benchmarks.closed_loop import closed_loop_trial
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
+from soibag.loop import LoopConfig
 from soibag.objects import catalogue
 from soibag.scenarios import PAPER_OBJECTS
 
@@ -37,6 +43,7 @@ __all__ = [
     "Population",
     "PopulationStart",
     "PopulationTrial",
+    "check_loop_options",
     "population_starts",
     "run_population",
     "run_start",
@@ -85,6 +92,9 @@ class PopulationTrial:
         Wall time of the run, s.
     reason : str
         The loop's reason.
+    outcome : str
+        What the run came to: the value of its :class:`~soibag.loop.Outcome`
+        (``"bagged"``, ``"never_encircled"``, ``"out_of_steps"``, ...).
     """
 
     start: PopulationStart
@@ -94,6 +104,7 @@ class PopulationTrial:
     steps: int
     time_s: float
     reason: str
+    outcome: str
 
     __repr__ = summary_repr
 
@@ -121,8 +132,34 @@ def population_starts(n: int, *, first: int = 0) -> tuple[PopulationStart, ...]:
     )
 
 
+def check_loop_options(loop_options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The loop options as a dict, checked by building the :class:`~soibag.loop.LoopConfig`.
+
+    Parameters
+    ----------
+    loop_options : mapping or None
+        Loop settings by dotted name (:meth:`~soibag.loop.LoopConfig.with_options`).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ValueError, TypeError
+        An unknown section or field, or a bad value (:meth:`LoopConfig.with_options`'s
+        message).
+    """
+    opts = dict(loop_options or {})
+    LoopConfig().with_options(opts)
+    return opts
+
+
 def run_start(
-    start: PopulationStart, controller: str, options: Mapping[str, Any]
+    start: PopulationStart,
+    controller: str,
+    options: Mapping[str, Any],
+    loop_options: Mapping[str, Any] | None = None,
 ) -> PopulationTrial:
     """Bag one start (a pure function of its arguments: safe in a worker process).
 
@@ -134,6 +171,8 @@ def run_start(
         A registered controller name, or ``"raise"``.
     options : mapping
         The controller's keyword arguments (``run_bagging``'s ``controller_options``).
+    loop_options : mapping, optional
+        Loop settings by dotted name (:meth:`~soibag.loop.LoopConfig.with_options`).
 
     Returns
     -------
@@ -145,9 +184,17 @@ def run_start(
         controller,
         start_seed=start.start_seed,
         controller_options=options,
+        loop_options=loop_options,
     )
     return PopulationTrial(
-        start, controller, out.truth, out.success, out.steps, out.time_s, out.reason
+        start,
+        controller,
+        out.truth,
+        out.success,
+        out.steps,
+        out.time_s,
+        out.reason,
+        out.outcome.value,
     )
 
 
@@ -165,12 +212,15 @@ class Population:
         Its keyword arguments.
     wall_s : float
         Wall time of the whole population, s.
+    loop_options : dict
+        The loop settings by dotted name (empty: the defaults).
     """
 
     trials: tuple[PopulationTrial, ...]
     controller: str
     options: dict[str, Any] = field(default_factory=dict)
     wall_s: float = 0.0
+    loop_options: dict[str, Any] = field(default_factory=dict)
 
     __repr__ = summary_repr
 
@@ -192,7 +242,7 @@ class Population:
         return [name, f"{k}/{n}", f"[{lo:.2f}, {hi:.2f}]", str(false), f"{steps:g}"]
 
     def to_markdown(self) -> str:
-        """The table per object and over all bags, then every failure and its reason.
+        """The table per object and over all bags, then every failure, its outcome and reason.
 
         Returns
         -------
@@ -203,10 +253,11 @@ class Population:
             for o in dict.fromkeys(t.start.obj for t in self.trials)
         ]
         opts = ", ".join(f"{k}={v!r}" for k, v in self.options.items()) or "defaults"
+        loop = ", ".join(f"{k}={v!r}" for k, v in self.loop_options.items()) or "defaults"
         head = (
             f"closed loop over {len(self.trials)} hard starts, controller {self.controller} "
-            f"({opts}); success by the simulator's ground truth, Wilson 95 % interval; "
-            f"false: the loop said bagged, the ground truth not"
+            f"({opts}), loop options ({loop}); success by the simulator's ground truth, "
+            f"Wilson 95 % interval; false: the loop said bagged, the ground truth not"
         )
         table = format_table(
             ["object", "bagged", "95 % interval", "false", "median steps"],
@@ -215,7 +266,8 @@ class Population:
         lines = [head, table]
         failed = [t for t in self.trials if not t.success]
         lines += [
-            f"- {t.start.obj}, start {t.start.start_seed}, seed {t.start.seed}: {t.reason}"
+            f"- {t.start.obj}, start {t.start.start_seed}, seed {t.start.seed}: "
+            f"{t.outcome} — {t.reason}" + (" (the ground truth: not bagged)" if t.verdict else "")
             for t in failed
         ]
         lines.append(f"wall time {self.wall_s:.0f} s")
@@ -234,6 +286,7 @@ class Population:
             {
                 "controller": self.controller,
                 "options": self.options,
+                "loop_options": self.loop_options,
                 "successes": k,
                 "trials": n,
                 "wilson_95": [lo, hi],
@@ -250,6 +303,7 @@ def run_population(
     *,
     controller: str = "mpc",
     options: Mapping[str, Any] | None = None,
+    loop_options: Mapping[str, Any] | None = None,
     first: int = 0,
     executor: concurrent.futures.Executor | None = None,
     on_result: Callable[[PopulationTrial], None] | None = None,
@@ -264,6 +318,9 @@ def run_population(
         A registered controller name (``"mpc"``, ``"ibvs"``, ``"ssvs"``) or ``"raise"``.
     options : mapping, optional
         The controller's keyword arguments (for ``"mpc"``: ``MPCConfig`` fields).
+    loop_options : mapping, optional
+        Loop settings by dotted name (:meth:`~soibag.loop.LoopConfig.with_options`):
+        ``{"supervisor": "path"}``, ``{"gate.enabled": False}``.
     first : int, optional
         Offset of the seeds (see :func:`population_starts`).
     executor : concurrent.futures.Executor, optional
@@ -274,21 +331,30 @@ def run_population(
     Returns
     -------
     Population
+
+    Raises
+    ------
+    ValueError, TypeError
+        Bad ``n`` or ``first``, a controller that is not a name, or an unknown or bad loop
+        option (all before any bag runs).
     """
     starts = population_starts(n, first=first)
     if not isinstance(controller, str):
         raise TypeError(f"controller must be a name, got {type(controller).__name__}")
     opts = dict(options or {})
+    loop = check_loop_options(loop_options)
     t0 = time.perf_counter()
     results: dict[PopulationStart, PopulationTrial] = {}
     it: Iterator[PopulationTrial]
     if executor is None:
-        it = (run_start(s, controller, opts) for s in starts)
+        it = (run_start(s, controller, opts, loop) for s in starts)
     else:
-        futures = [executor.submit(run_start, s, controller, opts) for s in starts]
+        futures = [executor.submit(run_start, s, controller, opts, loop) for s in starts]
         it = (f.result() for f in concurrent.futures.as_completed(futures))
     for trial in it:
         results[trial.start] = trial
         if on_result is not None:
             on_result(trial)
-    return Population(tuple(results[s] for s in starts), controller, opts, time.perf_counter() - t0)
+    return Population(
+        tuple(results[s] for s in starts), controller, opts, time.perf_counter() - t0, loop
+    )
