@@ -88,7 +88,7 @@ def test_held_points_and_limits_are_checked() -> None:
         GuardConfig(held_points=[[0.0, 0.0, 0.0]])
     with pytest.raises(ValueError, match="finite"):
         GuardConfig(held_points=[[[math.nan, 0.0, 0.0]], [[0.0, 0.0, 0.0]]])
-    with pytest.raises(TypeError, match="guards.limits"):
+    with pytest.raises(TypeError, match=r"guards\.limits"):
         GuardConfig(limits="tight")  # type: ignore[arg-type]
     g = GuardConfig(held_points=[[[0.0, 0.0, -0.03]], [[0.0, 0.0, -0.03]]])
     assert g.held_points == (((0.0, 0.0, -0.03),), ((0.0, 0.0, -0.03),))  # frozen, hashable

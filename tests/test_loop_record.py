@@ -88,7 +88,7 @@ def test_the_verdict_names_how_far_inside_or_outside() -> None:
     from soibag.geometry import signed_clearance
 
     s = brentq(lambda s: signed_clearance(V[:, :2], GOOD[:, :2] + [s, 0]) - 0.0015, 0.0, 0.2)
-    inside = judge_bagging(GOOD + [s, 0.0, 0.0], V, gamma=0.05, enclose_margin=0.003)
+    inside = judge_bagging(GOOD + np.array([s, 0.0, 0.0]), V, gamma=0.05, enclose_margin=0.003)
     assert not inside.success and "by only" in inside.reason and "needs 3.0 mm" in inside.reason
     assert 0.0 < inside.enclose_clearance < 0.003
     out = judge_bagging(LOW_OFF, V, gamma=0.05)
