@@ -6,14 +6,16 @@ its camera (``SimDepthCamera``, a ``DepthCamera``) from a hard start
 13–18 cm apart, 12–18 cm below the object, and a bag drawn from the simulator's
 population; bag ``k`` is the one of ``soibag demo --seed k``): first frame → bagging SOI
 and plan, a Jacobian probe, then one command per frame until the rim is around the
-object.  The loop talks to the simulator only through
-``poses()``, ``step(u)``, ``stop()`` and ``capture()``; success is judged from the tracked
-rim, the same test for every controller.
+object.  The MPC runs under our supervisor, along the plan ``G`` through its phases
+(``soibag.loop.Phase``); ``--controller ibvs`` or ``ssvs`` runs a baseline under theirs, a
+static ``x†`` then a static ``x*`` with no plan.  The loop talks to the simulator only
+through ``poses()``, ``step(u)``, ``stop()`` and ``capture()``; success is judged from the
+tracked rim, the same test for every controller.
 
-Prints the report (success, reason, steps, final error, per-stage median times) and
-writes ``fig14_bagging_run.png`` (rim snapshots over the run, the plan and the per-step
-error, like the paper's Fig. 14) and ``run.jsonl`` (every step, ``RunRecorder``; replay
-it with ``RunRecorder.replay``).
+Prints the report (success, outcome, reason, steps, the phases, final error, per-stage
+median times) and writes ``fig14_bagging_run.png`` (rim snapshots over the run, the plan
+and the per-step error, like the paper's Fig. 14) and ``run.jsonl`` (every step,
+``RunRecorder``; replay it with ``RunRecorder.replay``).
 
 Run: ``python examples/07_closed_loop_sim.py [--out DIR] [--object NAME] [--seed N]
 [--controller mpc|ibvs|ssvs]`` (default: a new temporary folder, the coffee box, seed 0,
@@ -53,19 +55,34 @@ def main(argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     obj = catalogue()[args.object]
     start = bagging_start(obj, 1000 + args.seed)  # bag k of `soibag demo --seed k`
-    print(f"{obj.name}: start {start['center'].round(3).tolist()} m, "
-          f"grasps {start['separation']:.3f} m apart; controller {args.controller}")
+    print(
+        f"{obj.name}: start {start['center'].round(3).tolist()} m, "
+        f"grasps {start['separation']:.3f} m apart; controller {args.controller}"
+    )
     sim = BagRimSim(PERIMETER, **start)
     camera = SimDepthCamera(sim, rng=args.seed)
     task = BaggingTask(obj, PERIMETER)
     with RunRecorder(out / "run.jsonl") as recorder:
         # the grippers' geometry: the rim nodes each one clamps, in its tool frame
         config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
-        report = run_bagging(sim, camera, task, controller=args.controller, config=config,
-                             max_steps=args.max_steps, rng=args.seed, recorder=recorder)
+        report = run_bagging(
+            sim,
+            camera,
+            task,
+            controller=args.controller,
+            config=config,
+            max_steps=args.max_steps,
+            rng=args.seed,
+            recorder=recorder,
+        )
     print(report)
-    print(f"success={report.success} ({report.reason}); {report.steps} steps, "
-          f"final error {report.final_error * 100:.1f} cm, {report.n_replans} re-plans")
+    print(
+        f"success={report.success}, outcome {report.outcome.value} ({report.reason}); "
+        f"{report.steps} steps, final error {report.final_error * 100:.1f} cm, "
+        f"{report.n_replans} re-plans"
+    )
+    phases = [p.value for p in report.phases]
+    print("phases:", ", ".join(f"{name} {phases.count(name)}" for name in dict.fromkeys(phases)))
     stages = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in report.timings.items())
     print(f"median per step (ms): {stages}")
     path = out / "fig14_bagging_run.png"

@@ -42,9 +42,9 @@ _EXPORTS: dict[str, str] = {
     "SimDepthCamera": "soibag.sim",
     "SafetyLimits": "soibag.hardware.safety",
     "saturate": "soibag.hardware.safety",
-    "BaggingTask": "soibag.pipeline",
-    "BaggingController": "soibag.pipeline",
-    "run_bagging": "soibag.pipeline",
+    "BaggingTask": "soibag.loop",
+    "BaggingController": "soibag.loop",
+    "run_bagging": "soibag.loop",
 }
 
 __all__ = [

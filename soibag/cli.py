@@ -368,9 +368,9 @@ def _population(args: argparse.Namespace) -> int:
     def progress(trial: PopulationTrial) -> None:
         done[0] += 1
         s = trial.start
+        what = "bagged (" if trial.success else f"FAILED ({trial.outcome}, "
         print(
-            f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: "
-            f"{'bagged' if trial.success else 'FAILED'} ({trial.outcome}, {trial.steps} steps)",
+            f"[{done[0]}/{args.starts}] {s.obj} start {s.start_seed}: {what}{trial.steps} steps)",
             file=sys.stderr,
             flush=True,
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -153,6 +155,13 @@ def test_demo_says_which_lambda_set() -> None:
     assert "Sec. V-C" in out.stdout.splitlines()[0]
 
 
+def _phase_runs(stdout: str) -> list[tuple[str, int]]:
+    """The demo's ``phases`` line, parsed: (phase, steps) in order."""
+    line = next(ln for ln in stdout.splitlines() if ln.startswith("  phases "))
+    runs = [r.rsplit(" ", 1) for r in line.removeprefix("  phases ").strip().split(" → ")]
+    return [(name, int(n)) for name, n in runs]
+
+
 def test_demo_runs_the_closed_loop(tmp_path: Path) -> None:
     """`soibag demo` bags the coffee box on the simulator, records and plots the run."""
     rec = tmp_path / "run.jsonl"
@@ -163,22 +172,65 @@ def test_demo_runs_the_closed_loop(tmp_path: Path) -> None:
     for stage in ("perception", "tracking", "control", "cycle", "probe", "plan"):
         assert stage in out.stdout
     assert png.stat().st_size > 10_000
+    from soibag.loop import Phase
     from soibag.pipeline import RunRecorder
 
-    assert RunRecorder.replay(rec).success
+    report = RunRecorder.replay(rec)
+    assert report.success
+    # after the verdict: the phases the run went through, run-length encoded, in order
+    lines = out.stdout.splitlines()
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("  verdict "))
+    assert lines[at + 1].startswith("  phases ")
+    runs = _phase_runs(out.stdout)
+    expanded = [Phase(name) for name, n in runs for _ in range(n)]
+    assert tuple(expanded) == report.phases
+    assert all(a != b for (a, _), (b, _) in itertools.pairwise(runs))  # maximal runs
+    assert runs[0][0] == "follow_path" and runs[-1][0] == "at_goal"  # the MPC: our supervisor
+    m = re.search(r"SUCCESS: bagged after (\d+) steps", out.stdout)
+    assert m is not None
+    assert sum(n for _, n in runs) == int(m.group(1)) == report.steps
 
 
 def test_demo_failure_exit_status_and_errors() -> None:
     out = run("demo", "--max-steps", "3")
-    assert out.returncode == 1 and "FAILED" in out.stdout
+    assert out.returncode == 1
+    # the failure line names the outcome and the reason
+    final = out.stdout.splitlines()[-1]
+    assert final.startswith("FAILED (out_of_steps): out of steps (3 sent); the last tracked rim:")
+    assert final.endswith("re-plans)") and "after 3 steps" in final
+    assert _phase_runs(out.stdout) == [("follow_path", 3)]
     out = run("demo", "--object", "anvil")
     assert out.returncode == 2 and "unknown object" in out.stderr
 
 
+def test_demo_phase_runs() -> None:
+    from soibag.cli import _phase_runs as encode
+    from soibag.loop import Phase
+
+    f, h, a = Phase.FOLLOW_PATH, Phase.HOLD_GATE, Phase.AT_GOAL
+    assert encode([f] * 31 + [h] * 5 + [f] * 4 + [a] * 2) == (
+        "follow_path 31 → hold_gate 5 → follow_path 4 → at_goal 2"
+    )
+    assert encode([Phase.SERVO_PRE_BAGGING]) == "servo_pre_bagging 1"
+    assert encode([]) == "none (no command was sent)"
+
+
 def test_bench_table2_writes_trials_table_and_figure(tmp_path: Path) -> None:
     out = tmp_path / "t2"
-    res = run("bench", "table2", "--trials", "1", "--objects", "grapefruit",
-              "--planners", "cbirrt", "--controllers", "mpc", "--out", str(out))
+    res = run(
+        "bench",
+        "table2",
+        "--trials",
+        "1",
+        "--objects",
+        "grapefruit",
+        "--planners",
+        "cbirrt",
+        "--controllers",
+        "mpc",
+        "--out",
+        str(out),
+    )
     assert res.returncode == 0, res.stderr
     assert "### grapefruit" in res.stdout and "| Ours (CBiRRT + MPC) | 1/1" in res.stdout
     assert "beyond the paper" not in res.stdout  # --objects leaves the extra scenes out
@@ -226,8 +278,23 @@ def test_bench_table2_keeps_finished_trials_when_a_worker_dies(
 
     monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", DyingPool)
     out = tmp_path / "t2"
-    status = main(["bench", "table2", "--trials", "2", "0", "--objects", "grapefruit",
-                   "--planners", "cbirrt", "--workers", "2", "--out", str(out)])
+    status = main(
+        [
+            "bench",
+            "table2",
+            "--trials",
+            "2",
+            "0",
+            "--objects",
+            "grapefruit",
+            "--planners",
+            "cbirrt",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     err = capsys.readouterr().err
     assert status == 1 and "worker process died" in err and "1 finished trials" in err
     assert [p.name for p in (out / "trials").iterdir()] == ["planning-grapefruit-cbirrt-0.json"]

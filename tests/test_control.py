@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 
 from soibag.control import (
+    CONTROLLER_MEMBERS,
     DEFAULT_U_MAX,
     MPCSolution,
     ShapeController,
     as_command_bound,
     available_controllers,
+    check_controller,
     make_controller,
     register_controller,
     target_window,
@@ -24,8 +26,13 @@ from soibag.control import (
 class HoldController:
     """A minimal user controller: always commands zero."""
 
+    follows_path = True
+
     def __init__(self, n_x: int, *, horizon: int = 2) -> None:
         self.n_x, self.horizon = n_x, horizon
+
+    def reset(self) -> None:
+        pass
 
     def solve(self, x: object, J: object, targets: object) -> MPCSolution:
         z = np.zeros((self.horizon, 12))
@@ -44,7 +51,12 @@ def test_builtins_are_registered_and_build() -> None:
     assert isinstance(make_controller("ibvs", 8, gain=0.2), IBVSController)
     assert isinstance(make_controller("ssvs", 8), SSVSController)
     for name in ("mpc", "ibvs", "ssvs"):
-        assert isinstance(make_controller(name, 8), ShapeController)
+        ctrl = make_controller(name, 8)
+        assert isinstance(ctrl, ShapeController)
+        check_controller(ctrl)
+        # the MPC follows the planned path; the one-step servo laws take static goals
+        assert ctrl.follows_path is (name == "mpc")
+    assert CONTROLLER_MEMBERS == ("solve", "reset", "horizon", "follows_path")
 
 
 def test_unknown_name_lists_the_known_ones() -> None:
@@ -93,12 +105,58 @@ def test_bad_registrations() -> None:
         register_controller("test_bad", 42)  # type: ignore[arg-type]
     register_controller("test_notctrl", lambda n_x: object())
     try:
-        with pytest.raises(TypeError, match="no solve"):
+        with pytest.raises(TypeError, match=r"'test_notctrl'.*missing solve, reset, horizon, "
+                                            r"follows_path"):  # fmt: skip
             make_controller("test_notctrl", 6)
     finally:
         unregister_controller("test_notctrl")
     with pytest.raises(ValueError, match="n_x"):
         make_controller("mpc", 2)
+
+
+def _without(member: str) -> type:
+    """HoldController's class without one member of the protocol."""
+    members = {k: v for k, v in vars(HoldController).items() if not k.startswith("__")}
+    members["__init__"] = HoldController.__init__
+    if member == "horizon":  # an instance attribute of HoldController
+        members["__init__"] = lambda self, n_x: setattr(self, "n_x", n_x)
+    else:
+        del members[member]
+    return type("Partial", (), members)
+
+
+@pytest.mark.parametrize("member", ["reset", "follows_path", "solve", "horizon"])
+def test_a_factory_returning_a_partial_controller_is_named(member: str) -> None:
+    register_controller("test_partial", _without(member))
+    try:
+        want = "^controller 'test_partial' factory returned: "
+        want += rf"controller Partial .*missing {member}$"
+        with pytest.raises(TypeError, match=want):
+            make_controller("test_partial", 6)
+    finally:
+        unregister_controller("test_partial")
+    with pytest.raises(TypeError, match=f"Partial .*missing {member}$"):
+        check_controller(_without(member)(6))
+
+
+def test_check_controller_types_each_member() -> None:
+    check_controller(HoldController(4))
+    for member, value, match in (("horizon", 0, "horizon must be an int >= 1"),
+                                 ("horizon", 2.0, "horizon must be an int >= 1"),
+                                 ("horizon", True, "horizon must be an int >= 1"),
+                                 ("follows_path", 1, "follows_path must be a bool"),
+                                 ("solve", "fast", "solve must be callable"),
+                                 ("reset", None, "reset must be callable")):  # fmt: skip
+        ctrl = HoldController(4)
+        setattr(ctrl, member, value)
+        with pytest.raises(TypeError, match=rf"HoldController: {match}"):
+            check_controller(ctrl)
+    register_controller("test_badtype", lambda n_x: HoldController(n_x, horizon=0))
+    try:
+        with pytest.raises(TypeError, match=r"'test_badtype'.*horizon must be an int >= 1"):
+            make_controller("test_badtype", 6)
+    finally:
+        unregister_controller("test_badtype")
 
 
 def test_control_imports_no_controller() -> None:

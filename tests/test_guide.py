@@ -93,7 +93,7 @@ def test_embedding_page(tmp_path: Path) -> None:
         mod = importlib.import_module(module)
         for name in names.split(","):
             assert hasattr(mod, name.strip()), f"{module}.{name.strip()}"
-    from soibag.pipeline import BaggingController, BaggingTask, ControlFault, LoopConfig
+    from soibag.loop import BaggingController, BaggingTask, ControlFault, LoopConfig
 
     step = inspect.signature(BaggingController.step).parameters
     assert list(step)[:3] == ["self", "cloud_or_rim", "poses"]
@@ -101,9 +101,18 @@ def test_embedding_page(tmp_path: Path) -> None:
     for kw in ("controller", "config", "rng"):
         assert kw in init
     assert {"obj", "perimeter"} <= set(inspect.signature(BaggingTask).parameters)
-    assert "reason" in inspect.signature(ControlFault).parameters
+    assert {"reason", "kind"} <= set(inspect.signature(ControlFault).parameters)
     from soibag.objects import catalogue
 
     bc = BaggingController(BaggingTask(catalogue()["coffee_box"], 0.68), config=LoopConfig())
-    for attr in ("finished", "verdict", "set_jacobian", "observe", "step"):
+    # every member of the controller the page names
+    for attr in ("finished", "verdict", "outcome", "phase", "set_jacobian", "offer_jacobian",
+                 "wants_probe", "observe", "step", "limits", "guard"):  # fmt: skip
         assert hasattr(bc, attr), attr
+        assert f"bc.{attr}" in text, attr
+    for section in ("path", "gate", "goal", "servo", "model", "jacobian", "guards", "judge",
+                    "perception"):  # fmt: skip
+        assert hasattr(LoopConfig(), section) and f"`{section}`" in text, section
+    # no flat LoopConfig field of before the sub-configurations is left on the page
+    for old in ("goal_tol", "LoopConfig.limits", "LoopConfig(held_points", "`tool_clearance`"):
+        assert old not in text, old

@@ -17,13 +17,21 @@ from soibag.pipeline import (
     BaggingController,
     BaggingTask,
     ControlFault,
+    GateConfig,
+    JacobianConfig,
     LoopConfig,
+    ModelCheckConfig,
+    Outcome,
+    PathConfig,
+    Phase,
     RunRecorder,
     judge_bagging,
+    keep_grasp_distance,
     points_in_polygon,
     rim_penetration,
     rim_stretch,
     run_bagging,
+    signed_clearance,
 )
 from soibag.scenarios import HARD_START, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
@@ -55,17 +63,44 @@ def test_points_in_polygon_against_hand_cases() -> None:
 def test_judge_bagging_criteria_by_hand() -> None:
     v = OBJ.bottom_vertices()  # 10 x 6 cm box bottom at z = 0.40
     z0 = OBJ.bottom_height
+    # a 32-gon of circumradius R lies between the circles of radius R cos(π/32) and R
+    r_in = 0.1 * math.cos(math.pi / 32)
     ok = judge_bagging(circle(0.1, z0 + 0.04), v, gamma=0.05)
     assert ok.success and ok.reason == "bagged" and ok.enclosed
     assert ok.clearance == pytest.approx(0.04, abs=1e-12)
+    corner = float(np.linalg.norm(v[:, :2] - OBJ.centroid[:2], axis=1).max())
+    assert r_in - corner <= ok.enclose_clearance <= 0.1 - corner
     low = judge_bagging(circle(0.1, z0 + 0.02), v, gamma=0.05)
-    assert not low.success and "lowest point" in low.reason
+    assert not low.success and low.enclosed
+    assert low.reason == "the rim's lowest point is 2.0 cm above the bottom (needs 2.5 cm)"
+    # off-centre: the far corners are outside, by their distance to the polygon
     off = judge_bagging(circle(0.1, z0 + 0.04, c=(0.12, 0.0)), v, gamma=0.05)
-    assert not off.success and not off.enclosed and "enclose" in off.reason
+    far = float(np.linalg.norm(v[:, :2] - [0.12, 0.0], axis=1).max())
+    assert not off.success and not off.enclosed
+    assert far - 0.1 <= -off.enclose_clearance <= far - r_in
+    ring = circle(0.1, 0.0, c=(0.12, 0.0))[:, :2]
+    assert off.enclose_clearance == signed_clearance(v[:, :2], ring)
+    assert off.reason == (
+        f"a vertex of the object's bottom outline is {-off.enclose_clearance * 1e3:.1f} mm "
+        "outside the rim"
+    )
+    # inside, but by less than the margin asked for
+    tight = judge_bagging(circle(0.1, z0 + 0.04), v, gamma=0.05, enclose_margin=0.05)
+    assert not tight.success and not tight.enclosed
+    assert tight.enclose_clearance == ok.enclose_clearance
+    assert tight.reason == (
+        f"the rim encloses the object's bottom outline by only "
+        f"{ok.enclose_clearance * 1e3:.1f} mm (needs 50.0 mm)"
+    )
+    assert judge_bagging(circle(0.1, z0 + 0.04), v, gamma=0.05, enclose_margin=0.04).success
     pen = judge_bagging(circle(0.1, z0 + 0.04), v, gamma=0.05, penetration=0.02)
-    assert not pen.success and "entered" in pen.reason
+    assert not pen.success and pen.reason == "the rim entered the object (20.0 mm)"
     st = judge_bagging(circle(0.1, z0 + 0.04), v, gamma=0.05, stretch=0.12)
-    assert not st.success and "stretched" in st.reason
+    assert not st.success and st.reason == "the rim stretched by 12.0 %"
+    # every failed criterion is named, in order, joined by "; "
+    worst = judge_bagging(circle(0.1, z0 + 0.02, c=(0.12, 0.0)), v, gamma=0.05,
+                          penetration=0.02, stretch=0.12)  # fmt: skip
+    assert worst.reason.split("; ") == [off.reason, low.reason, pen.reason, st.reason]
     with pytest.raises(ValueError, match="rim"):
         judge_bagging(np.zeros((2, 3)), v, gamma=0.05)
     with pytest.raises(ValueError, match="finite"):
@@ -103,10 +138,24 @@ def test_task_and_config_validation() -> None:
         BaggingTask(OBJ, -0.68)
     with pytest.raises(ValueError, match="n_x"):
         BaggingTask(OBJ, 0.68, n_x=2)
-    with pytest.raises(ValueError, match="broyden_gain"):
-        LoopConfig(broyden_gain=1.5)
-    with pytest.raises(ValueError, match="waypoint_tol"):
-        LoopConfig(waypoint_tol=0.0)
+    with pytest.raises(ValueError, match=r"jacobian\.broyden_gain \(gain\) must be in \(0, 1\]"):
+        LoopConfig(jacobian=JacobianConfig(broyden_gain=1.5))
+    with pytest.raises(ValueError, match=r"^path\.waypoint_tol \(m\) must be positive, got -1\.0$"):
+        PathConfig(waypoint_tol=-1.0)
+    with pytest.raises(ValueError, match=r"path\.waypoint_tol"):
+        LoopConfig().with_options({"path.waypoint_tol": 0.0})
+    with pytest.raises(TypeError, match="gate must be a GateConfig"):
+        LoopConfig(gate=0.1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="supervisor"):
+        LoopConfig(supervisor="nope")
+    # dotted names replace one field and keep the rest
+    cfg = LoopConfig().with_options({"gate.enabled": False, "goal.tol": 0.01, "supervisor": "path"})
+    assert cfg.gate.enabled is False and cfg.goal.tol == 0.01 and cfg.supervisor == "path"
+    assert cfg.gate.fraction == GateConfig().fraction and cfg.path == LoopConfig().path
+    with pytest.raises(ValueError, match=r"unknown field 'gate\.nope'.*enabled"):
+        LoopConfig().with_options({"gate.nope": 1})
+    with pytest.raises(ValueError, match=r"unknown section 'nope'.*path"):
+        LoopConfig().with_options({"nope.tol": 1})
     assert "BaggingTask(" in repr(BaggingTask(OBJ, 0.68)) and "\n" not in repr(LoopConfig())
 
 
@@ -203,10 +252,16 @@ class FailingArm(LinearBag):
 
 
 class BadController:
+    """A controller (a ShapeController) that sends the same command whatever it sees."""
+
     horizon = 3
+    follows_path = True
 
     def __init__(self, u: np.ndarray) -> None:
         self.u = u
+
+    def reset(self) -> None:
+        pass
 
     def solve(self, x: Any, J: Any, targets: Any) -> Any:
         from soibag.control import MPCSolution
@@ -281,25 +336,86 @@ def test_fault_plan_fails() -> None:
 def test_controller_refuses_bad_data() -> None:
     bc = BaggingController(TASK, controller="mpc")
     x = circle(0.1, 0.3)
-    with pytest.raises(ControlFault, match="Jacobian"):
+    with pytest.raises(ControlFault, match=r"Jacobian has shape \(95, 12\)"):
         bc.set_jacobian(np.zeros((95, 12)))
-    with pytest.raises(ControlFault, match="NaN"):
+    with pytest.raises(ControlFault, match=r"Jacobian .*non-finite"):
         bc.set_jacobian(np.full((96, 12), np.nan))
     with pytest.raises(ControlFault, match="no Jacobian"):
         bc.step(x, np.zeros(12), estimated=True)
     bc.set_jacobian(np.ones((96, 12)))
     with pytest.raises(ControlFault, match="poses"):
         bc.step(x, np.zeros(11), estimated=True)
-    with pytest.raises(ControlFault, match="NaN"):
+    with pytest.raises(ControlFault, match=r"rim estimate .*non-finite"):
         bc.step(np.full((32, 3), np.nan), np.zeros(12), estimated=True)
-    with pytest.raises(ControlFault, match="shape"):
+    with pytest.raises(ControlFault, match=r"shape \(31, 3\)"):
         bc.step(np.zeros((31, 3)), np.zeros(12), estimated=True)
-    with pytest.raises(ControlFault, match="lost track"):
+    with pytest.raises(ControlFault, match="lost track") as lost:
         bc.step(np.zeros((0, 3)), np.zeros(12))
+    assert lost.value.kind == "lost_track"
+    assert bc.state is None and bc.outcome is None  # nothing started on bad data
     with pytest.raises(TypeError, match="task"):
         BaggingController("task")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown controller"):
         BaggingController(TASK, controller="nope")
+
+
+def _partial_controller(missing: str) -> object:
+    """A BadController's class without the protocol member ``missing``."""
+    members: dict[str, Any] = {
+        "horizon": 3,
+        "follows_path": True,
+        "reset": BadController.reset,
+        "solve": BadController.solve,
+        "__init__": BadController.__init__,
+    }
+    del members[missing]
+    return type("Partial", (), members)(np.zeros(12))
+
+
+@pytest.mark.parametrize("missing", ["reset", "follows_path", "solve", "horizon"])
+def test_a_controller_missing_a_protocol_member_is_refused(missing: str) -> None:
+    ctrl = _partial_controller(missing)
+    with pytest.raises(TypeError, match=rf"Partial does not implement .*missing {missing}$"):
+        BaggingController(TASK, controller=ctrl)  # type: ignore[arg-type]
+    bag = LinearBag(start_rim())
+    with pytest.raises(TypeError, match=f"missing {missing}"):  # before anything moves
+        run_bagging(bag, CloudCamera(bag), TASK, controller=ctrl)  # type: ignore[arg-type]
+    assert bag.sent == []
+
+
+def test_a_controller_with_a_bad_protocol_member_is_refused() -> None:
+    for name, value, match in (("horizon", 0, "horizon must be an int >= 1"),
+                               ("horizon", True, "horizon must be an int >= 1"),
+                               ("follows_path", "yes", "follows_path must be a bool"),
+                               ("reset", None, "reset must be callable")):  # fmt: skip
+        ctrl = BadController(np.zeros(12))
+        setattr(ctrl, name, value)
+        with pytest.raises(TypeError, match=match):
+            BaggingController(TASK, controller=ctrl)
+
+
+def test_the_supervisor_follows_the_controller() -> None:
+    # "auto": G for a controller that follows a path, static x† then x* for a servo law
+    assert BaggingController(TASK, controller="mpc").phase is Phase.FOLLOW_PATH
+    assert BaggingController(TASK, controller="ibvs").phase is Phase.SERVO_PRE_BAGGING
+    assert BaggingController(TASK, controller="ssvs").phase is Phase.SERVO_PRE_BAGGING
+    path = LoopConfig(supervisor="path")
+    assert BaggingController(TASK, controller="ibvs", config=path).phase is Phase.FOLLOW_PATH
+    servo = LoopConfig(supervisor="servo")
+    assert BaggingController(TASK, controller="mpc", config=servo).phase is Phase.SERVO_PRE_BAGGING
+    # a servo run plans nothing and runs only the servo phases
+    bag = LinearBag(start_rim())
+    rep = run_bagging(bag, CloudCamera(bag), TASK, controller="ibvs", max_steps=20, rng=0)
+    assert rep.plan is None and rep.steps > 0 and len(rep.phases) == rep.steps
+    assert rep.phases[0] is Phase.SERVO_PRE_BAGGING
+    assert set(rep.phases) <= {Phase.SERVO_PRE_BAGGING, Phase.SERVO_GOAL}
+    # the same law along G under our supervisor
+    bag = LinearBag(start_rim())
+    rep = run_bagging(bag, CloudCamera(bag), TASK, controller="ibvs", max_steps=20, rng=0,
+                      config=path)  # fmt: skip
+    assert rep.plan is not None and rep.plan.success
+    assert rep.phases[0] is Phase.FOLLOW_PATH
+    assert not set(rep.phases) & {Phase.SERVO_PRE_BAGGING, Phase.SERVO_GOAL}
 
 
 def test_run_bagging_bad_arguments() -> None:
@@ -324,6 +440,8 @@ def test_recorded_run_replays_to_the_same_report(tmp_path: Path) -> None:
     again = RunRecorder.replay(path)
     for f in (
         "success",
+        "outcome",
+        "phases",
         "reason",
         "steps",
         "final_error",
@@ -341,6 +459,13 @@ def test_recorded_run_replays_to_the_same_report(tmp_path: Path) -> None:
     assert rep.plan is not None and again.plan is not None
     np.testing.assert_array_equal(again.plan.waypoints, rep.plan.waypoints)
     assert again.plan.message == rep.plan.message
+    # what the file holds: a phase per step, the outcome at the end, each record's line
+    records = RunRecorder.load(path)
+    assert [r["line"] for r in records] == list(range(1, len(records) + 1))
+    steps = [r for r in records if r["type"] == "step"]
+    assert tuple(Phase(r["phase"]) for r in steps) == rep.phases and len(steps) == rep.steps
+    assert records[-1]["type"] == "end" and records[-1]["outcome"] == rep.outcome.value
+    assert rep.success == (rep.outcome is Outcome.BAGGED)
     # a crash: the file cut in the middle of a line still replays what it holds
     text = path.read_text().splitlines()
     cut = tmp_path / "cut.jsonl"
@@ -356,13 +481,23 @@ def test_recorded_run_replays_to_the_same_report(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- the full loop
 
 
-def test_full_loop_bags_the_coffee_box_from_a_hard_start() -> None:
-    """MPC from a hard start on the simulator; the camera-side verdict vs the truth."""
-    sim = BagRimSim(**bagging_start(OBJ, 1000))
+@pytest.mark.parametrize("seed", [1000, 1007])
+def test_full_loop_bags_the_coffee_box_from_a_hard_start(seed: int) -> None:
+    """MPC from a hard start on the simulator; the camera-side verdict vs the truth.
+
+    Not one seed's luck: the coffee box bags from every hard start tried (bags 1000–1011,
+    12 of 12, 40–130 steps); two of them run here.
+    """
+    sim = BagRimSim(**bagging_start(OBJ, seed))
     camera = SimDepthCamera(sim, rng=0)
     rep = run_bagging(sim, camera, BaggingTask(OBJ, 0.68), controller="mpc", rng=0)
     assert rep.success, rep.reason
-    assert rep.verdict is not None
+    assert rep.outcome is Outcome.BAGGED and rep.reason == "bagged"
+    assert rep.verdict is not None and rep.verdict.success
+    # our supervisor, from the path to the goal: the last command served AT_GOAL
+    assert len(rep.phases) == rep.steps
+    assert rep.phases[0] is Phase.FOLLOW_PATH and rep.phases[-1] is Phase.AT_GOAL
+    assert set(rep.phases) <= {Phase.FOLLOW_PATH, Phase.HOLD_GATE, Phase.PLACE, Phase.AT_GOAL}
     truth = sim.rim()
     v = OBJ.bottom_vertices()
     # the same criteria on the simulator's ground truth (1 cm tube + tracking allowance)
@@ -433,9 +568,10 @@ def test_polygon_distance_against_dense_sampling() -> None:
 
 def test_grasp_distance_guard_keeps_the_raise() -> None:
     from soibag.hardware.safety import SafetyLimits, saturate
-    from soibag.pipeline import _keep_grasp_distance
+    from soibag.pipeline import GuardConfig
 
     limits = SafetyLimits(0.01, 0.05, max_grasp_distance=0.30)
+    margin = GuardConfig().grasp_margin
     r = np.zeros(12)
     r[0:3] = [-0.1499, 0.0, 0.4]
     r[6:9] = [0.1499, 0.0, 0.4]  # 0.2998 apart: at the limit
@@ -443,31 +579,46 @@ def test_grasp_distance_guard_keeps_the_raise() -> None:
     u[[0, 6]] = [-0.004, 0.004]  # pull apart
     u[[2, 8]] = 0.005  # and raise
     assert np.all(saturate(u, limits, r)[[2, 8]] < 0.001)  # saturate alone all but stops it
-    kept = saturate(_keep_grasp_distance(u, r, 0.30), limits, r)
+    kept = saturate(keep_grasp_distance(u, r, 0.30, margin), limits, r)
     assert kept[2] == pytest.approx(0.005) and kept[8] == pytest.approx(0.005)
     new = r + kept
-    assert np.linalg.norm(new[6:9] - new[0:3]) <= 0.30
+    # by hand: the pull is cut to end the margin short of the limit, split between the arms
+    assert np.linalg.norm(new[6:9] - new[0:3]) == pytest.approx(0.30 - margin, abs=1e-12)
+    assert kept[0] == pytest.approx(-kept[6]) and kept[0] > -0.004
     far = u.copy()
     far[[0, 6]] = [0.001, -0.001]  # moving together is untouched
-    np.testing.assert_array_equal(_keep_grasp_distance(far, r, 0.30), far)
+    np.testing.assert_array_equal(keep_grasp_distance(far, r, 0.30, margin), far)
+    # the loop's guard does the same (the arms 10 cm clear of the box: nothing else cuts)
+    bc = BaggingController(TASK, config=LoopConfig(guards=GuardConfig(limits=limits)))
+    guarded = bc.guard.apply(u, r)
+    assert guarded[2] == pytest.approx(0.005) and guarded[8] == pytest.approx(0.005)
+    np.testing.assert_allclose(guarded, kept, atol=1e-15)
 
 
-def _model_check_run(plant: str, n: int, **cfg: Any) -> tuple[BaggingController, list[int]]:
+RISE = np.r_[0.0, 0.0, 0.005, [0.0] * 9]  # the left arm 5 mm up
+
+
+def model_check_run(
+    plant: str, n: int, *, until_probe: bool = False, **model: Any
+) -> tuple[BaggingController, list[int]]:
     """``n`` steps of a controller sending one fixed rise; returns the steps asking a probe.
 
     ``Ĵ`` says the left arm's rise lifts every keypoint as much (5 mm a step toward the
     path's next waypoint, 5 cm up).  ``plant="linear"`` moves the rim exactly so;
     ``plant="frozen"`` does not move it at all (the estimate promises progress that never
-    comes).  No Broyden update (``broyden_min_step`` huge), no gate.
+    comes).  No Broyden update (``broyden_min_step`` huge), no gate.  A request is
+    answered by re-probing (``set_jacobian`` with the same ``Ĵ``), or with
+    ``until_probe`` ends the run, the request pending.
     """
     from soibag.planning import SOIPlan
 
-    config = LoopConfig(encircle_fraction=None, broyden_min_step=1.0, **cfg)
-    bc = BaggingController(TASK, controller=BadController(np.r_[0.0, 0.0, 0.005, [0.0] * 9]),
-                           config=config)
+    config = LoopConfig(gate=GateConfig(enabled=False), model=ModelCheckConfig(**model),
+                        jacobian=JacobianConfig(broyden_min_step=1.0))  # fmt: skip
+    bc = BaggingController(TASK, controller=BadController(RISE), config=config)
     up = np.array([0.0, 0.0, 0.05])
     x0 = circle(0.105, OBJ.bottom_height - 0.2)
     G = np.stack([x0 + k * up for k in range(6)])
+    # a plan given before the first step is the one followed (no planner call)
     bc.plan_result = SOIPlan(
         pre_bagging=G[:3], bagging=G[2:], waypoints=G, success=True, time_s=0.0
     )
@@ -479,6 +630,8 @@ def _model_check_run(plant: str, n: int, **cfg: Any) -> tuple[BaggingController,
         u = bc.step(x, r, estimated=True)
         if bc.wants_probe:
             asked.append(k)
+            if until_probe:
+                break
             bc.set_jacobian(J)  # what run_bagging does after probing
             assert not bc.wants_probe
         r = r + u
@@ -491,36 +644,43 @@ def test_model_check_reprobes_an_estimate_whose_promise_does_not_come() -> None:
     # the regression (triangular prism, bagging_start seed 2454223819): Ĵ kept promising
     # progress toward the held x† while the rim went away from it; the loop gave up.
     # By hand: each command promises 5 mm (the rim is 5 cm below its target) and the
-    # frozen rim makes 0 mm; after stall_steps = 15 judged commands the window promises
-    # 75 mm > waypoint_tol with a ratio 0 < 1/4: the 16th step (k = 15) asks for a probe.
-    steps = LoopConfig().stall_steps
-    bc, asked = _model_check_run("frozen", 2 * steps + 2)
-    # the window restarts after each probe: the command of that frame is not sent (not
-    # judged), so the next 15 judged commands are those of k = 16 … 30, asked at k = 31
-    assert asked == [steps, 2 * steps + 1]
+    # frozen rim makes 0 mm; after window = 15 judged commands the window promises
+    # 75 mm > min_predicted with a ratio 0 < 1/4: the 16th step (k = 15) asks for a probe.
+    window = ModelCheckConfig().window
+    bc, asked = model_check_run("frozen", 2 * window + 2)
+    # the window restarts after each probe: the command of that frame is not judged, so
+    # the next 15 judged commands are those of k = 16 … 30, asked at k = 31
+    assert asked == [window, 2 * window + 1]
     assert bc.n_reprobes == 2
     # a budget of one probe is kept
-    bc, asked = _model_check_run("frozen", 3 * steps, max_reprobes=1)
-    assert asked == [steps] and bc.n_reprobes == 1
-    bc, asked = _model_check_run("frozen", 3 * steps, max_reprobes=0)
-    assert asked == []
+    bc, asked = model_check_run("frozen", 3 * window, max_reprobes=1)
+    assert asked == [window] and bc.n_reprobes == 1
+    bc, asked = model_check_run("frozen", 3 * window, max_reprobes=0)
+    assert asked == [] and bc.n_reprobes == 0
+    # a shorter window asks sooner
+    bc, asked = model_check_run("frozen", 3 * window, max_reprobes=1, window=5)
+    assert asked == [5]
 
 
 def test_model_check_leaves_an_estimate_that_predicts_the_plant() -> None:
     # the rim moves exactly as Ĵ u says: realised / predicted = 1 ≥ 1/4, never a probe
-    bc, asked = _model_check_run("linear", 3 * LoopConfig().stall_steps)
+    bc, asked = model_check_run("linear", 3 * ModelCheckConfig().window)
     assert asked == [] and bc.n_reprobes == 0
     # the rim did follow the path (the check did not hide a still rim)
     assert bc.index >= 3
 
 
 def test_model_check_config_validation() -> None:
-    with pytest.raises(ValueError, match="max_reprobes"):
-        LoopConfig(max_reprobes=-1)
-    with pytest.raises(ValueError, match="min_agreement"):
-        LoopConfig(min_agreement=-0.5)
-    with pytest.raises(TypeError, match="max_reprobes"):
-        LoopConfig(max_reprobes=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"model\.max_reprobes \(probes\)"):
+        ModelCheckConfig(max_reprobes=-1)
+    with pytest.raises(ValueError, match=r"model\.min_agreement"):
+        ModelCheckConfig(min_agreement=-0.5)
+    with pytest.raises(ValueError, match=r"model\.min_agreement"):
+        ModelCheckConfig(min_agreement=1.0)
+    with pytest.raises(TypeError, match=r"model\.max_reprobes"):
+        ModelCheckConfig(max_reprobes=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"model\.window"):
+        LoopConfig().with_options({"model.window": 0})
 
 
 def test_offer_jacobian_takes_a_probe_only_if_it_explains_the_recent_motions() -> None:
@@ -529,19 +689,33 @@ def test_offer_jacobian_takes_a_probe_only_if_it_explains_the_recent_motions() -
     # (415 vs 375 mm) than the Broyden estimate, and following it narrowed the grasps
     # from 0.29 to 0.19 m: the rim never encircled the outline.  Reference by hand: on
     # the linear plant Δx = J Δr, J has residual exactly 0 over the recorded motions and
-    # the zero matrix has Σ‖Δx‖ > 0.
+    # the zero matrix has Σ‖Δx‖ > 0; on the frozen plant Δx = 0, the other way round.
     n = 6
-    bc, _ = _model_check_run("linear", n)
+    bc, _ = model_check_run("linear", n)
+    assert bc.jacobian is not None
     J = np.asarray(bc.jacobian.J).copy()
     bad = np.zeros_like(J)
-    assert len(bc._motions) == n - 1  # a motion between each pair of steps
-    bc.wants_probe = True
+    assert bc.model.n_motions == n - 1  # a motion between each pair of steps
     assert bc.offer_jacobian(bad) is False  # worse than the estimate: kept
     np.testing.assert_array_equal(bc.jacobian.J, J)
-    assert not bc.wants_probe and bc._x_prev is None  # cleared, no update across
+    assert not bc.wants_probe
+    # no motion spans the probe: the next step records none, the one after it one
+    x, r = bc.estimate, np.full(12, 0.01)  # the probe left the arms elsewhere
+    assert x is not None
+    bc.step(x + 0.01, r, estimated=True)
+    assert bc.model.n_motions == n - 1
+    bc.step(x + 0.01, r, estimated=True)
+    assert bc.model.n_motions == n
     bc.set_jacobian(bad)  # now the estimate is the wrong one
     assert bc.offer_jacobian(J) is True
     np.testing.assert_allclose(bc.jacobian.J, J, atol=0.0)
+    # a request the frozen plant raised: the zero matrix explains it, Ĵ does not
+    bc, asked = model_check_run("frozen", 40, until_probe=True)
+    assert asked == [ModelCheckConfig().window] and bc.wants_probe
+    assert bc.offer_jacobian(bad) is True and not bc.wants_probe
+    np.testing.assert_array_equal(bc.jacobian.J, bad)
+    assert bc.offer_jacobian(J) is False
+    np.testing.assert_array_equal(bc.jacobian.J, bad)
     with pytest.raises(ControlFault, match="shape"):
         bc.offer_jacobian(np.zeros((95, 12)))
     with pytest.raises(ControlFault, match="non-finite"):

@@ -19,8 +19,10 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from soibag.ellipse_fit import bagging_soi
 from soibag.hardware.protocols import CameraIntrinsics
+from soibag.loop import BaggingReport, Outcome, Phase
 from soibag.objects import catalogue
 from soibag.plot import (
+    plot_bagging_run,
     plot_bagging_sois,
     plot_estimate,
     plot_plan,
@@ -139,8 +141,9 @@ def _fake_plan() -> SimpleNamespace:
 
 def test_plot_plan_colours_and_obstacles() -> None:
     plan = _fake_plan()
-    box = SimpleNamespace(center=np.array([0.3, 0.0, 0.2]), size=np.array([0.05, 0.2, 0.3]),
-                          rotation=np.eye(3))
+    box = SimpleNamespace(
+        center=np.array([0.3, 0.0, 0.2]), size=np.array([0.05, 0.2, 0.3]), rotation=np.eye(3)
+    )
     scene = SimpleNamespace(obj=catalogue()["coffee_box"], obstacles=[box])
     fig = plot_plan(plan, scene, n_shown=5)
     assert isinstance(fig, Figure)
@@ -225,6 +228,96 @@ def test_plot_tracking_frame_bad_input() -> None:
         plot_tracking_frame("frame", curve.nodes(8))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="hidden"):
         plot_tracking_frame(frame, curve.nodes(8), hidden=np.zeros(7, dtype=bool))
+
+
+def _report(phases: tuple[Phase, ...], outcome: Outcome = Outcome.BAGGED) -> BaggingReport:
+    """A run's report by hand: a rim rising 1 cm per step, one step per phase entry."""
+    n = len(phases)
+    t = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = np.column_stack([0.1 * np.cos(t), 0.08 * np.sin(t), np.zeros(16)])
+    u = np.zeros(12)
+    u[[2, 8]] = 0.01
+    return BaggingReport(
+        success=outcome is Outcome.BAGGED,
+        outcome=outcome,
+        reason="bagged" if outcome is Outcome.BAGGED else f"out of steps ({n} sent); " * 8,
+        steps=n,
+        phases=phases,
+        final_error=0.0,
+        plan=None,
+        timings={},
+        timings_p95={},
+        setup_s={},
+        verdict=None,
+        controller="mpc",
+        n_replans=0,
+        estimates=np.stack([ring + np.array([0.0, 0.0, 0.01 * k]) for k in range(n + 1)]),
+        errors=np.linspace(0.03, 0.005, n),
+        commands=np.tile(u, (n, 1)),
+        time_s=1.0,
+    )
+
+
+def _band(fig: Figure) -> object:
+    (band,) = [ax for ax in fig.axes if ax.get_ylabel() == "phase"]
+    return band
+
+
+def test_plot_bagging_run_phase_band(tmp_path: Path) -> None:
+    f, h, a = Phase.FOLLOW_PATH, Phase.HOLD_GATE, Phase.AT_GOAL
+    phases = (f,) * 31 + (h,) * 5 + (f,) * 4 + (a,) * 2
+    fig = plot_bagging_run(_report(phases))
+    err, band = fig.axes[1], _band(fig)
+    assert err.get_lines()[0].get_ydata().shape == (42,)
+    # one rectangle per run of steps in one phase; step k spans [k - 0.5, k + 0.5)
+    patches = band.patches  # type: ignore[attr-defined]
+    assert [p.get_label() for p in patches] == [
+        "follow_path",
+        "hold_gate",
+        "follow_path",
+        "at_goal",
+    ]
+    spans = [(p.get_x(), p.get_width()) for p in patches]
+    assert spans == [(-0.5, 31), (30.5, 5), (35.5, 4), (39.5, 2)]
+    assert band.get_xlim() == err.get_xlim() == (-0.5, 41.5)  # type: ignore[attr-defined]
+    # one colour per phase: the two follow_path runs alike, the three phases apart
+    colours = [matplotlib.colors.to_hex(p.get_facecolor()) for p in patches]
+    assert colours[0] == colours[2] and len(set(colours)) == 3
+    # the legend names each phase present once, in the colours of the band
+    (key,) = [ax for ax in fig.axes[2:] if ax.get_legend() is not None]  # not 3-D's, err's
+    legend = key.get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["follow_path", "hold_gate", "at_goal"]
+    handles = [matplotlib.colors.to_hex(p.get_facecolor()) for p in legend.get_patches()]
+    assert handles == [colours[0], colours[1], colours[3]]
+    # nothing covers the error plot: the legend lies below it and the band
+    fig.savefig(tmp_path / "run.png")
+    box = legend.get_window_extent()
+    assert box.y1 <= band.get_window_extent().y0  # type: ignore[attr-defined]
+    assert not box.overlaps(err.get_window_extent())
+    assert (tmp_path / "run.png").stat().st_size > 10_000
+
+
+def test_plot_bagging_run_servo_phases_and_a_failed_title() -> None:
+    phases = (Phase.SERVO_PRE_BAGGING,) * 7 + (Phase.SERVO_GOAL,) * 3
+    fig = plot_bagging_run(_report(phases, Outcome.OUT_OF_STEPS))
+    labels = [p.get_label() for p in _band(fig).patches]  # type: ignore[attr-defined]
+    assert labels == ["servo_pre_bagging", "servo_goal"]
+    title = fig.axes[1].get_title()
+    assert title.startswith("out_of_steps: out of steps (10 sent)")
+    assert max(len(line) for line in title.splitlines()) <= 80  # wrapped, not cut off
+
+
+def test_plot_bagging_run_without_steps(tmp_path: Path) -> None:
+    """A run that sent no command (``max_steps=0``) still gets its figure: an empty band."""
+    rep = _report(())
+    assert rep.steps == 0 and rep.estimates.shape == (1, 16, 3)
+    fig = plot_bagging_run(rep)
+    band = _band(fig)
+    assert len(band.patches) == 0  # type: ignore[attr-defined]
+    assert [t.get_text() for t in band.texts] == ["no control steps"]  # type: ignore[attr-defined]
+    assert all(ax.get_legend() is None for ax in fig.axes[1:])
+    fig.savefig(tmp_path / "empty.png")
+    assert (tmp_path / "empty.png").stat().st_size > 10_000
 
 
 @pytest.mark.parametrize(

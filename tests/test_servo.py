@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from soibag.control import DEFAULT_U_MAX, MPCSolution, ShapeController
-from soibag.servo import IBVSController, SSVSController
+from soibag.control import DEFAULT_U_MAX, MPCSolution, ShapeController, check_controller
+from soibag.servo import IBVSController, ServoSolution, SSVSController
 
 N_X = 6
 
@@ -60,7 +60,8 @@ def test_saturation_clips_each_entry_and_only_first_target_is_used(cls: type) ->
     bound = np.asarray(DEFAULT_U_MAX)
     np.testing.assert_array_equal(sol.u, np.clip(raw, -bound, bound))
     assert np.any(np.abs(raw) > bound)  # saturation was really exercised
-    assert isinstance(sol, MPCSolution) and isinstance(ctrl, ShapeController)
+    assert isinstance(sol, ServoSolution) and not isinstance(sol, MPCSolution)
+    assert isinstance(ctrl, ShapeController)
     assert sol.u_seq.shape == (3, 12) and sol.predicted.shape == (3, N_X, 3)
     np.testing.assert_array_equal(sol.u_seq[0], sol.u)
     np.testing.assert_array_equal(sol.u_seq[1:], 0.0)
@@ -110,3 +111,20 @@ def test_bad_input_and_settings() -> None:
         SSVSController(N_X, horizon=0)
     assert "gain=0.5" in repr(IBVSController(N_X)) and "SSVS" in repr(SSVSController(N_X))
     IBVSController(N_X).reset()  # stateless, but part of the pipeline's expectations
+
+
+@pytest.mark.parametrize("cls", [IBVSController, SSVSController])
+def test_servo_laws_implement_the_protocol_and_return_a_servo_solution(cls: type) -> None:
+    ctrl = cls(N_X, horizon=2)
+    check_controller(ctrl)  # solve, reset, horizon, follows_path
+    assert ctrl.horizon == 2 and cls(N_X).horizon == 1
+    # a servo law takes static goals: the loop's "auto" supervisor gives it x†, then x*
+    assert ctrl.follows_path is False
+    x, J, targets = problem(6)
+    sol = ctrl.solve(x, J, np.concatenate([targets, targets]))
+    assert type(sol) is ServoSolution
+    assert sol.u.shape == (12,) and sol.u_seq.shape == (2, 12)
+    assert sol.predicted.shape == (2, N_X, 3) and sol.solve_time_s >= 0.0
+    assert repr(sol).startswith("ServoSolution(") and "\n" not in repr(sol)
+    ctrl.reset()
+    np.testing.assert_array_equal(ctrl.solve(x, J, targets).u, cls(N_X).solve(x, J, targets).u)

@@ -8,7 +8,13 @@ from scipy.spatial.transform import Rotation
 
 from soibag.geometry import Box
 from soibag.objects import catalogue
-from soibag.pipeline import BaggingController, BaggingTask, LoopConfig, keep_tools_clear
+from soibag.pipeline import (
+    BaggingController,
+    BaggingTask,
+    GuardConfig,
+    LoopConfig,
+    keep_tools_clear,
+)
 from soibag.scene import Scene
 
 RADIUS = 0.1
@@ -88,9 +94,10 @@ def test_no_random_command_brings_a_tool_closer_than_allowed(seed: int) -> None:
             d0 = surface(p0)[0]
             d1 = surface(np.stack([p0[0] + out[0:3], p0[1] + out[6:9]]))[0]
             assert np.all(d1 >= np.minimum(0.01, d0) - 1e-12)
-            assert np.all(np.linalg.norm(out[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1)
-                          <= np.linalg.norm(u[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1)
-                          + 1e-15)
+            assert np.all(
+                np.linalg.norm(out[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1)
+                <= np.linalg.norm(u[[0, 1, 2, 6, 7, 8]].reshape(2, 3), axis=1) + 1e-15
+            )
 
 
 def test_a_non_convex_surface_falls_back_to_standing_still() -> None:
@@ -131,8 +138,14 @@ def test_bad_input() -> None:
         keep_tools_clear(u, r, bad_shape, 0.01)
     with pytest.raises(ValueError, match="non-finite"):
         keep_tools_clear(u, r, nan_surface, 0.01)
-    with pytest.raises(ValueError, match="tool_clearance"):
-        LoopConfig(tool_clearance=float("nan"))
+    with pytest.raises(ValueError, match=r"guards\.tool_clearance \(m\)"):
+        GuardConfig(tool_clearance=float("nan"))
+    with pytest.raises(ValueError, match=r"guards\.tool_clearance \(m\)"):
+        LoopConfig().with_options({"guards.tool_clearance": -0.01})
+    with pytest.raises(ValueError, match=r"guards\.held_points \(m\) must have shape \(2, k, 3\)"):
+        GuardConfig(held_points=np.zeros((3, 1, 3)))
+    with pytest.raises(ValueError, match=r"guards\.held_points \(m\) must be finite"):
+        GuardConfig(held_points=np.full((2, 1, 3), np.nan))
 
 
 def test_the_controller_keeps_tools_off_the_object_and_the_obstacles() -> None:
@@ -151,11 +164,53 @@ def test_the_controller_keeps_tools_off_the_object_and_the_obstacles() -> None:
     u = np.zeros(12)
     u[0:3] = -0.008 * n[0]  # into the sphere
     u[6:9] = [0.008, 0.0, 0.0]  # into the box
-    out = bc._keep_tools_clear(u, r)  # (no held points configured: the tool points only)
+    assert bc.guard.held_points(r) is None  # no held points configured: the tool points only
+    np.testing.assert_array_equal(bc.guard.guarded(r), np.stack([left, right]))
+    out = bc.guard.apply(u, r)  # (within every saturation limit: only the clearance cuts)
     np.testing.assert_allclose(out[0:3], -0.002 * n[0], atol=1e-9)
     np.testing.assert_allclose(out[6:9], [0.002, 0.0, 0.0], atol=1e-12)
     ends = np.stack([left + out[0:3], right + out[6:9]])
-    assert np.all(bc._tool_surface(ends)[0] >= 0.01 - 1e-9)
+    # the guard's surface is the object's and the obstacle's distance
+    d_ends = bc.guard.surface(ends)[0]
+    np.testing.assert_allclose(d_ends, [float(obj.signed_distance(ends[:1])[0]),
+                                        float(box.signed_distance(ends[1:])[0][0])],
+                               atol=1e-12)  # fmt: skip
+    assert np.all(d_ends >= 0.01 - 1e-9)
+    # with a 2 cm clearance, tools 1.2 cm off may only move away: both pushes are cut out
+    wide = BaggingController(task, config=LoopConfig(guards=GuardConfig(tool_clearance=0.02)))
+    np.testing.assert_allclose(wide.guard.apply(u, r), 0.0, atol=1e-9)
+
+
+def test_the_controller_keeps_held_points_clear() -> None:
+    # each gripper holds the rim 3 cm below its tool point (at zero rotation); the left
+    # gripper, 4.5 cm from the box's face (x = 0.25, normal −x), is turned a quarter turn
+    # about −y, which carries its held point 3 cm toward the box: 1.5 cm off the face
+    obj = catalogue()["grapefruit"]
+    box = Box(center=(0.3, 0.0, 0.45), size=(0.1, 0.1, 0.1))
+    task = BaggingTask(obj, 0.68, scene=Scene(obj, obstacles=(box,)))
+    held = np.array([[[0.0, 0.0, -0.03]], [[0.0, 0.0, -0.03]]])
+    bc = BaggingController(task, config=LoopConfig(guards=GuardConfig(held_points=held)))
+    left, right = np.array([0.205, 0.0, 0.45]), np.array([0.205, -0.2, 0.45])
+    r = pose(left, right)
+    r[3:6] = [0.0, -np.pi / 2, 0.0]
+    ahead, below = np.array([0.03, 0.0, 0.0]), np.array([0.0, 0.0, -0.03])
+    np.testing.assert_allclose(bc.guard.held_points(r), [[left + ahead], [right + below]],
+                               atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(bc.guard.guarded(r)[[0, 2]], [left, left + ahead],
+                               atol=1e-12)  # fmt: skip
+    edge = float(np.hypot(0.045, 0.15))  # the right gripper's to the box's edge
+    np.testing.assert_allclose(bc.guard.surface(bc.guard.guarded(r))[0],
+                               [0.045, edge, 0.015, edge], atol=1e-12)  # fmt: skip
+    # 8 mm toward the box: the tool point would keep 3.7 cm, the held point would end
+    # 7 mm off; the push is cut to the held point's 5 mm of room, the slide kept
+    u = np.zeros(12)
+    u[0:3] = [0.008, 0.003, 0.0]
+    out = bc.guard.apply(u, r)
+    np.testing.assert_allclose(out[0:3], [0.005, 0.003, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(out[3:12], u[3:12])
+    assert np.all(bc.guard.surface(bc.guard.guarded(r + out))[0] >= 0.01 - 1e-12)
+    # without held points the same command passes
+    np.testing.assert_array_equal(BaggingController(task).guard.apply(u, r), u)
 
 
 def test_a_held_point_is_kept_clear_by_hand() -> None:
@@ -193,8 +248,14 @@ def test_no_random_command_brings_a_held_point_closer_than_allowed(seed: int) ->
         if np.any(sphere(held)[0] < 0.0):
             continue
         r = pose(tools[0], tools[1])
-        u = np.concatenate([rng.normal(scale=0.01, size=3), rng.normal(scale=0.05, size=3),
-                            rng.normal(scale=0.01, size=3), rng.normal(scale=0.05, size=3)])
+        u = np.concatenate(
+            [
+                rng.normal(scale=0.01, size=3),
+                rng.normal(scale=0.05, size=3),
+                rng.normal(scale=0.01, size=3),
+                rng.normal(scale=0.05, size=3),
+            ]
+        )
         out = keep_tools_clear(u, r, sphere, 0.01, held=held)
         pts0 = np.concatenate([tools, held])
         turn = Rotation.from_rotvec(np.stack([out[3:6], out[9:12]])).as_matrix()

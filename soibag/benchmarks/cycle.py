@@ -2,7 +2,7 @@
 
 Closed-loop runs on the simulator (MPC, each of the paper's four objects from hard starts,
 :func:`soibag.scenarios.bagging_start` ``(obj, 1000 + k)``, the bags of the closed_loop
-kernel) are timed stage by stage by :func:`soibag.pipeline.run_bagging` itself, all in one
+kernel) are timed stage by stage by :func:`soibag.loop.run_bagging` itself, all in one
 process.  The cycle is what a robot's computer must do per frame once the camera has
 delivered it: perception, tracking, the Jacobian update and the controller (the simulated
 camera's render and the simulator's step are reported beside it but are the plant, not the

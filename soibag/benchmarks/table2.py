@@ -7,7 +7,7 @@ For each of the paper's four objects the table has, per method,
 * **manipulation** trials, closed-loop on the simulator over randomised bags from hard
   starts (:func:`soibag.scenarios.bagging_start`): ours (CBiRRT + the shape MPC) against
   the IBVS and SSVS servo baselines, success out of ``M`` judged by the pipeline's own
-  success test (:func:`soibag.pipeline.run_bagging`).
+  success test (:func:`soibag.loop.run_bagging`).
 
 Every success rate carries a Wilson 95 % score interval, and the paper's own figures stand
 beside ours.  They are not the same experiment: the paper's trials are real bags on its
@@ -440,7 +440,7 @@ def run_table2(
     planners : sequence of str, optional
         Planner names of :func:`soibag.planning.plan_soi_path`.
     controllers : sequence of str, optional
-        Controller names of :func:`soibag.pipeline.run_bagging`.
+        Controller names of :func:`soibag.loop.run_bagging`.
     seed : int, optional
         The table's seed; each trial's stream is derived from it and the trial's identity.
     executor : concurrent.futures.Executor, optional

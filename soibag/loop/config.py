@@ -168,9 +168,6 @@ class GoalConfig:
         moved by the shift and turn of :func:`~soibag.geometry.encircle_placement`.
     recentre_gain : float, optional
         ... when that gains at least this much clearance, m.
-    recentre_wait : int, optional
-        After a search that found no such gain, steps before the next (it costs
-        milliseconds), control periods.
     recentre_shift : float, optional
         Largest shift per axis of the re-centring search, m.
     recentre_angle : float, optional
@@ -185,7 +182,6 @@ class GoalConfig:
     max_extra_lift: float = config_field(0.05, "m", "nonneg")
     max_recentres: int = config_field(2, "re-centrings", "count0")
     recentre_gain: float = config_field(0.001, "m", "positive")
-    recentre_wait: int = config_field(15, "control periods", "count")
     recentre_shift: float = config_field(0.05, "m", "positive")
     recentre_angle: float = config_field(0.5, "rad", "nonneg")
 

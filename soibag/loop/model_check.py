@@ -256,8 +256,8 @@ class ModelCheck:
         """
         t = target[None]
         self._pending = (
-            float(mean_distance(predicted, t)[0]),
-            float(mean_distance(x, t)[0]),
+            float(mean_distance(predicted, t, check=False)[0]),
+            float(mean_distance(x, t, check=False)[0]),
             target.copy(),
         )
 
@@ -274,7 +274,7 @@ class ModelCheck:
             return False
         predicted, start, target = self._pending
         self._pending = None
-        realised = start - float(mean_distance(x, target[None])[0])
+        realised = start - float(mean_distance(x, target[None], check=False)[0])
         self._agreement.append((start - predicted, realised))
         if len(self._agreement) < cfg.window:
             return False

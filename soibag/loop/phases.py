@@ -161,7 +161,7 @@ class FollowPath:
             state.n_skips += 1
             logger.info("no progress along the path for %d steps: skipping a waypoint",
                         self.stall.steps)  # fmt: skip
-            err = float(mean_distance(x, G[state.index : state.index + 1])[0])
+            err = float(mean_distance(x, G[state.index : state.index + 1], check=False)[0])
             self.index = state.index
             self.stall.reset()
             self.stall.update(err)
@@ -198,7 +198,7 @@ class HoldGate:
         state.index = state.cap
         goal = state.low_goal
         assert goal is not None  # held_by_gate
-        state.error = float(mean_distance(x, goal[None])[0])
+        state.error = float(mean_distance(x, goal[None], check=False)[0])
         self.stall.update(state.error)
         return PhaseStep(self.phase, state.hold(goal))
 
@@ -235,7 +235,7 @@ class Place:
             goal[:, :2] += x[:, :2].mean(axis=0) + shift - low[:, :2].mean(axis=0)
         # the rest of G rises from where the rim was placed, not from x†
         state.offset = np.r_[goal[:, :2].mean(axis=0) - xd_c, 0.0]
-        state.error = float(mean_distance(x, goal[None])[0])
+        state.error = float(mean_distance(x, goal[None], check=False)[0])
         if self.stall.update(state.error):
             state.outcome = Outcome.NEVER_ENCIRCLED
             return PhaseStep(Phase.FAILED, state.hold(goal))
@@ -248,10 +248,9 @@ class AtGoal:
     phase = Phase.AT_GOAL
 
     def enter(self, state: LoopState) -> None:
-        """Fresh detectors of progress to the goal and of the re-centring's wait."""
+        """A fresh detector of progress to the goal."""
         g = state.config.goal
         self.stall = StallDetector(g.stall_steps, g.stall_progress)
-        self.wait = 0
 
     def update(self, state: LoopState, x: FloatArray) -> PhaseStep:
         """The paced targets to the goal, or DONE."""
@@ -260,19 +259,19 @@ class AtGoal:
         g = state.config.goal
         state.judge(x)
         stalled = self.stall.update(state.goal_error)
-        if self._lift(state, stalled) or self._centre(state, x, stalled):
+        # a goal just raised or re-centred is pursued: the run does not end on this step
+        moved = self._lift(state, stalled) or self._centre(state, x, stalled)
+        if moved:
             self.stall.reset()
-            stalled = False
-            state.goal_error = float(mean_distance(x, state.goal()[None])[0])
+            state.goal_error = float(mean_distance(x, state.goal()[None], check=False)[0])
         G = state.path
         assert G is not None
         start = min(max(state.index - 1, 0), state.cap)
         ahead = np.concatenate([G[start : G.shape[0] - 1], state.goal()[None]])
         targets = paced_targets(ahead, x, state.config.path.step, state.horizon, check=False)
-        if state.bagged_with_margin() or state.goal_error < g.tol or stalled:
-            state.outcome = (
-                Outcome.BAGGED if state.bagged_with_margin() else Outcome.STALLED_AT_GOAL
-            )
+        if not moved and (state.bagged_with_margin() or state.goal_error < g.tol or stalled):
+            bagged = state.bagged_with_margin()
+            state.outcome = Outcome.BAGGED if bagged else Outcome.STALLED_AT_GOAL
             return PhaseStep(Phase.DONE, targets)
         return PhaseStep(self.phase, targets)
 
@@ -296,9 +295,6 @@ class AtGoal:
         # every vertex inside but one by less than the margin: re-centre the goal on the
         # rim's own shape, moved to where it clears the outline most
         g, v = state.config.goal, state.verdict
-        if self.wait > 0:
-            self.wait -= 1
-            return False
         if (
             v is None
             or v.enclosed
@@ -315,8 +311,7 @@ class AtGoal:
             x[:, :2], outline, max_shift=g.recentre_shift, max_angle=g.recentre_angle
         )
         if best < now + g.recentre_gain:
-            self.wait = g.recentre_wait  # the search costs milliseconds: not every frame
-            return False
+            return False  # nothing to gain: the run ends at this goal
         c = x[:, :2].mean(axis=0)
         cs, sn = math.cos(angle), math.sin(angle)
         goal = x.copy()
@@ -361,7 +356,7 @@ class ServoPreBagging:
         """``x†``, or a hand-over to ``x*`` once within tolerance or stalled."""
         goals = state.path
         assert goals is not None  # ServoSupervisor sets it
-        state.error = float(mean_distance(x, goals[:1])[0])
+        state.error = float(mean_distance(x, goals[:1], check=False)[0])
         stalled = self.stall.update(state.error)
         if state.error < state.config.servo.switch_tol or stalled:
             return PhaseStep(Phase.SERVO_GOAL, None)
@@ -381,7 +376,7 @@ class ServoGoal:
     def update(self, state: LoopState, x: FloatArray) -> PhaseStep:
         """``x*``, or DONE."""
         goal = state.goal()
-        state.error = state.goal_error = float(mean_distance(x, goal[None])[0])
+        state.error = state.goal_error = float(mean_distance(x, goal[None], check=False)[0])
         state.judge(x)
         stalled = self.stall.update(state.error)
         targets = state.hold(goal)

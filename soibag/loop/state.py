@@ -148,14 +148,16 @@ class LoopState:
         if plan is None:  # pragma: no cover - the path supervisor plans first
             raise RuntimeError("no plan")
         cfg = self.config
-        self.ceiling = gate_ceiling(float(self.bottom[:, 2].min()), x, cfg.gate.clearance)
+        self.ceiling = gate_ceiling(
+            float(self.bottom[:, 2].min()), x, cfg.gate.clearance, check=False
+        )
         G = plan.waypoints
         if cfg.path.realign_targets:
             G = realigned(G, x, self.index)
         if np.any(self.offset):
             G = G + self.offset
         if cfg.gate.enabled:
-            G = vertical_rise(G, self.n_pre, self.ceiling)
+            G = vertical_rise(G, self.n_pre, self.ceiling, check=False)
         self.path = G
         return G
 
@@ -183,7 +185,7 @@ class LoopState:
         cfg = self.config
         self.x = x
         G = self._set_path(x)
-        remaining = mean_distance(x, G[self.index :])
+        remaining = mean_distance(x, G[self.index :], check=False)
         replanned = float(remaining.min()) > cfg.path.replan_distance
         if replanned:
             if self.n_replans >= cfg.path.max_replans:
@@ -195,14 +197,14 @@ class LoopState:
             logger.info("rim strayed from the path: re-planning (%d)", self.n_replans)
             self.new_plan(replan(x))
             G = self._set_path(x)
-            remaining = mean_distance(x, G)
+            remaining = mean_distance(x, G, check=False)
         K = G.shape[0]
         near = int(np.argmin(remaining[: cfg.path.lookahead + 1]))
         self.index += near
         err = float(remaining[near])
         if err < cfg.path.waypoint_tol and self.index < K - 1:
             self.index += 1
-            err = float(mean_distance(x, G[self.index : self.index + 1])[0])
+            err = float(mean_distance(x, G[self.index : self.index + 1], check=False)[0])
         self.encircles = self.encircling(x)
         self.low_goal, self.cap = None, K - 1
         if cfg.gate.enabled and not self.encircles:
@@ -212,7 +214,7 @@ class LoopState:
             )
             above = np.nonzero(G[:, :, 2].mean(axis=1) > self.ceiling)[0]
             self.cap = max(int(above[0]) - 1, 0) if above.size else K - 1
-        self.goal_error = float(mean_distance(x, self.goal()[None])[0])
+        self.goal_error = float(mean_distance(x, self.goal()[None], check=False)[0])
         self.error = err
         return replanned
 

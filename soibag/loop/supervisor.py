@@ -118,5 +118,5 @@ class ServoSupervisor(Supervisor):
         if state.config.path.realign_targets:
             goals = realigned(goals, x, 0 if self.phase is Phase.SERVO_PRE_BAGGING else 1)
         state.x, state.path = x, goals
-        state.goal_error = float(mean_distance(x, goals[1:])[0])
+        state.goal_error = float(mean_distance(x, goals[1:], check=False)[0])
         return self.run(state, x)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from soibag._validate import check_int, check_points, check_positive
+from soibag._validate import check_finite_scalar, check_int, check_points, check_positive
 from soibag.frames import ring_alignment
 
 __all__ = ["gate_ceiling", "mean_distance", "paced_targets", "realigned", "vertical_rise"]
@@ -18,7 +18,17 @@ __all__ = ["gate_ceiling", "mean_distance", "paced_targets", "realigned", "verti
 FloatArray = NDArray[np.float64]
 
 
-def mean_distance(x: FloatArray, shapes: FloatArray) -> FloatArray:
+def _rims(x: ArrayLike, shapes: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    xr = check_points(x, "x")
+    S = np.asarray(shapes, dtype=np.float64)
+    if S.ndim != 3 or S.shape[1:] != xr.shape or S.shape[0] < 1:
+        raise ValueError(f"shapes must have shape (K, {xr.shape[0]}, 3), K >= 1, got {S.shape}")
+    if not np.all(np.isfinite(S)):
+        raise ValueError("shapes hold NaN or infinite values")
+    return xr, S
+
+
+def mean_distance(x: ArrayLike, shapes: ArrayLike, *, check: bool = True) -> FloatArray:
     """Mean keypoint distance of the rim ``x`` to each of ``shapes``.
 
     Parameters
@@ -27,13 +37,21 @@ def mean_distance(x: FloatArray, shapes: FloatArray) -> FloatArray:
         A rim, m.
     shapes : ndarray, shape (K, n_x, 3)
         Rims in the same keypoint order, m.
+    check : bool, optional
+        Validate both (``False``: finite float arrays of those shapes).
 
     Returns
     -------
     ndarray, shape (K,)
         ``mean_i ‖shapes[k, i] − x_i‖``, m.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes or non-finite values.
     """
-    out: FloatArray = np.linalg.norm(shapes - x[None], axis=2).mean(axis=1)
+    xr, S = _rims(x, shapes) if check else (np.asarray(x), np.asarray(shapes))
+    out: FloatArray = np.linalg.norm(S - xr[None], axis=2).mean(axis=1)
     return out
 
 
@@ -124,7 +142,8 @@ def realigned(path: FloatArray, x: FloatArray, index: int) -> FloatArray:
     Returns
     -------
     ndarray, shape (K, n_x, 3)
-        ``path`` itself when no shift is needed, else a shifted copy.
+        ``path`` itself when no shift is needed, else a shifted copy.  When the best match
+        of all is a reversal (a ring running the other way), ``path`` is returned unshifted.
     """
     shift, rev = ring_alignment(path[min(index, path.shape[0] - 1)], x)
     if rev or shift == 0:
@@ -133,7 +152,7 @@ def realigned(path: FloatArray, x: FloatArray, index: int) -> FloatArray:
     return out
 
 
-def gate_ceiling(bottom_z: float, x: FloatArray, clearance: float) -> float:
+def gate_ceiling(bottom_z: float, x: ArrayLike, clearance: float, *, check: bool = True) -> float:
     """The mean height at which the rim's highest point is ``clearance`` under the bottom.
 
     Parameters
@@ -143,17 +162,29 @@ def gate_ceiling(bottom_z: float, x: FloatArray, clearance: float) -> float:
     x : ndarray, shape (n_x, 3)
         The tracked rim, m (its spread above its mean height counts).
     clearance : float
-        The gate's clearance, m.
+        The gate's clearance, m (>= 0).
+    check : bool, optional
+        Validate the arguments.
 
     Returns
     -------
     float
         ``bottom_z − (max z − mean z) − clearance``, m.
+
+    Raises
+    ------
+    ValueError
+        A non-finite height, a bad rim, a negative clearance.
     """
-    return bottom_z - float(x[:, 2].max() - x[:, 2].mean()) - clearance
+    if check:
+        bottom_z = check_finite_scalar(bottom_z, "bottom_z")
+        x = check_points(x, "x")
+        clearance = check_positive(clearance, "clearance", allow_zero=True)
+    xr = np.asarray(x)
+    return bottom_z - float(xr[:, 2].max() - xr[:, 2].mean()) - clearance
 
 
-def vertical_rise(path: FloatArray, n_pre: int, ceiling: float) -> FloatArray:
+def vertical_rise(path: ArrayLike, n_pre: int, ceiling: float, *, check: bool = True) -> FloatArray:
     """``path`` with its pre-bagging waypoints above ``ceiling`` replaced by ``x†``.
 
     The planned pre-bagging stage interpolates shape, position and height together, so
@@ -171,12 +202,30 @@ def vertical_rise(path: FloatArray, n_pre: int, ceiling: float) -> FloatArray:
         Waypoints of the pre-bagging stage (``x†`` is ``path[n_pre − 1]``).
     ceiling : float
         :func:`gate_ceiling`, m.
+    check : bool, optional
+        Validate the arguments.
 
     Returns
     -------
     ndarray, shape (K, n_x, 3)
         ``path`` itself when no waypoint rises above the ceiling, else a copy.
+
+    Raises
+    ------
+    ValueError
+        A bad path, ``n_pre`` outside ``[1, K]``, a non-finite ceiling.
     """
+    if check:
+        path = np.asarray(path, dtype=np.float64)
+        if path.ndim != 3 or path.shape[0] < 1 or path.shape[2] != 3:
+            raise ValueError(f"path must have shape (K, n_x, 3), got {path.shape}")
+        if not np.all(np.isfinite(path)):
+            raise ValueError("path holds NaN or infinite values")
+        n_pre = check_int(n_pre, "n_pre", minimum=1)
+        if n_pre > path.shape[0]:
+            raise ValueError(f"n_pre must be at most the {path.shape[0]} waypoints, got {n_pre}")
+        ceiling = check_finite_scalar(ceiling, "ceiling")
+    path = np.asarray(path)
     heights = path[: n_pre - 1, :, 2].mean(axis=1)
     rise = np.nonzero(heights > ceiling)[0]
     if rise.size == 0:

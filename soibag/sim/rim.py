@@ -512,7 +512,7 @@ class BagRimSim:
         """The clamped nodes in each gripper's frame at zero rotation, (2, clamp_nodes, 3), m.
 
         A clamped node of grasp ``g`` is at ``p_g + R(φ_g) o`` for the pose
-        ``[p_L, φ_L, p_R, φ_R]``: what :class:`~soibag.pipeline.LoopConfig`'s
+        ``[p_L, φ_L, p_R, φ_R]``: what :class:`~soibag.loop.GuardConfig`'s
         ``held_points`` states for a real gripper.
         """
         return self._offsets.copy()
