@@ -629,7 +629,8 @@ def plot_bagging_run(
     dashed) and the object's bottom outline.  Right: the mean keypoint distance to the
     current target and the grasps' rise per step; under it a band coloured by the
     supervisor's phase at each step (one rectangle per run of steps in one phase, a legend
-    naming the phases; empty for a run without steps).
+    naming the phases; empty for a run without steps).  A run that tracked no rim (a fault
+    on the first frame) gets the figure with a note in place of the rims.
 
     Parameters
     ----------
@@ -649,15 +650,19 @@ def plot_bagging_run(
     rep = report if isinstance(report, BaggingReport) else RunRecorder.replay(report)
     if snapshots < 2:
         raise ValueError(f"snapshots must be at least 2, got {snapshots}")
-    if rep.estimates.shape[0] == 0:
-        raise ValueError("the report holds no tracked rim to draw")
     fig = _figure(2, (12.0, 5.4))
     grid = fig.add_gridspec(1, 2)
     # right: the error over the steps, the phase band under it, the band's legend
     right = grid[0, 1].subgridspec(3, 1, height_ratios=(1.0, 0.07, 0.04))
     ax = fig.add_subplot(grid[0, 0], projection="3d")
     cm = 100.0
-    ks = np.unique(np.linspace(0, rep.estimates.shape[0] - 1, snapshots).round().astype(int))
+    n_rims = rep.estimates.shape[0]
+    ks: list[int] = []  # the snapshots' indices (none without a tracked rim)
+    if n_rims:
+        ks = [int(k) for k in np.unique(np.linspace(0, n_rims - 1, snapshots).round())]
+    if not n_rims:  # a fault before the first rim was tracked
+        ax.text2D(0.5, 0.5, "no rim was tracked", ha="center", va="center", color="0.4",
+                  transform=ax.transAxes)  # fmt: skip
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis"]
@@ -707,7 +712,8 @@ def plot_bagging_run(
         f"{rep.controller}: {'bagged' if rep.success else 'failed'} in {rep.steps} steps",
         fontsize=10,
     )
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.05, 1.0))
+    if ax.get_lines():
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.05, 1.0))
     ax2 = fig.add_subplot(right[0])
     steps = np.arange(rep.errors.shape[0])
     ax2.plot(steps, rep.errors * cm, color="tab:blue", label="mean keypoint error to target")

@@ -48,6 +48,27 @@ def test_no_page_tells_users_to_install_from_an_index() -> None:
         assert not re.search(r"pip install\s+[\"']?soibag", text), page.name
 
 
+#: LoopConfig's flat fields of before its sub-configurations (``path``, ``gate``, ...).
+FLAT_FIELDS = ("waypoint_tol", "lookahead", "path_step", "stall_steps", "stall_improvement",
+               "encircle_fraction", "encircle_clearance", "goal_tol", "max_extra_lift",
+               "lift_step", "clearance_margin", "penetration_tol", "max_stretch",
+               "enclose_margin", "tool_clearance", "held_points", "limits", "probe_translation",
+               "probe_rotation", "broyden_gain", "broyden_min_step", "max_reprobes",
+               "min_agreement", "depth_offset", "replan_distance", "max_replans")  # fmt: skip
+
+
+def test_no_page_or_example_uses_a_flat_loop_config_field() -> None:
+    root = DOC.parents[1]
+    examples = root / "examples"
+    files = [root / "README.md", *sorted((root / "docs").rglob("*.md")),
+             *sorted(examples.glob("*.py")), examples / "notebook.ipynb"]  # fmt: skip
+    flat = re.compile(rf"LoopConfig\((?:[^()]*, )?(?:{'|'.join(FLAT_FIELDS)})=|"
+                      rf"LoopConfig\.(?:{'|'.join(FLAT_FIELDS)})\b")  # fmt: skip
+    for path in files:
+        text = path.read_text(encoding="utf-8")
+        assert not flat.search(text), f"{path.name}: {flat.search(text)}"
+
+
 TUTORIALS = [*sorted((DOC.parent / "tutorials").glob("*.md")), DOC.parent / "extending.md"]
 
 

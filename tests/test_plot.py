@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -318,6 +319,12 @@ def test_plot_bagging_run_without_steps(tmp_path: Path) -> None:
     assert all(ax.get_legend() is None for ax in fig.axes[1:])
     fig.savefig(tmp_path / "empty.png")
     assert (tmp_path / "empty.png").stat().st_size > 10_000
+    # a fault on the first frame: no rim at all, still a figure, with a note
+    rep = dataclasses.replace(rep, estimates=np.zeros((0, 16, 3)), outcome=Outcome.FAULT)
+    fig = plot_bagging_run(rep)
+    assert [t.get_text() for t in fig.axes[0].texts] == ["no rim was tracked"]
+    assert len(_band(fig).patches) == 0  # type: ignore[attr-defined]
+    fig.savefig(tmp_path / "fault.png")
 
 
 @pytest.mark.parametrize(

@@ -49,7 +49,13 @@ _WHY = {
 
 
 def jsonable(value: Any) -> Any:
-    """``value`` with numpy arrays and scalars turned into lists and Python numbers."""
+    """``value`` with numpy arrays and scalars turned into lists and Python numbers.
+
+    Parameters
+    ----------
+    value : object
+        Arrays, numpy scalars, and tuples, lists and mappings of them (nested).
+    """
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -62,12 +68,24 @@ def jsonable(value: Any) -> Any:
 
 
 def plan_to_dict(plan: SOIPlan) -> dict[str, Any]:
-    """Every field of a plan, JSON-serialisable."""
+    """Every field of a plan, JSON-serialisable.
+
+    Parameters
+    ----------
+    plan : SOIPlan
+        A plan.
+    """
     return {f.name: jsonable(getattr(plan, f.name)) for f in dataclasses.fields(plan)}
 
 
 def plan_from_dict(data: Mapping[str, Any]) -> SOIPlan:
-    """The plan :func:`plan_to_dict` wrote."""
+    """The plan :func:`plan_to_dict` wrote.
+
+    Parameters
+    ----------
+    data : mapping
+        :func:`plan_to_dict`'s output, read back from JSON.
+    """
     kwargs: dict[str, Any] = {}
     for f in dataclasses.fields(SOIPlan):
         v = data[f.name]

@@ -45,6 +45,43 @@ class LoopState:
         ``x†`` and ``x*``.
     plan : SOIPlan or None
         The path ``G`` (None for the servo supervisor).
+    x : ndarray of shape (n_x, 3), or None
+        The last rim observed, m.
+    path : ndarray of shape (K, n_x, 3), or None
+        ``G`` now: re-aligned to the rim, placed, risen vertically above the ceiling, m
+        (the servo supervisor: ``x†`` and ``x*``).
+    index : int
+        The current waypoint of ``path``.
+    offset : ndarray, shape (3,)
+        The placement's horizontal shift of ``G``, m.
+    placed : bool
+        The rim was placed under this plan (the gate's fallback).
+    encircles : bool
+        The gate is open.
+    ceiling : float
+        The mean height the held rim may rise to, m (:func:`~soibag.loop.targets.gate_ceiling`).
+    cap : int
+        The last waypoint the rim may follow while the gate is shut.
+    low_goal : ndarray of shape (n_x, 3), or None
+        ``x†`` lowered to the ceiling while the gate is shut, m (None when open).
+    lift : float
+        The goal's extra lift, m.
+    centred : tuple of (ndarray, float), or None
+        The re-centred goal (n_x, 3), m, and the lift when it was made.
+    error : float
+        Mean keypoint distance to the current target, m.
+    goal_error : float
+        Mean keypoint distance to the goal, m.
+    verdict : BaggingVerdict or None
+        The success test's last judgement at the goal.
+    max_penetration : float
+        Deepest a rim was inside the object so far, m.
+    max_stretch : float
+        Largest rim stretch so far.
+    n_skips, n_centred, n_replans : int
+        Waypoints skipped, goals re-centred, re-plans so far.
+    outcome : Outcome or None
+        Set by the phase that ended the run.
     """
 
     config: LoopConfig

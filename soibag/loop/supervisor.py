@@ -39,7 +39,20 @@ Behaviour = FollowPath | HoldGate | Place | AtGoal | Done | ServoPreBagging | Se
 
 
 class Supervisor:
-    """Runs the phases: the current one's update, hand-overs on the same rim."""
+    """Runs the phases: the current one's update, hand-overs on the same rim.
+
+    Parameters
+    ----------
+    behaviours : dict of Phase to phase object
+        One object per phase this supervisor has (``enter``, ``update``).
+
+    Attributes
+    ----------
+    phase : Phase
+        The phase now.
+    acting : Phase
+        The phase whose targets the last step used.
+    """
 
     needs_plan = True
     first = Phase.FOLLOW_PATH
