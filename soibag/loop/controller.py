@@ -215,8 +215,10 @@ class BaggingController:
     ) -> FloatArray:
         a = np.asarray(value, dtype=np.float64)
         shape = (self.task.n_x, 3) if shape is None else shape
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise ControlFault(f"{what} has shape {a.shape} or non-finite values, expected {shape}")
+        if a.shape != shape:
+            raise ControlFault(f"{what} has shape {a.shape}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            raise ControlFault(f"{what} holds NaN or infinite values")
         return a
 
     def set_jacobian(self, J0: ArrayLike) -> None:

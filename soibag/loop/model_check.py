@@ -136,9 +136,10 @@ class ModelCheck:
 
     def _checked(self, J: ArrayLike, what: str) -> FloatArray:
         a = np.asarray(J, dtype=np.float64)
-        if (self.shape[0] and a.shape != self.shape) or a.ndim != 2 or not np.all(np.isfinite(a)):
-            raise ControlFault(f"{what} has shape {a.shape} or non-finite values, "
-                               f"expected {self.shape}")  # fmt: skip
+        if a.ndim != 2 or (self.shape[0] and a.shape != self.shape):
+            raise ControlFault(f"{what} has shape {a.shape}, expected {self.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ControlFault(f"{what} holds NaN or infinite values")
         return a
 
     def set(self, J0: ArrayLike) -> None:

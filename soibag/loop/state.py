@@ -82,6 +82,9 @@ class LoopState:
         Waypoints skipped, goals re-centred, re-plans so far.
     outcome : Outcome or None
         Set by the phase that ended the run.
+    planned_clearance : float
+        How far the outline lies inside the plan's ``x†``, m: the gate opens at
+        ``gate.fraction`` of it (set by :meth:`new_plan`).
     """
 
     config: LoopConfig
@@ -110,7 +113,7 @@ class LoopState:
     n_centred: int = 0
     n_replans: int = 0
     outcome: Outcome | None = None  # set by a terminal phase
-    _planned_clearance: float = math.inf
+    planned_clearance: float = field(default=math.inf, init=False)
 
     @classmethod
     def start(
@@ -128,7 +131,7 @@ class LoopState:
         self.encircles = False
         self.lift = 0.0
         self.centred = None
-        self._planned_clearance = polygon_distance(
+        self.planned_clearance = polygon_distance(
             self.bottom[:, :2], plan.pre_bagging[-1][:, :2], check=False
         )
 
@@ -178,7 +181,7 @@ class LoopState:
             return False
         if self.encircles:
             return True  # once open, the gate shuts only when a vertex is out
-        return polygon_distance(v, ring, check=False) >= gate.fraction * self._planned_clearance
+        return polygon_distance(v, ring, check=False) >= gate.fraction * self.planned_clearance
 
     def _set_path(self, x: FloatArray) -> FloatArray:
         plan = self.plan
