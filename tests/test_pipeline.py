@@ -338,14 +338,14 @@ def test_controller_refuses_bad_data() -> None:
     x = circle(0.1, 0.3)
     with pytest.raises(ControlFault, match=r"Jacobian has shape \(95, 12\)"):
         bc.set_jacobian(np.zeros((95, 12)))
-    with pytest.raises(ControlFault, match=r"Jacobian .*non-finite"):
+    with pytest.raises(ControlFault, match=r"Jacobian holds NaN or infinite"):
         bc.set_jacobian(np.full((96, 12), np.nan))
     with pytest.raises(ControlFault, match="no Jacobian"):
         bc.step(x, np.zeros(12), estimated=True)
     bc.set_jacobian(np.ones((96, 12)))
     with pytest.raises(ControlFault, match="poses"):
         bc.step(x, np.zeros(11), estimated=True)
-    with pytest.raises(ControlFault, match=r"rim estimate .*non-finite"):
+    with pytest.raises(ControlFault, match=r"rim estimate holds NaN or infinite"):
         bc.step(np.full((32, 3), np.nan), np.zeros(12), estimated=True)
     with pytest.raises(ControlFault, match=r"shape \(31, 3\)"):
         bc.step(np.zeros((31, 3)), np.zeros(12), estimated=True)
@@ -718,7 +718,7 @@ def test_offer_jacobian_takes_a_probe_only_if_it_explains_the_recent_motions() -
     np.testing.assert_array_equal(bc.jacobian.J, bad)
     with pytest.raises(ControlFault, match="shape"):
         bc.offer_jacobian(np.zeros((95, 12)))
-    with pytest.raises(ControlFault, match="non-finite"):
+    with pytest.raises(ControlFault, match="NaN or infinite"):
         bc.offer_jacobian(np.full((96, 12), np.nan))
     fresh = BaggingController(TASK)
     with pytest.raises(ControlFault, match="no current"):
