@@ -227,8 +227,10 @@ def judge_bagging(
             f"a vertex of the object's bottom outline is {-s * 1e3:.1f} mm outside the rim"
         )
     else:
+        # enough digits that "by only" never reads as the margin itself
+        digits = 1 if round(s * 1e3, 1) < round(margin * 1e3, 1) else 2
         enclose_msg = (
-            f"the rim encloses the object's bottom outline by only {s * 1e3:.1f} mm "
+            f"the rim encloses the object's bottom outline by only {s * 1e3:.{digits}f} mm "
             f"(needs {margin * 1e3:.1f} mm)"
         )
     clearance = float(np.min(x[:, 2]) - np.min(v[:, 2]))
