@@ -6,7 +6,9 @@ range (the paper's bag has a green rim), deprojected through the pinhole intrins
 mapped to the world by ``T_world_camera``.  :func:`voxel_downsample` reduces a dense cloud
 to count-weighted voxel centroids, which :func:`soibag.spr_gmm.spr_register` accepts as
 point weights.  :func:`node_visibility` tells, from the depth image, which keypoints are
-hidden behind something (the visibility prior of the tracker).
+hidden behind something (the visibility prior of the tracker).  :func:`fuse_clouds`
+merges the clouds of several cameras into one, each stretch of rim counted once however
+many cameras see it.
 
 All of it is plain numpy, sized for one 640×480 frame per control period.  The colour
 test works in blocks with reused buffers; with glibc, much of the rest of a frame's cost is
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,9 +36,11 @@ from soibag._validate import (
 from soibag.hardware.protocols import RGBDFrame
 
 __all__ = [
+    "DEFAULT_FUSION_VOXEL",
     "DEFAULT_HSV_HIGH",
     "DEFAULT_HSV_LOW",
     "DEFAULT_TUBE_RADIUS",
+    "fuse_clouds",
     "hsv_mask",
     "node_visibility",
     "rim_cloud",
@@ -58,6 +63,10 @@ DEFAULT_HSV_HIGH: tuple[float, float, float] = (160.0, 1.0, 1.0)
 #: :class:`~soibag.sim.camera.SimDepthCamera` (``tube_radius``) and as the contact margin
 #: of :class:`~soibag.sim.rim.BagRimSim`.  Measure your bag's rim and pass its own.
 DEFAULT_TUBE_RADIUS: float = 0.004
+#: Default voxel edge of :func:`fuse_clouds`, m: 5 mm, the default
+#: :attr:`soibag.spr_gmm.SPRConfig.voxel` of the tracker, so that the tracker's own voxel
+#: grid (anchored at the origin, like this one) finds one fused point in each voxel.
+DEFAULT_FUSION_VOXEL: float = 0.005
 
 
 def _check_hsv(bound: ArrayLike, name: str) -> tuple[float, float, float]:
@@ -493,6 +502,74 @@ def voxel_downsample(
             cent, counts = cent[keep], counts[keep]
     cent /= counts[:, None]
     return cent, counts
+
+
+def fuse_clouds(clouds: Sequence[ArrayLike], *, voxel: float = DEFAULT_FUSION_VOXEL) -> FloatArray:
+    """One rim cloud from several cameras' clouds: concatenate, then one point per voxel.
+
+    The clouds (each already in the world frame, e.g. :func:`rim_cloud` of each camera's
+    frame) are concatenated and reduced by :func:`voxel_downsample` to the centroid of
+    the points in each occupied cubic voxel of edge ``voxel`` (the grid anchored at the
+    origin).  The counts are dropped: every occupied voxel becomes exactly one point.
+
+    Parameters
+    ----------
+    clouds : sequence of array_like, each of shape (N_i, 3)
+        World points, metres, finite; a cloud may be empty (``(0, 3)``: a camera that
+        does not see the rim this frame).  At least one cloud.
+    voxel : float, optional
+        Voxel edge, metres, positive (default :data:`DEFAULT_FUSION_VOXEL`, 5 mm).
+
+    Returns
+    -------
+    ndarray, shape (K, 3)
+        One point per occupied voxel, metres (the centroid of all the cameras' points in
+        it), ordered by voxel; ``(0, 3)`` when every cloud is empty.
+
+    Raises
+    ------
+    TypeError
+        ``clouds`` is a single array rather than a sequence of clouds.
+    ValueError
+        No clouds; a cloud of the wrong shape or with NaN/inf (the message names it:
+        ``clouds[i]``); a voxel that is not positive or too small for the points' extent.
+
+    Notes
+    -----
+    *Why one point per voxel.*  Plain concatenation would weigh each stretch of rim by
+    how many cameras see it (and by how many pixels each gives it): where two views
+    overlap, the registration (eq10, whose sum runs over points) would be pulled twice as
+    hard as where one camera sees the rim alone, and the tracked nodes would bunch on the
+    overlap.  Reduced to voxel occupancy, every 5 mm of rim seen by any camera counts
+    once, so the cloud weighs the rim by its length, which is what an equal-arc ring of
+    keypoints fits.  Where the cameras disagree (calibration error, depth noise), a voxel's
+    point is the mean of all their points in it.
+
+    With the default voxel equal to the tracker's (:attr:`soibag.spr_gmm.SPRConfig.voxel`),
+    the tracker's own downsampling keeps these points as they are, each with weight 1.
+    For a single camera this differs from passing its :func:`rim_cloud` straight to the
+    tracker, whose voxel counts then weigh the rim by pixel count (near parts of the rim
+    more than far ones); :func:`~soibag.loop.run.run_bagging` does that with one camera
+    and fuses only with several.
+    """
+    given: object = clouds
+    if isinstance(given, np.ndarray):
+        raise TypeError(
+            "clouds must be a sequence of (N, 3) clouds (one per camera), got a single "
+            f"array of shape {given.shape}; wrap one cloud in a list"
+        )
+    if not isinstance(given, Sequence) or isinstance(given, str | bytes):
+        raise TypeError(f"clouds must be a sequence of (N, 3) clouds, got {type(given).__name__}")
+    if len(clouds) == 0:
+        raise ValueError("clouds must hold at least one cloud, got an empty sequence")
+    voxel = check_positive(voxel, "voxel")
+    warn_length_scale(voxel, "voxel", low=1e-4, high=0.1)
+    parts = [check_array(c, f"clouds[{i}]", shape=(None, 3)) for i, c in enumerate(clouds)]
+    pts = [c for c in parts if c.shape[0]]
+    if not pts:
+        return np.zeros((0, 3))
+    cent, _ = voxel_downsample(pts[0] if len(pts) == 1 else np.concatenate(pts), voxel, check=False)
+    return cent
 
 
 def node_visibility(

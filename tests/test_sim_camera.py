@@ -748,3 +748,48 @@ def test_static_rim_occluder_hides_the_rim() -> None:
         StaticRim(curve.nodes(50), poses=np.zeros(6))
     with pytest.raises(ValueError, match="x"):
         StaticRim(np.full((5, 3), np.nan))
+
+
+def test_side_camera_pose_by_hand() -> None:
+    from soibag.sim.camera import look_at, side_camera_pose
+
+    target = np.array([0.02, -0.01, 0.25])
+    # azimuth 0, elevation 30 deg, 0.7 m: the eye at target + 0.7 (cos 30, 0, sin 30)
+    T = side_camera_pose(target, azimuth=0.0, elevation=np.pi / 6, distance=0.7)
+    eye = target + 0.7 * np.array([np.sqrt(3) / 2, 0.0, 0.5])
+    np.testing.assert_allclose(T[:3, 3], eye, atol=1e-12)
+    R = T[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    # the optical axis points from the eye to the target; image x is horizontal (+y, to
+    # the right of a camera looking along -x), image "down" points downwards in the world
+    np.testing.assert_allclose(R[:, 2], [-np.sqrt(3) / 2, 0.0, -0.5], atol=1e-12)
+    np.testing.assert_allclose(R[:, 0], [0.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(R[:, 1], [0.5, 0.0, -np.sqrt(3) / 2], atol=1e-12)
+    # azimuth turns the eye about +z around the target; the distance is kept
+    T2 = side_camera_pose(target, azimuth=np.pi / 2, elevation=-0.2, distance=0.5)
+    np.testing.assert_allclose(
+        T2[:3, 3], target + 0.5 * np.array([0.0, np.cos(0.2), -np.sin(0.2)]), atol=1e-12
+    )
+    np.testing.assert_allclose(T2, look_at(T2[:3, 3], target), atol=1e-12)
+    # the defaults: diagonal, 15 deg up, 0.7 m away; the target projects to the image centre
+    T3 = side_camera_pose(target)
+    d = T3[:3, 3] - target
+    assert np.linalg.norm(d) == pytest.approx(0.7)
+    assert np.degrees(np.arcsin(d[2] / 0.7)) == pytest.approx(15.0)
+    assert np.degrees(np.arctan2(d[1], d[0])) == pytest.approx(45.0)
+    cam = SimDepthCamera(StandIn(circle(0.1, 0.25)), T_world_camera=T3)
+    uv, z = cam.project(target[None])
+    np.testing.assert_allclose(uv[0], [319.5, 239.5], atol=1e-9)
+    assert z[0] == pytest.approx(0.7)
+    for bad in (np.pi / 2, -np.pi / 2, 2.0):
+        with pytest.raises(ValueError, match="elevation"):
+            side_camera_pose(target, elevation=bad)
+    with pytest.raises(ValueError, match="distance"):
+        side_camera_pose(target, distance=0.0)
+    with pytest.raises(ValueError, match="azimuth"):
+        side_camera_pose(target, azimuth=np.nan)
+    with pytest.raises(ValueError, match="target"):
+        side_camera_pose([0.0, 0.0])
+    with pytest.raises(TypeError, match="elevation"):
+        side_camera_pose(target, elevation="up")  # type: ignore[arg-type]

@@ -1,6 +1,8 @@
-"""The closed loop over any arm and camera: :func:`run_bagging` (paper Sec. IV-D).
+"""The closed loop over any arm and camera(s): :func:`run_bagging` (paper Sec. IV-D).
 
-It uses only ``arm.poses()``, ``arm.step(u)``, ``arm.stop()`` and ``camera.capture()``.
+It uses only ``arm.poses()``, ``arm.step(u)``, ``arm.stop()`` and ``camera.capture()``
+(of each camera, when there are several: their rim clouds are fused by
+:func:`soibag.perception.fuse_clouds` before tracking).
 Faults (a lost track, NaN in an estimate, a Jacobian, target or command of the wrong
 shape, an arm or camera that raises, a camera that stops delivering frames, a plan that
 fails) stop the arms and end the run with ``success=False`` and the reason: no command
@@ -13,11 +15,12 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from soibag._validate import check_int
 from soibag.broyden import probe_jacobian
@@ -36,14 +39,20 @@ from soibag.loop.record import (
     plan_to_dict,
 )
 from soibag.loop.task import BaggingTask
-from soibag.perception import rim_cloud
+from soibag.perception import DEFAULT_FUSION_VOXEL, fuse_clouds, rim_cloud
 from soibag.planning import SOIPlan
 
-__all__ = ["FrameReader", "run_bagging"]
+__all__ = ["SAME_POSE_ROTATION", "SAME_POSE_TRANSLATION", "FrameReader", "run_bagging"]
 
 FloatArray = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
+
+#: Two cameras whose first frames' ``T_world_camera`` are less than this far apart, m ...
+SAME_POSE_TRANSLATION: float = 1e-3
+#: ... and less than this rotation angle apart, rad (both), are refused by
+#: :func:`run_bagging` as the same view twice (a duplicated calibration, say).
+SAME_POSE_ROTATION: float = 1e-2
 
 
 class FrameReader:
@@ -55,11 +64,14 @@ class FrameReader:
         The camera.
     patience : int
         Reads without a new stamp before the camera counts as stopped.
+    name : str, optional
+        What the fault messages call the camera (``"camera[1]"`` among several).
     """
 
-    def __init__(self, camera: DepthCamera, patience: int) -> None:
+    def __init__(self, camera: DepthCamera, patience: int, *, name: str = "the camera") -> None:
         self.camera = camera
         self.patience = check_int(patience, "patience", minimum=0)
+        self.name = str(name)
         self.last_stamp = -math.inf
 
     def capture(self) -> RGBDFrame:
@@ -74,14 +86,100 @@ class FrameReader:
         for _ in range(self.patience + 1):
             frame = self.camera.capture()
             if not isinstance(frame, RGBDFrame):
-                raise ControlFault(f"the camera returned {type(frame).__name__}, not an RGBDFrame")
+                raise ControlFault(f"{self.name} returned {type(frame).__name__}, not an RGBDFrame")
             stamp = float(frame.stamp)
             if stamp > self.last_stamp:
                 self.last_stamp = stamp
                 return frame
         raise ControlFault(
-            f"the camera stopped delivering frames ({self.patience + 1} reads without a new one)"
+            f"{self.name} stopped delivering frames ({self.patience + 1} reads without a new one)"
         )
+
+
+class _SamePose(ValueError):
+    """Two cameras see from the same pose (refused: raised out of :func:`run_bagging`)."""
+
+
+def _cameras(camera: object) -> tuple[DepthCamera, ...]:
+    """``run_bagging``'s ``camera`` argument as a non-empty tuple of distinct cameras."""
+    if callable(getattr(camera, "capture", None)):
+        return (camera,)  # type: ignore[return-value]
+    if not isinstance(camera, Sequence) or isinstance(camera, str | bytes):
+        raise TypeError(
+            "camera must have a callable capture() (a DepthCamera) or be a sequence of "
+            f"DepthCameras, got {type(camera).__name__}"
+        )
+    if len(camera) == 0:
+        raise ValueError("camera is an empty sequence: pass at least one DepthCamera")
+    cams = tuple(camera)
+    for i, c in enumerate(cams):
+        if not callable(getattr(c, "capture", None)):
+            raise TypeError(
+                f"camera[{i}] must have a callable capture() (a DepthCamera), "
+                f"got {type(c).__name__}"
+            )
+        for j in range(i):
+            if cams[j] is c:
+                raise ValueError(
+                    f"camera[{j}] and camera[{i}] are the same object: each camera of the "
+                    "sequence must be a distinct DepthCamera"
+                )
+    return cams
+
+
+def _check_distinct_poses(frames: Sequence[RGBDFrame]) -> None:
+    """Refuse two first frames whose ``T_world_camera`` agree within the tolerances."""
+    for i in range(len(frames)):
+        Ti = frames[i].T_world_camera
+        for j in range(i):
+            Tj = frames[j].T_world_camera
+            dp = float(np.linalg.norm(Ti[:3, 3] - Tj[:3, 3]))
+            angle = float(Rotation.from_matrix(Tj[:3, :3].T @ Ti[:3, :3]).magnitude())
+            if dp < SAME_POSE_TRANSLATION and angle < SAME_POSE_ROTATION:
+                raise _SamePose(
+                    f"camera[{j}] and camera[{i}] have the same pose (their first frames' "
+                    f"T_world_camera are {dp * 1e3:.3g} mm and {math.degrees(angle):.3g} deg "
+                    f"apart, within {SAME_POSE_TRANSLATION * 1e3:g} mm and "
+                    f"{math.degrees(SAME_POSE_ROTATION):.3g} deg): the same view twice"
+                )
+
+
+class _Rig:
+    """The run's cameras: each read through its own :class:`FrameReader`, clouds fused."""
+
+    def __init__(self, cameras: Sequence[DepthCamera], patience: int, depth_offset: float,
+                 voxel: float) -> None:  # fmt: skip
+        many = len(cameras) > 1
+        self.readers = [
+            FrameReader(c, patience, name=f"camera[{i}]" if many else "the camera")
+            for i, c in enumerate(cameras)
+        ]
+        self.depth_offset = depth_offset
+        self.voxel = voxel
+        self.poses: list[FloatArray] | None = None  # the first frames' T_world_camera
+
+    def capture(self) -> list[RGBDFrame]:
+        """One new frame of every camera (the first time: their poses checked)."""
+        if len(self.readers) == 1:
+            frames = [self.readers[0].capture()]
+        else:
+            frames = []
+            for rd in self.readers:
+                try:
+                    frames.append(rd.capture())
+                except ControlFault:
+                    raise
+                except Exception as exc:  # name the camera that failed
+                    raise ControlFault(f"{rd.name}: {type(exc).__name__}: {exc}") from exc
+        if self.poses is None:
+            _check_distinct_poses(frames)
+            self.poses = [f.T_world_camera.copy() for f in frames]
+        return frames
+
+    def cloud(self, frames: Sequence[RGBDFrame]) -> FloatArray:
+        """The world-frame rim cloud (N, 3), m: one camera's as it is, several fused."""
+        clouds = [rim_cloud(f, depth_offset=self.depth_offset) for f in frames]
+        return clouds[0] if len(clouds) == 1 else fuse_clouds(clouds, voxel=self.voxel)
 
 
 def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
@@ -92,7 +190,7 @@ def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
 
 def run_bagging(
     arm: DualArm,
-    camera: DepthCamera,
+    camera: DepthCamera | Sequence[DepthCamera],
     task: BaggingTask,
     *,
     controller: str | ShapeController = "mpc",
@@ -103,7 +201,7 @@ def run_bagging(
     controller_options: Mapping[str, Any] | None = None,
     on_step: Callable[[int, FloatArray], None] | None = None,
 ) -> BaggingReport:
-    """Bag ``task.obj`` with two arms and a depth camera: the closed loop of Sec. IV-D.
+    """Bag ``task.obj`` with two arms and depth camera(s): the closed loop of Sec. IV-D.
 
     First frame: track the rim, compute the bagging SOI, probe the Jacobian (each of the
     12 DoF in turn, the arms returned to their start), plan ``G`` (for our supervisor).
@@ -116,9 +214,10 @@ def run_bagging(
     ----------
     arm : DualArm
         Anything with ``poses() -> (12,)``, ``step(u)`` and ``stop()``.
-    camera : DepthCamera
+    camera : DepthCamera or sequence of DepthCamera
         Anything with ``capture() -> RGBDFrame`` seeing the rim (green, as ``rim_cloud``
-        segments it).
+        segments it), or several of them, each with its own ``T_world_camera`` (see
+        Notes).
     task : BaggingTask
         The object and the bag.
     controller : str or ShapeController, optional
@@ -146,7 +245,31 @@ def run_bagging(
     Raises
     ------
     TypeError, ValueError
-        Bad arguments (checked before anything moves).
+        Bad arguments (checked before anything moves): among them an empty sequence of
+        cameras, an element without a callable ``capture()``, the same camera object
+        twice, or two cameras whose first frames have the same pose (the arms are
+        stopped and nothing is recorded).
+
+    Notes
+    -----
+    *Several cameras.*  Each period every camera is read in turn, each through its own
+    stale-stamp check (:class:`FrameReader`; a camera that stops delivering new frames is
+    a fault that names it, ``camera[i]``, as is one that raises), each frame is turned into
+    a world-frame cloud by :func:`~soibag.perception.rim_cloud` with its own
+    ``T_world_camera``, and the clouds are fused by :func:`~soibag.perception.fuse_clouds`
+    (one point per occupied voxel, so the rim parts two cameras both see do not count
+    twice) with the tracker's voxel (:attr:`soibag.spr_gmm.SPRConfig.voxel`, or
+    :data:`~soibag.perception.DEFAULT_FUSION_VOXEL` when the tracker has none).  One
+    camera's cloud goes to the tracker unfused, as before.  The ``capture`` stage timing
+    covers all the cameras' reads, ``perception`` all their clouds and the fusion; the
+    ``start`` record holds ``n_cameras`` and the first frames' ``camera_poses``.
+
+    Two cameras are refused as the same view twice when their first frames'
+    ``T_world_camera`` lie within :data:`SAME_POSE_TRANSLATION` (1 mm) *and*
+    :data:`SAME_POSE_ROTATION` (0.01 rad) of each other; the poses are checked on the
+    first frames (before the Jacobian probe moves the arms), not on every frame, so a
+    camera on a moving mount may later pass another.  Distinct objects are required
+    before any frame is read.
     """
     t_run = time.perf_counter()
     if not isinstance(task, BaggingTask):
@@ -157,13 +280,14 @@ def run_bagging(
     for name in ("poses", "step", "stop"):
         if not callable(getattr(arm, name, None)):
             raise TypeError(f"arm must have a callable {name}() (a DualArm)")
-    if not callable(getattr(camera, "capture", None)):
-        raise TypeError("camera must have a callable capture() (a DepthCamera)")
+    cameras = _cameras(camera)
     bc = BaggingController(
         task, controller=controller, config=config, controller_options=controller_options, rng=rng
     )
     cfg = bc.config
-    frames = FrameReader(camera, cfg.perception.stale_frames)
+    voxel = cfg.tracker_config.voxel
+    rig = _Rig(cameras, cfg.perception.stale_frames, cfg.perception.depth_offset,
+               DEFAULT_FUSION_VOXEL if voxel is None else voxel)  # fmt: skip
     header: dict[str, Any] = {
         "type": "start",
         "object": task.obj.name,
@@ -177,6 +301,7 @@ def run_bagging(
         "max_stretch": cfg.judge.max_stretch,
         "enclose_margin": cfg.judge.enclose_margin,
         "max_steps": max_steps,
+        "n_cameras": len(cameras),
     }
     steps: list[dict[str, Any]] = []
     final: dict[str, Any] | None = None
@@ -189,7 +314,7 @@ def run_bagging(
             recorder.write(record)
 
     def observe_now() -> FloatArray:
-        return bc.observe(rim_cloud(frames.capture(), depth_offset=cfg.perception.depth_offset))
+        return bc.observe(rig.cloud(rig.capture()))
 
     def measures(x: FloatArray) -> dict[str, float]:
         return {"penetration": rim_penetration(x, task.obj),
@@ -200,7 +325,8 @@ def run_bagging(
         x0 = observe_now()
         setup["first_frame"] = time.perf_counter() - t0
         m0 = measures(x0)
-        header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"])
+        header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"],
+                      camera_poses=rig.poses)  # fmt: skip
         header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
         emit(header)
         t0 = time.perf_counter()
@@ -218,9 +344,9 @@ def run_bagging(
                 plan = bc.plan_result
                 emit({"type": "plan", "plan": plan_to_dict(plan)})
             tc = time.perf_counter()
-            frame = frames.capture()
+            frames = rig.capture()
             tp = time.perf_counter()
-            cloud = rim_cloud(frame, depth_offset=cfg.perception.depth_offset)
+            cloud = rig.cloud(frames)
             tt = time.perf_counter()
             r = np.asarray(arm.poses(), dtype=np.float64)
             u = bc.step(cloud, r)
@@ -258,6 +384,8 @@ def run_bagging(
                 on_step(k, u)
     except ControlFault as exc:
         fault = exc
+    except _SamePose:
+        raise  # bad arguments, found on the first frames: refused (the arms are stopped)
     except Exception as exc:  # a robot loop stops the arms on any failure
         fault = ControlFault(f"{type(exc).__name__}: {exc}")
     finally:

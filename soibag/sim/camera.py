@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -70,6 +71,7 @@ __all__ = [
     "SolidObject",
     "StaticRim",
     "look_at",
+    "side_camera_pose",
     "top_down_camera_pose",
 ]
 
@@ -155,6 +157,78 @@ def top_down_camera_pose(position: ArrayLike) -> FloatArray:
     """
     p = check_vector(position, "position", 3)
     return look_at(p, p - np.array([0.0, 0.0, 1.0]), up=(0.0, 1.0, 0.0))
+
+
+def side_camera_pose(
+    target: ArrayLike,
+    *,
+    azimuth: float = 0.25 * math.pi,
+    elevation: float = math.pi / 12.0,
+    distance: float = 0.7,
+) -> FloatArray:
+    """The pose of a camera beside the scene, looking at ``target`` from slightly above.
+
+    A :func:`look_at` preset: the optical centre is ``distance`` from ``target`` in the
+    direction ``(cos e · cos a, cos e · sin a, sin e)`` (azimuth ``a`` about the world's
+    ``+z`` from ``+x``, elevation ``e`` above the horizontal), the camera looks at
+    ``target`` and world ``+z`` appears upwards in the image.  Aimed at the rim below an
+    object, it sees the parts of the rim that the object hides from a top-down camera
+    (:func:`top_down_camera_pose`).  To render the same simulator from both, make two
+    :class:`SimDepthCamera` objects on it, each with its own ``T_world_camera`` and
+    ``rng``::
+
+        target = np.r_[obj.centroid[:2], obj.bottom_height - 0.15]  # below the object
+        top = SimDepthCamera(sim, rng=1)                               # the default pose
+        side = SimDepthCamera(sim, rng=2, T_world_camera=side_camera_pose(target))
+        run_bagging(sim, [top, side], task)
+
+    Parameters
+    ----------
+    target : array_like, shape (3,)
+        The point the camera looks at (the image centre), world frame, metres.
+    azimuth : float, optional
+        Direction of the camera from ``target`` about the world's ``+z``, radians from
+        ``+x``.  Default π/4: diagonal to :class:`~soibag.sim.rim.BagRimSim`'s grasps,
+        which lie along ``x``, so that neither gripper stands between the camera and the
+        rim (along or across the grasp line a gripper hides a strand of a narrow loop).
+    elevation : float, optional
+        Angle of the line of sight above the horizontal, radians, strictly between −π/2
+        and π/2.  Default π/12 (15°): low enough to look under the object; the higher the
+        camera, the more the grippers and the object hide (on the hard starts of
+        :func:`soibag.scenarios.bagging_start` the side view alone sees about 96 % of the
+        rim at 10°, 92 % at 15°, 88 % at 20° and 79 % at 25°).
+    distance : float, optional
+        From the optical centre to ``target``, metres, positive.  Default 0.7 m: a rim of
+        25 cm fits the default 640 × 480, 390 px image with a wide margin and stays beyond
+        the D455's 0.3 m minimum depth.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``T_world_camera``, mapping camera coordinates to world coordinates.
+
+    Raises
+    ------
+    TypeError
+        A scalar argument that is not a real number.
+    ValueError
+        A malformed or non-finite argument, a distance that is not positive, or an
+        elevation not strictly between −π/2 and π/2 (straight up or down: use
+        :func:`top_down_camera_pose`).
+    """
+    t = check_vector(target, "target", 3)
+    az = check_finite_scalar(azimuth, "azimuth")
+    el = check_finite_scalar(elevation, "elevation")
+    d = check_positive(distance, "distance")
+    warn_length_scale(d, "distance", low=0.05)
+    if not abs(el) < 0.5 * math.pi - 1e-6:
+        raise ValueError(
+            f"elevation must lie strictly between -pi/2 and pi/2 radians, got {el} (a camera "
+            "straight above or below: use top_down_camera_pose)"
+        )
+    ce = math.cos(el)
+    eye = t + d * np.array([ce * math.cos(az), ce * math.sin(az), math.sin(el)])
+    return look_at(eye, t, up=(0.0, 0.0, 1.0))
 
 
 @runtime_checkable
