@@ -13,20 +13,23 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from soibag._validate import check_int
 from soibag.broyden import probe_jacobian
 from soibag.control import ShapeController
 from soibag.errors import ControlFault
-from soibag.hardware.protocols import DepthCamera, DualArm, RGBDFrame
+from soibag.hardware.protocols import DepthCamera, DualArm
+from soibag.loop.cameras import (
+    CameraRig,
+    SamePoseError,
+    as_cameras,
+)
 from soibag.loop.config import LoopConfig
 from soibag.loop.controller import BaggingController
 from soibag.loop.judge import Outcome, rim_penetration, rim_stretch
@@ -39,147 +42,14 @@ from soibag.loop.record import (
     plan_to_dict,
 )
 from soibag.loop.task import BaggingTask
-from soibag.perception import DEFAULT_FUSION_VOXEL, fuse_clouds, rim_cloud
+from soibag.perception import DEFAULT_FUSION_VOXEL
 from soibag.planning import SOIPlan
 
-__all__ = ["SAME_POSE_ROTATION", "SAME_POSE_TRANSLATION", "FrameReader", "run_bagging"]
+__all__ = ["run_bagging"]
 
 FloatArray = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
-
-#: Two cameras whose first frames' ``T_world_camera`` are less than this far apart, m ...
-SAME_POSE_TRANSLATION: float = 1e-3
-#: ... and less than this rotation angle apart, rad (both), are refused by
-#: :func:`run_bagging` as the same view twice (a duplicated calibration, say).
-SAME_POSE_ROTATION: float = 1e-2
-
-
-class FrameReader:
-    """Camera reads: a frame whose stamp does not advance is not a new frame.
-
-    Parameters
-    ----------
-    camera : DepthCamera
-        The camera.
-    patience : int
-        Reads without a new stamp before the camera counts as stopped.
-    name : str, optional
-        What the fault messages call the camera (``"camera[1]"`` among several).
-    """
-
-    def __init__(self, camera: DepthCamera, patience: int, *, name: str = "the camera") -> None:
-        self.camera = camera
-        self.patience = check_int(patience, "patience", minimum=0)
-        self.name = str(name)
-        self.last_stamp = -math.inf
-
-    def capture(self) -> RGBDFrame:
-        """The next new frame.
-
-        Raises
-        ------
-        ControlFault
-            The camera returned something else than an ``RGBDFrame``, or no new frame in
-            ``patience + 1`` reads.
-        """
-        for _ in range(self.patience + 1):
-            frame = self.camera.capture()
-            if not isinstance(frame, RGBDFrame):
-                raise ControlFault(f"{self.name} returned {type(frame).__name__}, not an RGBDFrame")
-            stamp = float(frame.stamp)
-            if stamp > self.last_stamp:
-                self.last_stamp = stamp
-                return frame
-        raise ControlFault(
-            f"{self.name} stopped delivering frames ({self.patience + 1} reads without a new one)"
-        )
-
-
-class _SamePose(ValueError):
-    """Two cameras see from the same pose (refused: raised out of :func:`run_bagging`)."""
-
-
-def _cameras(camera: object) -> tuple[DepthCamera, ...]:
-    """``run_bagging``'s ``camera`` argument as a non-empty tuple of distinct cameras."""
-    if callable(getattr(camera, "capture", None)):
-        return (camera,)  # type: ignore[return-value]
-    if not isinstance(camera, Sequence) or isinstance(camera, str | bytes):
-        raise TypeError(
-            "camera must have a callable capture() (a DepthCamera) or be a sequence of "
-            f"DepthCameras, got {type(camera).__name__}"
-        )
-    if len(camera) == 0:
-        raise ValueError("camera is an empty sequence: pass at least one DepthCamera")
-    cams = tuple(camera)
-    for i, c in enumerate(cams):
-        if not callable(getattr(c, "capture", None)):
-            raise TypeError(
-                f"camera[{i}] must have a callable capture() (a DepthCamera), "
-                f"got {type(c).__name__}"
-            )
-        for j in range(i):
-            if cams[j] is c:
-                raise ValueError(
-                    f"camera[{j}] and camera[{i}] are the same object: each camera of the "
-                    "sequence must be a distinct DepthCamera"
-                )
-    return cams
-
-
-def _check_distinct_poses(frames: Sequence[RGBDFrame]) -> None:
-    """Refuse two first frames whose ``T_world_camera`` agree within the tolerances."""
-    for i in range(len(frames)):
-        Ti = frames[i].T_world_camera
-        for j in range(i):
-            Tj = frames[j].T_world_camera
-            dp = float(np.linalg.norm(Ti[:3, 3] - Tj[:3, 3]))
-            angle = float(Rotation.from_matrix(Tj[:3, :3].T @ Ti[:3, :3]).magnitude())
-            if dp < SAME_POSE_TRANSLATION and angle < SAME_POSE_ROTATION:
-                raise _SamePose(
-                    f"camera[{j}] and camera[{i}] have the same pose (their first frames' "
-                    f"T_world_camera are {dp * 1e3:.3g} mm and {math.degrees(angle):.3g} deg "
-                    f"apart, within {SAME_POSE_TRANSLATION * 1e3:g} mm and "
-                    f"{math.degrees(SAME_POSE_ROTATION):.3g} deg): the same view twice"
-                )
-
-
-class _Rig:
-    """The run's cameras: each read through its own :class:`FrameReader`, clouds fused."""
-
-    def __init__(self, cameras: Sequence[DepthCamera], patience: int, depth_offset: float,
-                 voxel: float) -> None:  # fmt: skip
-        many = len(cameras) > 1
-        self.readers = [
-            FrameReader(c, patience, name=f"camera[{i}]" if many else "the camera")
-            for i, c in enumerate(cameras)
-        ]
-        self.depth_offset = depth_offset
-        self.voxel = voxel
-        self.poses: list[FloatArray] | None = None  # the first frames' T_world_camera
-
-    def capture(self) -> list[RGBDFrame]:
-        """One new frame of every camera (the first time: their poses checked)."""
-        if len(self.readers) == 1:
-            frames = [self.readers[0].capture()]
-        else:
-            frames = []
-            for rd in self.readers:
-                try:
-                    frames.append(rd.capture())
-                except ControlFault:
-                    raise
-                except Exception as exc:  # name the camera that failed
-                    raise ControlFault(f"{rd.name}: {type(exc).__name__}: {exc}") from exc
-        if self.poses is None:
-            _check_distinct_poses(frames)
-            self.poses = [f.T_world_camera.copy() for f in frames]
-        return frames
-
-    def cloud(self, frames: Sequence[RGBDFrame]) -> FloatArray:
-        """The world-frame rim cloud (N, 3), m: one camera's as it is, several fused."""
-        clouds = [rim_cloud(f, depth_offset=self.depth_offset) for f in frames]
-        return clouds[0] if len(clouds) == 1 else fuse_clouds(clouds, voxel=self.voxel)
 
 
 def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
@@ -280,13 +150,13 @@ def run_bagging(
     for name in ("poses", "step", "stop"):
         if not callable(getattr(arm, name, None)):
             raise TypeError(f"arm must have a callable {name}() (a DualArm)")
-    cameras = _cameras(camera)
+    cameras = as_cameras(camera)
     bc = BaggingController(
         task, controller=controller, config=config, controller_options=controller_options, rng=rng
     )
     cfg = bc.config
     voxel = cfg.tracker_config.voxel
-    rig = _Rig(cameras, cfg.perception.stale_frames, cfg.perception.depth_offset,
+    rig = CameraRig(cameras, cfg.perception.stale_frames, cfg.perception.depth_offset,
                DEFAULT_FUSION_VOXEL if voxel is None else voxel)  # fmt: skip
     header: dict[str, Any] = {
         "type": "start",
@@ -384,7 +254,7 @@ def run_bagging(
                 on_step(k, u)
     except ControlFault as exc:
         fault = exc
-    except _SamePose:
+    except SamePoseError:
         raise  # bad arguments, found on the first frames: refused (the arms are stopped)
     except Exception as exc:  # a robot loop stops the arms on any failure
         fault = ControlFault(f"{type(exc).__name__}: {exc}")
