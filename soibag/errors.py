@@ -45,11 +45,11 @@ class ControlFault(SoibagError, RuntimeError):
     ----------
     reason : str
         What went wrong, for the report.
-    kind : {"fault", "lost_track", "plan_failed"}, optional
+    kind : {"fault", "lost_track", "poor_view", "plan_failed"}, optional
         The run's outcome this fault makes (:class:`soibag.loop.Outcome`'s value).
     """
 
-    KINDS = ("fault", "lost_track", "plan_failed")
+    KINDS = ("fault", "lost_track", "poor_view", "plan_failed")
 
     def __init__(self, reason: str, *, kind: str = "fault") -> None:
         super().__init__(reason)

@@ -43,6 +43,15 @@ rotation about its own axis when the ring is not circular.
 :class:`SPRTracker` runs this every frame, warm-started from the previous estimate, keeps
 node identity and orientation, and reinitialises (flagged) when tracking is lost.
 
+**The first frame.**  The first ring comes from the cloud alone: :func:`init_ring` orders
+the visible points by polar angle, so a hidden arc becomes a chord.  With the rim's
+perimeter known, :func:`complete_ring` instead fits a closed curve of that length to the
+visible arcs (a planar ellipse, or the saddle of a rim hanging from two grasps;
+:func:`soibag.stable_projection.fit_ellipse_arcs`) and samples it, and the tracker starts
+SPR from that; a view showing too little of the rim (:func:`visible_fraction` below
+:data:`START_MIN_VISIBLE`), or one the curve does not fit, is refused with a reason that
+names the view.  Every :class:`SPRResult` reports the share of the rim the frame shows.
+
 One implementation, on numpy/scipy: a registration builds the template's fixed operators
 once (coherence kernel, LLE weights, Catmull–Rom curve maps; the hidden-node completion's
 are cached per hidden set) and its EM iterations reuse the buffers it allocates.
@@ -73,8 +82,25 @@ from soibag._validate import (
 from soibag.frames import align_ring, plane_frame, resample_ring, rotvec_rows
 from soibag.geometry import spacing_cv
 from soibag.perception import voxel_downsample
+from soibag.stable_projection import ARC_FIT_SCALE, ArcFit, fit_ellipse_arcs
 
-__all__ = ["SPRConfig", "SPRResult", "SPRTracker", "init_ring", "spr_register"]
+__all__ = [
+    "START_MAX_RESIDUAL",
+    "START_MAX_UNCERTAINTY",
+    "START_MIN_INLIERS",
+    "START_MIN_VISIBLE",
+    "VISIBLE_MIN_SHARE",
+    "VISIBLE_RADIUS",
+    "VISIBLE_RESOLUTION",
+    "RingCompletion",
+    "SPRConfig",
+    "SPRResult",
+    "SPRTracker",
+    "complete_ring",
+    "init_ring",
+    "spr_register",
+    "visible_fraction",
+]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -218,13 +244,21 @@ class SPRResult:
         Points used by the EM (after voxel downsampling).
     spacing_cv : float
         Coefficient of variation of the ring's edge lengths.
+    visible_fraction : float
+        Share of the estimated rim's length that this frame's cloud shows
+        (:func:`visible_fraction`: pieces of the ring, about 1 cm long, with a cloud point
+        within :data:`VISIBLE_RADIUS` = 2 cm nearest to them), in ``[0, 1]``.  A lost frame
+        reports it for the last estimate (0 before any estimate; for a view refused at the
+        start, the share of the completed rim, :func:`complete_ring`).
     lost : bool
         (Tracker) this frame could not be tracked; ``nodes`` is the last estimate.
     reinitialised : bool
         (Tracker) the ring was rebuilt from this frame's cloud by :func:`init_ring`.
     reason : str
         (Tracker) why a frame is ``lost`` — too few points, a σ blow-up, too few nodes
-        with data, a failed reinitialisation — and empty otherwise.
+        with data, a failed reinitialisation, or a view too poor to start from (then the
+        reason begins "the first frame shows 31 % of the rim" or "this frame shows ...",
+        or names the fit that failed, see :func:`complete_ring`) — and empty otherwise.
     """
 
     nodes: FloatArray
@@ -236,6 +270,7 @@ class SPRResult:
     inlier_fraction: float
     n_points: int
     spacing_cv: float
+    visible_fraction: float
     lost: bool = False
     reinitialised: bool = False
     reason: str = ""
@@ -881,6 +916,7 @@ def _register(
         inlier_fraction=min(1.0, n_p / mass) if mass > 0.0 else 0.0,
         n_points=n_pts,
         spacing_cv=spacing_cv(out, check=False),
+        visible_fraction=_visible_fraction(out, x, cw, VISIBLE_RADIUS, VISIBLE_RESOLUTION),
     )
 
 
@@ -960,6 +996,344 @@ def init_ring(cloud: ArrayLike, n_nodes: int) -> FloatArray:
     return out
 
 
+# --------------------------------------------------------------- visibility, completion
+#: A cloud point within this distance of a ring counts as seeing it, m
+#: (:func:`visible_fraction`): about four times the rendered rim's radius plus depth noise,
+#: and well inside the spacing of the rim's two sides.
+VISIBLE_RADIUS = 0.02
+#: Length of the pieces :func:`visible_fraction` cuts a ring into, m.
+VISIBLE_RESOLUTION = 0.01
+#: A piece is seen when it holds at least this share of the point weight of the piece the
+#: median point falls in (:func:`visible_fraction`).
+VISIBLE_MIN_SHARE = 0.25
+#: Least visible fraction of the rim a frame must show to start tracking from it
+#: (:func:`complete_ring`, :class:`SPRTracker` with a known perimeter).
+START_MIN_VISIBLE = 0.35
+#: Largest RMS distance of the rim points from the completed rim to start from them, m.
+START_MAX_RESIDUAL = 0.01
+#: Least share of the rim points within ``3·ARC_FIT_SCALE`` of the completed rim.
+START_MIN_INLIERS = 0.5
+#: Largest statistical uncertainty of the completed rim (:class:`ArcFit`) to start, m.
+START_MAX_UNCERTAINTY = 0.01
+
+
+def _visible_fraction(
+    ring: FloatArray,
+    pts: FloatArray,
+    wts: FloatArray | None,
+    radius: float,
+    resolution: float,
+) -> float:
+    """:func:`visible_fraction` on trusted arrays (any number of points, 0 included)."""
+    if pts.shape[0] == 0 or ring.shape[0] < 2:
+        return 0.0
+    length = float(_edge_lengths(ring).sum())
+    if not length > 0.0:
+        return 0.0
+    k = max(3, math.ceil(length / resolution))
+    samples = resample_ring(ring, k)
+    mass = np.zeros(k)
+    r2 = radius * radius
+    for s0 in range(0, pts.shape[0], 8192):  # (chunk, k) blocks
+        blk = pts[s0 : s0 + 8192]
+        j = _nearest(blk, samples)
+        diff = blk - samples[j]
+        near = np.einsum("ij,ij->i", diff, diff) <= r2
+        w = np.ones(blk.shape[0]) if wts is None else wts[s0 : s0 + 8192]
+        np.add.at(mass, j[near], w[near])
+    filled = np.sort(mass[mass > 0.0])
+    if filled.size == 0:
+        return 0.0
+    # the typical piece: the one the median point falls in (a weighted median, which
+    # clutter, scattered thinly over many pieces, hardly moves); a piece is seen with a
+    # share of that, so a stray point near a hidden arc does not make it seen
+    cum = np.cumsum(filled)
+    typical = float(filled[min(int(np.searchsorted(cum, 0.5 * cum[-1])), filled.size - 1)])
+    return float(np.count_nonzero(mass >= VISIBLE_MIN_SHARE * typical)) / k
+
+
+def visible_fraction(
+    ring: ArrayLike,
+    cloud: ArrayLike,
+    *,
+    weights: ArrayLike | None = None,
+    radius: float = VISIBLE_RADIUS,
+    resolution: float = VISIBLE_RESOLUTION,
+) -> float:
+    """Share of a closed ring's length that a cloud shows.
+
+    The ring (a closed polyline) is cut into ``K = max(3, ⌈L / resolution⌉)`` pieces of
+    equal length, each represented by its point of :func:`soibag.frames.resample_ring`.
+    Each cloud point within ``radius`` of its nearest such point adds its weight to that
+    piece, and a piece is *seen* when it holds at least :data:`VISIBLE_MIN_SHARE` (1/4)
+    of what the typical piece holds (the piece the median point falls in: a weighted
+    median, which clutter scattered thinly over many pieces hardly moves) — so a stray
+    point of clutter near a hidden arc does not make it seen.  The answer is the seen
+    pieces over ``K``.  Each end of a hidden arc is off by about one piece
+    (``resolution``); points farther than ``radius`` see nothing; an empty cloud sees 0.
+
+    Parameters
+    ----------
+    ring : array_like, shape (n, 3)
+        The ring, in order, metres; at least 3 points.
+    cloud : array_like, shape (N, 3)
+        Points, metres (``N`` may be 0).
+    weights : array_like, shape (N,), optional
+        Non-negative point weights (e.g. voxel counts; default 1 each).
+    radius : float, optional
+        Distance within which a point sees the ring, metres (:data:`VISIBLE_RADIUS`).
+    resolution : float, optional
+        Length of the pieces, metres (:data:`VISIBLE_RESOLUTION`).
+
+    Returns
+    -------
+    float
+        In ``[0, 1]``.
+
+    Raises
+    ------
+    ValueError
+        NaN/inf or wrong shapes, fewer than 3 ring points, non-positive ``radius`` or
+        ``resolution``.
+    """
+    r = check_ring(ring, "ring")
+    x = check_array(cloud, "cloud", shape=(None, 3))
+    wts = None
+    if weights is not None:
+        wts = check_array(weights, "weights", shape=(x.shape[0],))
+        if np.any(wts < 0.0):
+            raise ValueError("weights must be non-negative")
+    radius = check_positive(radius, "radius")
+    return _visible_fraction(r, x, wts, radius, check_positive(resolution, "resolution"))
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class RingCompletion:
+    """A first rim from a partly hidden view and the known perimeter (:func:`complete_ring`).
+
+    Attributes
+    ----------
+    ring : ndarray, shape (n_nodes, 3)
+        The completed ring: the fitted curve sampled at ``n_nodes`` points equally spaced
+        in arc length, node 0 near the plane's x axis, counter-clockwise about +z (the
+        conventions of :func:`init_ring`), metres.  Computed even when ``ok`` is False.
+    fit : ArcFit
+        The fitted closed curve of length ``ω`` (:func:`soibag.stable_projection.
+        fit_ellipse_arcs`).
+    model : str
+        ``"ellipse"`` (planar) or ``"saddle"``.
+    visible_fraction : float
+        Share of the completed rim's length that the cloud shows (:func:`visible_fraction`
+        with the given ``radius``).
+    residual : float
+        RMS distance of the inlier points from the completed rim, metres (``fit.residual``).
+    ok : bool
+        The view is good enough to start from: ``visible_fraction``, the residual, the
+        inlier share and the fit's uncertainty within their limits.
+    reason : str
+        Why not (empty when ``ok``), naming the view: "the frame shows 31 % of the rim
+        ...".
+    time_s : float
+        Wall-clock time, seconds.
+    """
+
+    ring: FloatArray
+    fit: ArcFit
+    model: str
+    visible_fraction: float
+    residual: float
+    ok: bool
+    reason: str
+    time_s: float
+
+    __repr__ = summary_repr
+
+
+def _view_verdict(
+    fit: ArcFit,
+    vis: float,
+    perimeter: float,
+    limits: tuple[float, float, float, float],
+    where: str,
+) -> str:
+    """Why a view is too poor to start from ('' when it is not); ``where`` names it."""
+    min_visible, max_residual, min_inliers, max_uncertainty = limits
+    # the fit first: on a curve that does not fit, the share in view means nothing
+    if fit.residual > max_residual or fit.inlier_fraction < min_inliers:
+        return (
+            f"{where} does not show a rim of perimeter {perimeter:.4g} m: its rim points lie "
+            f"{fit.residual * 1e3:.1f} mm (RMS) from the best closed curve of that length "
+            f"(at most {max_residual * 1e3:.0f} mm), {fit.inlier_fraction:.0%} of them "
+            f"within {3.0 * ARC_FIT_SCALE * 1e3:.0f} mm of it (at least {min_inliers:.0%}): "
+            "check the perimeter, and for clutter of the rim's colour in view"
+        )
+    if vis < min_visible:
+        return (
+            f"{where} shows {vis:.0%} of the rim (at least {min_visible:.0%} is needed to "
+            "start); the rest is hidden from this camera, by the object above the rim, the "
+            "grippers or the edge of the image: view it from elsewhere, or open the bag wider"
+        )
+    if not fit.uncertainty <= max_uncertainty:
+        return (
+            f"{where} does not determine the rim: the {vis:.0%} of it in view admits "
+            f"closed curves of perimeter {perimeter:.4g} m {fit.uncertainty * 1e3:.0f} mm "
+            f"apart (1 sigma; more than {max_uncertainty * 1e3:.0f} mm); the rest is "
+            "hidden from this camera"
+        )
+    return ""
+
+
+def _complete(
+    x: FloatArray,
+    wts: FloatArray | None,
+    n_nodes: int,
+    perimeter: float,
+    model: str,
+    limits: tuple[float, float, float, float],
+    radius: float,
+    where: str,
+) -> RingCompletion:
+    """:func:`complete_ring` on validated input; ``where`` names the view in ``reason``."""
+    t0 = time.perf_counter()
+    try:
+        plane_frame(x, up=(0.0, 0.0, 1.0))
+    except ValueError as exc:
+        raise ValueError(f"cloud spans no plane: {exc}") from None
+    xv, cw = voxel_downsample(x, _COMPLETION_VOXEL, weights=wts, check=False)
+    keep = cw > 0.0
+    xv, cw = xv[keep], cw[keep]
+    if xv.shape[0] < 5:
+        raise ValueError(
+            f"cloud has {xv.shape[0]} distinct points (5 mm apart), the completion needs 5"
+        )
+    fit = fit_ellipse_arcs(xv, perimeter, weights=cw, model=model)
+    ell = fit.ellipse
+    # the conventions of init_ring: node 0 on the ray from the centre along the plane's x
+    # axis (plane_frame's rule), counter-clockwise about the normal acute with +z
+    frame = plane_frame(ell.points(16), up=(0.0, 0.0, 1.0))
+    axis = frame.rotation[:, 0]
+    theta0 = math.atan2(float(axis @ ell.v) / ell.b, float(axis @ ell.u) / ell.a)
+    reverse = float(ell.normal @ frame.rotation[:, 2]) < 0.0
+    ring = fit.equal_arc_points(n_nodes, theta0=theta0, reverse=reverse)
+    dense = fit.equal_arc_points(
+        max(3, math.ceil(perimeter / VISIBLE_RESOLUTION)), theta0=theta0, reverse=reverse
+    )
+    vis = _visible_fraction(dense, xv, cw, radius, VISIBLE_RESOLUTION)
+    why = _view_verdict(fit, vis, perimeter, limits, where)
+    if why:
+        logger.info("complete_ring: %s", why)
+    return RingCompletion(
+        ring=ring,
+        fit=fit,
+        model=fit.model,
+        visible_fraction=vis,
+        residual=fit.residual,
+        ok=not why,
+        reason=why,
+        time_s=time.perf_counter() - t0,
+    )
+
+
+#: Voxel edge, m, of the cloud that :func:`complete_ring` fits.
+_COMPLETION_VOXEL = 0.005
+
+
+def complete_ring(
+    cloud: ArrayLike,
+    n_nodes: int,
+    perimeter: float,
+    *,
+    weights: ArrayLike | None = None,
+    model: str = "auto",
+    min_visible: float = START_MIN_VISIBLE,
+    max_residual: float = START_MAX_RESIDUAL,
+    min_inliers: float = START_MIN_INLIERS,
+    max_uncertainty: float = START_MAX_UNCERTAINTY,
+    radius: float = VISIBLE_RADIUS,
+) -> RingCompletion:
+    """An ordered keypoint ring from a partly hidden rim cloud and the rim's known length.
+
+    When the object above the rim hides part of it from a top-down camera, the visible
+    arcs alone (:func:`init_ring`) make a ring that cuts across the hidden arc — too
+    short, and too short for the planner's perimeter check.  Here the rim's perimeter
+    ``ω`` and its topology (one closed loop) complete it: a closed curve of length ``ω``
+    is fitted to the visible points by the one-sided Chamfer distance points→curve
+    (:func:`soibag.stable_projection.fit_ellipse_arcs`: the seen arcs must lie on it, it
+    may run anywhere nothing is seen), from the visible points' own ellipse fit, and is
+    sampled at ``n_nodes`` points equally spaced in arc length in the node order of
+    :func:`init_ring` (node 0 on the ray from the centre along the plane's x axis — the
+    world x axis projected onto it, :func:`soibag.frames.plane_frame` — and the nodes
+    counter-clockwise about +z).  SPR then refines it (:class:`SPRTracker` does both).
+
+    The curve is the planar ellipse of eq34 or that ellipse bent by a saddle
+    (``model``): a rim hanging from two grasps at a hard start is a saddle whose
+    top-down outline is 10-25 % shorter than ``ω``, which no planar ellipse of length
+    ``ω`` fits (its residual is 1-1.5 cm against 4-6 mm for the saddle).  ``"auto"``
+    fits both and takes the saddle when it lowers the residual below
+    :data:`soibag.stable_projection.SADDLE_GAIN` times the ellipse's; the saddle alone
+    would add freedom a planar rim does not need.
+
+    Parameters
+    ----------
+    cloud : array_like, shape (N, 3)
+        Rim points, metres; finite, ``N >= n_nodes``, not collinear.  They are reduced to
+        5 mm voxel centroids (count-weighted) for the fit.
+    n_nodes : int
+        Number of keypoints, at least 3.
+    perimeter : float
+        The rim's length ``ω``, metres, positive.
+    weights : array_like, shape (N,), optional
+        Non-negative point weights, not all zero.
+    model : {"auto", "ellipse", "saddle"}, optional
+        The completing curve (see above).
+    min_visible : float, optional
+        Least :attr:`RingCompletion.visible_fraction` for ``ok`` (default
+        :data:`START_MIN_VISIBLE`, 35 %).
+    max_residual : float, optional
+        Largest fit residual for ``ok``, metres (:data:`START_MAX_RESIDUAL`, 1 cm).
+    min_inliers : float, optional
+        Least share of the points within 3 cm of the curve (:data:`START_MIN_INLIERS`).
+    max_uncertainty : float, optional
+        Largest statistical uncertainty of the curve (:class:`ArcFit`), metres
+        (:data:`START_MAX_UNCERTAINTY`, 1 cm).
+    radius : float, optional
+        Distance within which a point sees the rim (:func:`visible_fraction`), metres.
+
+    Returns
+    -------
+    RingCompletion
+        Its ``ok`` and ``reason`` say whether the view is good enough to start from; a
+        poor view is a result, not an error.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, NaN/inf, fewer points than nodes or fewer than 5 distinct ones,
+        collinear points (the argument is named), a non-positive ``perimeter`` or
+        ``radius``, a limit out of range, or an unknown ``model``.
+    """
+    n_nodes = check_int(n_nodes, "n_nodes", minimum=3)
+    x = _check_cloud(cloud, n_nodes)
+    omega = check_positive(perimeter, "perimeter")
+    warn_length_scale(omega, "perimeter")
+    warn_length_scale(np.ptp(x, axis=0), "the extent of cloud")
+    wts: FloatArray | None = None
+    if weights is not None:
+        wts = check_array(weights, "weights", shape=(x.shape[0],))
+        if np.any(wts < 0.0) or not float(wts.sum()) > 0.0:
+            raise ValueError("weights must be non-negative and not all zero")
+    if model not in ("auto", "ellipse", "saddle"):
+        raise ValueError(f"model must be 'auto', 'ellipse' or 'saddle', got {model!r}")
+    limits = (
+        check_unit_interval(min_visible, "min_visible"),
+        check_positive(max_residual, "max_residual"),
+        check_unit_interval(min_inliers, "min_inliers"),
+        check_positive(max_uncertainty, "max_uncertainty"),
+    )
+    radius = check_positive(radius, "radius")
+    return _complete(x, wts, n_nodes, omega, model, limits, radius, "the frame")
+
+
 # ------------------------------------------------------------------------------ tracker
 class SPRTracker:
     """Frame-to-frame SOI tracker: warm-started SPR with loss detection and recovery.
@@ -978,11 +1352,24 @@ class SPRTracker:
     max_sigma : float
         A registration whose final ``sqrt(σ²)`` exceeds this (metres) is lost.
     initial : array_like, shape (n_nodes, 3), optional
-        A known first estimate (otherwise the first cloud is passed to :func:`init_ring`).
+        A known first estimate (otherwise the first cloud is passed to
+        :func:`complete_ring` with a known perimeter, to :func:`init_ring` without).
     perimeter : float, optional
-        The rim's known length, metres.  A (re)initialised ring must be within
-        0.7–1.4 times it (without it: times the previous estimate's length), so a partial
-        arc or clutter does not replace the estimate.
+        The rim's known length, metres.  The first ring (and a reinitialised one) is then
+        completed from the visible arcs (:func:`complete_ring`) before SPR refines it,
+        and a frame whose view is too poor to start from is lost with a reason that names
+        the view ("the first frame shows 31 % of the rim; ...").  A (re)initialised ring
+        must be within 0.7–1.4 times it (without it: times the previous estimate's
+        length), so a partial arc or clutter does not replace the estimate.
+    min_view : float
+        With a perimeter: the least share of the rim a frame must show to (re)start from
+        it (``min_visible`` of :func:`complete_ring`; default :data:`START_MIN_VISIBLE`).
+
+    Attributes
+    ----------
+    completion : RingCompletion or None
+        The last :func:`complete_ring` the tracker ran (first frame or reinitialisation
+        with a known perimeter), accepted or refused; None before any.
 
     Notes
     -----
@@ -1003,6 +1390,7 @@ class SPRTracker:
         max_sigma: float = 0.02,
         initial: ArrayLike | None = None,
         perimeter: float | None = None,
+        min_view: float = START_MIN_VISIBLE,
     ) -> None:
         self.n_nodes = check_int(n_nodes, "n_nodes", minimum=3)
         self.perimeter = None if perimeter is None else check_positive(perimeter, "perimeter")
@@ -1015,6 +1403,8 @@ class SPRTracker:
         self.motion = check_positive(motion, "motion")
         self.min_visible = check_unit_interval(min_visible, "min_visible")
         self.max_sigma = check_positive(max_sigma, "max_sigma")
+        self.min_view = check_unit_interval(min_view, "min_view")
+        self.completion: RingCompletion | None = None
         self._warm = dataclasses.replace(cfg, sigma2_init=self.motion**2)
         self._nodes: FloatArray | None = None
         self._sigma2 = float(self.motion**2)
@@ -1032,10 +1422,20 @@ class SPRTracker:
         """Forget the estimate (the next update reinitialises)."""
         self._nodes = None
 
-    def _lost(self, t0: float, reason: str, *, iterations: int = 0) -> SPRResult:
+    def _lost(
+        self,
+        t0: float,
+        reason: str,
+        x: FloatArray,
+        *,
+        iterations: int = 0,
+        visible: float | None = None,
+    ) -> SPRResult:
         self.n_lost += 1
         logger.info("SPRTracker: frame lost: %s", reason)
         nodes = np.zeros((0, 3)) if self._nodes is None else self._nodes.copy()
+        if visible is None:  # the last estimate's share in this cloud (0 without one)
+            visible = _visible_fraction(nodes, x, None, VISIBLE_RADIUS, VISIBLE_RESOLUTION)
         return SPRResult(
             nodes=nodes,
             sigma2=self._sigma2,
@@ -1046,6 +1446,7 @@ class SPRTracker:
             inlier_fraction=0.0,
             n_points=0,
             spacing_cv=spacing_cv(nodes, check=False) if nodes.shape[0] else 0.0,
+            visible_fraction=visible,
             lost=True,
             reason=reason,
         )
@@ -1072,18 +1473,31 @@ class SPRTracker:
 
     def _reinitialise(
         self, x: FloatArray, weights: FloatArray | None
-    ) -> tuple[SPRResult | None, str]:
+    ) -> tuple[SPRResult | None, str, float | None]:
+        """A new estimate from ``x`` alone, or None, why and (for a view refused by
+        :func:`complete_ring`) the share of the rim it shows."""
         try:
-            ring = init_ring(x, self.n_nodes)
+            if self.perimeter is None:
+                ring = init_ring(x, self.n_nodes)
+            else:
+                where = "the first frame" if self._nodes is None else "this frame"
+                limits = (self.min_view, START_MAX_RESIDUAL, START_MIN_INLIERS,
+                          START_MAX_UNCERTAINTY)  # fmt: skip
+                comp = _complete(x, weights, self.n_nodes, self.perimeter, "auto", limits,
+                                 VISIBLE_RADIUS, where)  # fmt: skip
+                self.completion = comp
+                if not comp.ok:
+                    return None, comp.reason, comp.visible_fraction
+                ring = comp.ring
         except ValueError as exc:
             logger.debug("SPRTracker: reinitialisation failed: %s", exc)
-            return None, f"no ring could be built from the cloud ({exc})"
+            return None, f"no ring could be built from the cloud ({exc})", None
         if self._nodes is not None:
             ring = align_ring(ring, self._nodes)
         res = spr_register(x, ring, self.config, weights=weights)
         why = self._failure(res)
         if why:
-            return None, why
+            return None, why, None
         ref = self.perimeter
         if ref is None and self._nodes is not None:
             ref = float(_edge_lengths(self._nodes).sum())
@@ -1093,11 +1507,15 @@ class SPRTracker:
             ratio = float(_edge_lengths(res.nodes).sum()) / ref
             if not 0.7 <= ratio <= 1.4:
                 logger.debug("SPRTracker: reinitialised ring has %.2f x the length", ratio)
-                return None, (
-                    f"the ring built from the cloud is {ratio:.2f} x the rim's length "
-                    "(outside 0.7-1.4: a partial arc or clutter)"
+                return (
+                    None,
+                    (
+                        f"the ring built from the cloud is {ratio:.2f} x the rim's length "
+                        "(outside 0.7-1.4: a partial arc or clutter)"
+                    ),
+                    None,
                 )
-        return dataclasses.replace(res, reinitialised=True), ""
+        return dataclasses.replace(res, reinitialised=True), "", None
 
     def update(
         self,
@@ -1141,11 +1559,13 @@ class SPRTracker:
                 f"too few points: the cloud has {x.shape[0]}, the tracker needs at least "
                 f"n_nodes = {self.n_nodes} (the rim is out of view, or the segmentation "
                 "or the depth range rejects it)",
+                x,
             )
         if wts is not None and float(wts.sum()) <= 0.0:
-            return self._lost(t0, "the point weights sum to zero")
+            return self._lost(t0, "the point weights sum to zero", x)
         res: SPRResult | None = None
         why = ""
+        view: float | None = None
         if self._nodes is not None:
             # the cloud and weights are validated above, the nodes are our own estimate
             prior_vis = _check_visibility(visibility, self.n_nodes)
@@ -1153,15 +1573,16 @@ class SPRTracker:
             track_why = self._failure(res)
             if track_why:
                 logger.info("SPRTracker: tracking lost (%s), reinitialising", track_why)
-                res, why = self._reinitialise(x, wts)
+                res, why, view = self._reinitialise(x, wts)
                 why = f"{track_why}; reinitialisation failed too: {why}"
         else:
-            res, why = self._reinitialise(x, wts)
-            why = f"the first estimate could not be built: {why}"
+            res, why, view = self._reinitialise(x, wts)
+            if view is None:  # a refused view says so itself ("the first frame shows ...")
+                why = f"the first estimate could not be built: {why}"
         if res is None:
             # lost frames only: a cloud in millimetres blows sigma up, and says so here
             warn_length_scale(np.ptp(x, axis=0), "the extent of cloud")
-            return self._lost(t0, why)
+            return self._lost(t0, why, x, visible=view)
         if res.reinitialised:
             self.n_reinitialised += 1
         self._nodes = res.nodes.copy()

@@ -11,7 +11,11 @@ of ``x_t``).  This module provides
 * :func:`chamfer_distance` — the (unsquared) Chamfer distance used in eq35;
 * :func:`projection_cost` — ``J2`` of eq35 exactly as the paper evaluates it (eq36);
 * :func:`fit_ellipse3d` — a closed-form ellipse fit used as the start of the projection;
-* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5.
+* :func:`project_stable` — the projection itself, a fast solver of eq40 / eq35 under C4, C5;
+* :func:`fit_ellipse_arcs` — the same parameterisation (perimeter held at ``ω``) fitted to
+  points seen on part of a rim by the one-sided Chamfer distance points→curve, optionally
+  with a saddle (a rim hanging from two grasps): the completion of a partly hidden first
+  frame (:func:`soibag.spr_gmm.complete_ring`).
 
 How :func:`project_stable` differs from the paper's formulation
 --------------------------------------------------------------
@@ -67,13 +71,14 @@ from scipy.special import ellipe, ellipk
 from soibag._format import summary_repr
 from soibag._validate import (
     BAG_LENGTH_RANGE,
+    check_array,
     check_int,
     check_points,
     check_positive,
     check_ring,
     warn_length_scale,
 )
-from soibag.frames import rotvec_rows
+from soibag.frames import resample_ring, rotvec_rows
 from soibag.geometry import (
     COLLINEAR_RTOL,
     Ellipse3D,
@@ -82,10 +87,14 @@ from soibag.geometry import (
 )
 
 __all__ = [
+    "ARC_FIT_SCALE",
+    "SADDLE_GAIN",
+    "ArcFit",
     "Ellipse3D",
     "StableProjection",
     "chamfer_distance",
     "fit_ellipse3d",
+    "fit_ellipse_arcs",
     "project_stable",
     "projection_cost",
 ]
@@ -1191,3 +1200,498 @@ def project_stable(
         center_offset=offset,
         message=message,
     )
+
+
+# ------------------------------------------------------------------------ partial arcs
+#: Cauchy scale of :func:`fit_ellipse_arcs`, m: a point this far from the curve weighs
+#: half as much as one on it, one at three times a tenth, so clutter and a rim that is
+#: not quite the model do not drag the fit.
+ARC_FIT_SCALE = 0.01
+
+# Bounds of the saddle model (b/a >= e^-3 ~ 0.05; |h| <= the scale k) and its perimeter
+# quadrature (the trapezoid rule on a smooth periodic integrand: spectral accuracy).
+_SADDLE_ETA_MAX = 1.5
+_SADDLE_G_MAX = 1.0
+_QUAD_T = np.arange(512) * (2.0 * np.pi / 512)
+_QUAD_S2 = np.sin(_QUAD_T) ** 2
+_QUAD_C2 = np.cos(_QUAD_T) ** 2
+_QUAD_SS2 = 4.0 * np.sin(2.0 * _QUAD_T) ** 2
+_DENSE_ARC = 4096
+#: ``model="auto"`` of :func:`fit_ellipse_arcs` keeps the saddle when its residual is
+#: below this share of the planar ellipse's (a rim hanging at a hard start: 0.3-0.5; a
+#: planar rim: ~1).
+SADDLE_GAIN = 0.7
+
+
+def _saddle_scale(eta: float, g: float, perimeter: float) -> tuple[float, float, float]:
+    """``k`` with the saddle curve's length ``ω`` and ``(∂ ln k/∂η, ∂ ln k/∂g)``.
+
+    The curve ``(k e^η cos t, k e^-η sin t, k g cos 2t)`` has length ``k·L₁(η, g)`` with
+    ``L₁ = ∫ √(e^{2η} sin²t + e^{-2η} cos²t + 4g² sin²2t) dt`` (512-point trapezoid rule).
+    """
+    e2, em2 = math.exp(2.0 * eta), math.exp(-2.0 * eta)
+    s = np.sqrt(e2 * _QUAD_S2 + em2 * _QUAD_C2 + (g * g) * _QUAD_SS2)
+    dt = 2.0 * math.pi / _QUAD_T.size
+    length = float(s.sum()) * dt
+    d_eta = float(((e2 * _QUAD_S2 - em2 * _QUAD_C2) / s).sum()) * dt
+    d_g = float((g * _QUAD_SS2 / s).sum()) * dt
+    return perimeter / length, -d_eta / length, -d_g / length
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class ArcFit:
+    """Result of :func:`fit_ellipse_arcs`: a closed curve of known length through arcs.
+
+    The curve is ``f(θ) = center + a·cos θ·u + b·sin θ·v + h·cos 2θ·n``: the ellipse of
+    eq34 (``h = 0``, :attr:`ellipse`) or, with the saddle model, that ellipse bent out of
+    its plane by a saddle of amplitude ``h`` (the shape of a rim hanging from two
+    grasps: the held sides up, the free sides down).
+
+    Attributes
+    ----------
+    ellipse : Ellipse3D
+        The curve's ellipse (``a >= b``); without a saddle its exact perimeter is ``ω``.
+    saddle : float
+        ``h``, metres (0 for the planar model).
+    model : str
+        ``"ellipse"`` or ``"saddle"``: the model fitted (the one kept by ``"auto"``).
+    residual : float
+        RMS distance from the inlier points (within ``3·scale`` of the curve) to it,
+        metres (exact foot points).  ``inf`` with no inlier.
+    inlier_fraction : float
+        Share of the points' weight within ``3·scale`` of the curve.
+    uncertainty : float
+        Largest 1-σ displacement of the fitted curve across itself over its whole
+        length, metres: the Gauss–Newton covariance of the parameters from the inliers
+        and their residual variance, propagated to the curve.  Large (``inf`` with too
+        few inliers) when many curves of length ``ω`` pass near the points.  A
+        statistical bound only — it shrinks with the number of points, and a rim that is
+        not exactly the model is not in it: through a fifth of a rim it reads ~2 mm where
+        the hidden arc is 5–20 mm off.
+    cost : float
+        The mean Cauchy cost ``mean w·(s²/2)·ln(1 + d²/s²)`` at the answer, m².
+    success : bool
+        The iteration converged within its budget (it may still be a poor fit: judge
+        ``residual``, ``inlier_fraction`` and ``uncertainty``).
+    iterations : int
+        Levenberg–Marquardt iterations of the best start.
+    time_s : float
+        Wall-clock time of the call, seconds.
+    message : str
+        Why the solver stopped.
+    """
+
+    ellipse: Ellipse3D
+    saddle: float
+    model: str
+    residual: float
+    inlier_fraction: float
+    uncertainty: float
+    cost: float
+    success: bool
+    iterations: int
+    time_s: float
+    message: str = ""
+
+    __repr__ = summary_repr
+
+    @property
+    def perimeter(self) -> float:
+        """The curve's length, metres (exact for the ellipse; a 4096-gon with a saddle)."""
+        if self.saddle == 0.0:
+            return self.ellipse.perimeter
+        dense = self.point_at(np.arange(_DENSE_ARC) * (2.0 * np.pi / _DENSE_ARC))
+        return float(np.linalg.norm(np.diff(dense, axis=0, append=dense[:1]), axis=1).sum())
+
+    def point_at(self, theta: ArrayLike) -> FloatArray:
+        """Points of the curve at parameters ``theta`` (K,), radians; shape (K, 3), m."""
+        pts = self.ellipse.point_at(theta)
+        if self.saddle != 0.0:
+            t = np.atleast_1d(np.asarray(theta, dtype=np.float64))
+            pts += np.outer(self.saddle * np.cos(2.0 * t), self.ellipse.normal)
+        return pts
+
+    def equal_arc_points(self, n: int, *, theta0: float = 0.0, reverse: bool = False) -> FloatArray:
+        """``n`` points equally spaced in arc length, the first at parameter ``theta0``.
+
+        Parameters
+        ----------
+        n : int
+            Number of points, at least 3.
+        theta0 : float, optional
+            Parameter of point 0, radians.
+        reverse : bool, optional
+            Run against increasing ``θ`` (clockwise about the ellipse's normal).
+
+        Returns
+        -------
+        ndarray, shape (n, 3)
+            Metres: :meth:`Ellipse3D.equal_arc_points` without a saddle, else a
+            4096-point polygon of the curve resampled by
+            :func:`soibag.frames.resample_ring`.
+        """
+        n = check_int(n, "n", minimum=3)
+        t0 = float(theta0)
+        if not math.isfinite(t0):
+            raise ValueError(f"theta0 must be finite, got {theta0}")
+        if self.saddle == 0.0:
+            start = float(self.ellipse.arc_length(np.array([t0]), check=False)[0])
+            return self.ellipse.equal_arc_points(n, start=start, reverse=reverse, check=False)
+        step = (-2.0 if reverse else 2.0) * np.pi / _DENSE_ARC
+        return resample_ring(self.point_at(t0 + np.arange(_DENSE_ARC) * step), n)
+
+
+@dataclass(slots=True)
+class _ArcEval:
+    """One iterate of :func:`fit_ellipse_arcs`."""
+
+    cost: float
+    shape: tuple[float, float, float, float, float, float]  # a, b, h, k, ∂ln k/∂η, ∂ln k/∂g
+    t: FloatArray  # (N,) foot parameters
+    q: FloatArray  # (N, 3) points in the curve's frame
+    r: FloatArray  # (N, 3) residuals foot point − point
+    tan: FloatArray  # (N, 3) unit tangents at the feet
+    d: FloatArray  # (N,) distances
+
+
+def _curve_local(t: FloatArray, a: float, b: float, h: float) -> tuple[FloatArray, ...]:
+    """The curve in its frame at ``t``: points, first and second derivatives, (N, 3)."""
+    ct, st, c2, s2 = np.cos(t), np.sin(t), np.cos(2.0 * t), np.sin(2.0 * t)
+    p = np.column_stack([a * ct, b * st, h * c2])
+    d1 = np.column_stack([-a * st, b * ct, -2.0 * h * s2])
+    d2 = np.column_stack([-a * ct, -b * st, -4.0 * h * c2])
+    return p, d1, d2
+
+
+def _arc_jacobian(
+    q: FloatArray, t: FloatArray, tan: FloatArray, shape: tuple[float, ...], n_par: int
+) -> FloatArray:
+    """Jacobian (N, 3, n_par) of the residuals ``ℓ − q`` across the curve, at fixed feet.
+
+    Parameters ``(δc (3), δψ (3), δη[, δg])`` in the curve's frame: ``c ← c + R δc``,
+    ``R ← R exp([δψ]×)``, ``η ← η + δη`` and ``g ← g + δg`` at fixed length.  At a fixed
+    foot parameter ``∂(ℓ − q) = [I, −[q]×, ∂ℓ/∂η, ∂ℓ/∂g]``; the part along the tangent
+    is removed (the foot slides freely along the curve).
+    """
+    a, b, h, k, k_eta, k_g = shape
+    n = q.shape[0]
+    jac = np.zeros((n, 3, n_par))
+    jac[:, 0, 0] = jac[:, 1, 1] = jac[:, 2, 2] = 1.0
+    jac[:, 0, 4], jac[:, 0, 5] = q[:, 2], -q[:, 1]  # −[q]×
+    jac[:, 1, 3], jac[:, 1, 5] = -q[:, 2], q[:, 0]
+    jac[:, 2, 3], jac[:, 2, 4] = q[:, 1], -q[:, 0]
+    ct, st, c2 = np.cos(t), np.sin(t), np.cos(2.0 * t)
+    jac[:, 0, 6] = a * (1.0 + k_eta) * ct
+    jac[:, 1, 6] = b * (k_eta - 1.0) * st
+    jac[:, 2, 6] = h * k_eta * c2
+    if n_par == 8:
+        jac[:, 0, 7] = a * k_g * ct
+        jac[:, 1, 7] = b * k_g * st
+        jac[:, 2, 7] = (k + h * k_g) * c2
+    jac -= tan[:, :, None] * np.einsum("nk,nkp->np", tan, jac)[:, None, :]
+    return jac
+
+
+class _ArcProblem:
+    """Cost and Gauss–Newton pieces of :func:`fit_ellipse_arcs`."""
+
+    def __init__(
+        self, pts: FloatArray, wts: FloatArray, perimeter: float, scale: float, saddle: bool
+    ) -> None:
+        self.pts = pts
+        self.wts = wts
+        self.wsum = float(wts.sum())
+        self.perimeter = perimeter
+        self.s2 = scale * scale
+        self.n_par = 8 if saddle else 7
+        self.eta_max = _SADDLE_ETA_MAX if saddle else _ETA_MAX
+
+    def shape(self, eta: float, g: float) -> tuple[float, float, float, float, float, float]:
+        """``(a, b, h, k, ∂ln k/∂η, ∂ln k/∂g)`` of the curve of length ``ω``."""
+        if self.n_par == 8:
+            k, k_eta, k_g = _saddle_scale(eta, g, self.perimeter)
+        else:
+            (k, k_eta), k_g, g = _shape_scale(eta, self.perimeter), 0.0, 0.0
+        return k * math.exp(eta), k * math.exp(-eta), k * g, k, k_eta, k_g
+
+    def evaluate(
+        self, c: FloatArray, rot: FloatArray, eta: float, g: float, t0: FloatArray | None
+    ) -> _ArcEval:
+        shape = self.shape(eta, g)
+        a, b, h = shape[0], shape[1], shape[2]
+        q = (self.pts - c) @ rot
+        if t0 is None:  # the nearest of 64 parameters, then Newton
+            grid = np.arange(64, dtype=np.float64) * (2.0 * np.pi / 64)
+            gp = _curve_local(grid, a, b, h)[0]
+            t = grid[np.argmin(_sq_dists(q, gp), axis=1)]
+            iters = 8
+        else:
+            t, iters = t0, 3
+        for _ in range(iters):  # safeguarded Newton on ½|q − ℓ(t)|²
+            p, d1, d2 = _curve_local(t, a, b, h)
+            diff = q - p
+            sp2 = np.einsum("ij,ij->i", d1, d1)
+            g1 = -np.einsum("ij,ij->i", diff, d1)
+            g2 = sp2 - np.einsum("ij,ij->i", diff, d2)
+            t = t - g1 / np.maximum(g2, 0.1 * sp2)
+        p, d1, _ = _curve_local(t, a, b, h)
+        r = p - q
+        tan = d1 / np.maximum(np.linalg.norm(d1, axis=1), 1e-300)[:, None]
+        d = np.sqrt(np.einsum("ij,ij->i", r, r))
+        cost = 0.5 * self.s2 * float(self.wts @ np.log1p(d * d / self.s2)) / self.wsum
+        return _ArcEval(cost, shape, t, q, r, tan, d)
+
+    def system(self, ev: _ArcEval) -> tuple[FloatArray, FloatArray]:
+        """IRLS Gauss–Newton matrix and gradient of the mean Cauchy cost at ``ev``."""
+        jac = _arc_jacobian(ev.q, ev.t, ev.tan, ev.shape, self.n_par)
+        rho = ev.r - ev.tan * np.einsum("ij,ij->i", ev.tan, ev.r)[:, None]
+        omega = self.wts / (1.0 + ev.d * ev.d / self.s2) / self.wsum
+        wj = jac * omega[:, None, None]
+        hess: FloatArray = np.einsum("nkp,nkq->pq", wj, jac)
+        grad: FloatArray = np.einsum("nkp,nk->p", wj, rho)
+        return hess, grad
+
+    def uncertainty(self, ev: _ArcEval, inl: NDArray[np.bool_]) -> float:
+        """Largest 1-σ displacement of the curve across itself (see :class:`ArcFit`)."""
+        n_in = int(np.count_nonzero(inl))
+        if n_in <= self.n_par:
+            return math.inf
+        jac = _arc_jacobian(ev.q[inl], ev.t[inl], ev.tan[inl], ev.shape, self.n_par)
+        hess = np.einsum("nkp,nkq->pq", jac, jac)
+        sigma2 = float(np.einsum("ij,ij->", ev.r[inl], ev.r[inl])) / (2 * n_in - self.n_par)
+        cov = np.linalg.pinv(hess, rcond=1e-12, hermitian=True) * sigma2
+        th = np.arange(256, dtype=np.float64) * (2.0 * np.pi / 256)
+        pts, d1, _ = _curve_local(th, *ev.shape[:3])
+        tan = d1 / np.linalg.norm(d1, axis=1)[:, None]
+        crow = _arc_jacobian(pts, th, tan, ev.shape, self.n_par)  # how the curve moves
+        var = np.einsum("nkp,pq,nkq->n", crow, cov, crow)
+        return math.sqrt(max(float(var.max()), 0.0))
+
+
+def _sq_dists(p: FloatArray, q: FloatArray) -> FloatArray:
+    """Squared distances (N, M) between the rows of ``p`` (N, 3) and ``q`` (M, 3)."""
+    out: FloatArray = np.maximum(
+        np.einsum("ij,ij->i", p, p)[:, None] + np.einsum("ij,ij->i", q, q)[None, :] - 2.0 * p @ q.T,
+        0.0,
+    )
+    return out
+
+
+def _arc_starts(plane: _Plane, omega: float) -> list[_Raw]:
+    """Starts of :func:`fit_ellipse_arcs`: the closed-form fit of the points, their
+    principal axes and their circle (Kåsa), each later given the length ``ω``."""
+    starts: list[_Raw] = []
+    fit = _fit_raw(plane)
+    if fit is not None:
+        starts.append(fit)
+    starts.append(_pca_raw(plane))
+    xy = plane.xy
+    design = np.column_stack([xy, np.ones(xy.shape[0])])
+    sol = np.linalg.lstsq(design, np.einsum("ij,ij->i", xy, xy), rcond=None)[0]
+    cx, cy = 0.5 * float(sol[0]), 0.5 * float(sol[1])
+    if math.isfinite(cx) and math.isfinite(cy) and math.hypot(cx, cy) < omega:
+        center, rot = _start_from_axes(plane, cx, cy, 1.0, 0.0)
+        starts.append((center, rot, 1.0, 1.0))
+    return starts
+
+
+_ArcState = tuple[FloatArray, FloatArray, float, float, _ArcEval, int, bool, str]
+
+
+def _arc_descend(
+    prob: _ArcProblem,
+    start: tuple[FloatArray, FloatArray, float, float],
+    max_iter: int,
+    tol: float,
+) -> _ArcState:
+    """Levenberg–Marquardt (IRLS) from one start: the state, iterations, success, why."""
+    c, rot, eta, g = start
+    ev = prob.evaluate(c, rot, eta, g, None)
+    mu = 1e-3
+    n_par = prob.n_par
+    it, success, message = 0, False, "iteration budget exhausted"
+    for it in range(1, max_iter + 1):  # noqa: B007
+        hess, grad = prob.system(ev)
+        accepted = False
+        for _ in range(8):
+            damped = hess.copy()
+            damped.flat[:: n_par + 1] *= 1.0 + mu
+            damped.flat[:: n_par + 1] += 1e-12 * float(np.trace(hess)) + 1e-300
+            try:
+                step = np.linalg.solve(damped, -grad)
+            except np.linalg.LinAlgError:
+                step = np.linalg.lstsq(damped, -grad, rcond=None)[0]
+            c_new = c + rot @ step[0:3]
+            rot_new = rot @ np.array(rotvec_rows(*step[3:6].tolist()))
+            eta_new = min(max(eta + float(step[6]), -prob.eta_max), prob.eta_max)
+            g_new = g
+            if n_par == 8:
+                g_new = min(max(g + float(step[7]), -_SADDLE_G_MAX), _SADDLE_G_MAX)
+            ev_new = prob.evaluate(c_new, rot_new, eta_new, g_new, ev.t)
+            if ev_new.cost <= ev.cost:
+                accepted = True
+                break
+            mu = max(10.0 * mu, 1e-3)
+        if not accepted:
+            success, message = True, "converged (no decrease along the damped step)"
+            break
+        decrease = ev.cost - ev_new.cost
+        move = float(np.abs(step[0:3]).max()) + prob.perimeter * float(np.abs(step[3:]).max())
+        c, rot, eta, g, ev = c_new, rot_new, eta_new, g_new, ev_new
+        mu = max(mu / 10.0, 1e-9)
+        if decrease <= tol * ev.cost or move <= 1e-9 * prob.perimeter:
+            success, message = True, "converged"
+            break
+    return c, rot, eta, g, ev, it, success, message
+
+
+def fit_ellipse_arcs(
+    points: ArrayLike,
+    perimeter: float,
+    *,
+    weights: ArrayLike | None = None,
+    model: str = "ellipse",
+    init: Ellipse3D | None = None,
+    scale: float = ARC_FIT_SCALE,
+    max_iter: int = 60,
+    tol: float = 1e-9,
+) -> ArcFit:
+    """Fit a closed curve of known length to points seen on part of it (one-sided Chamfer).
+
+    Minimises the mean robust distance from the points to the continuous curve,
+    ``mean_i w_i·(s²/2)·ln(1 + d_i²/s²)`` with ``d_i`` the exact point→curve distance and
+    ``s = scale`` (a Cauchy loss on the one-sided Chamfer distance points→curve, robust
+    to clutter), over the centre, the orientation and the eccentricity (and, with
+    ``saddle``, the saddle amplitude), with the length held at ``ω`` by construction —
+    for the ellipse of eq34 the parameterisation of :func:`project_stable` (``a = k·e^η``,
+    ``b = k·e^-η``, ``k`` from the exact perimeter: C4 with ``λ4 = 0``).  Only
+    points→curve counts: the curve must pass through the seen arcs and may run anywhere
+    where nothing is seen — the completion of a partly hidden rim from its visible arcs
+    and its known length.
+
+    With ``model="saddle"`` the curve is the ellipse bent out of its plane by
+    ``h·cos 2θ`` along its normal (:class:`ArcFit`), its 3-D length ``ω``: a rim hanging
+    from two grasps is such a saddle (its held sides up, its free sides down), which no
+    planar ellipse of its length fits.  ``"auto"`` fits both and keeps the saddle only
+    when its residual is below :data:`SADDLE_GAIN` times the ellipse's: on a planar rim
+    the saddle's extra freedom only adds error where nothing is seen.
+
+    Levenberg–Marquardt on the residuals across the curve (foot points by safeguarded
+    Newton steps, warm-started; the tangential part of each residual and Jacobian row
+    removed), with iteratively reweighted least squares for the loss, from several starts
+    (``init``; the closed-form fit of the points, their principal axes and their circle,
+    each given the length ``ω``); the lowest cost is kept.  The saddle model starts from
+    the planar answer.
+
+    Parameters
+    ----------
+    points : array_like, shape (N, 3)
+        Points on the seen arcs, metres; at least 5, finite, not collinear.
+    perimeter : float
+        The curve's length ``ω``, metres, positive.
+    weights : array_like, shape (N,), optional
+        Non-negative point weights (e.g. voxel counts), not all zero.
+    model : {"ellipse", "saddle", "auto"}, optional
+        The curve: the planar ellipse (default), the saddle, or the better of the two.
+    init : Ellipse3D, optional
+        An extra start (given the length ``ω``).
+    scale : float, optional
+        The loss's scale ``s``, metres (default :data:`ARC_FIT_SCALE`, 1 cm); points
+        within ``3·s`` count as inliers in :class:`ArcFit`.
+    max_iter : int, optional
+        Iteration budget per start.
+    tol : float, optional
+        Stop when a step lowers the cost by less than ``tol`` times itself.
+
+    Returns
+    -------
+    ArcFit
+
+    Raises
+    ------
+    ValueError
+        ``points`` with NaN/inf, of the wrong shape, fewer than 5, or collinear or
+        coincident; non-positive ``perimeter``, ``scale`` or ``tol``; bad ``weights``;
+        an unknown ``model``.
+    TypeError
+        ``init`` is not an :class:`Ellipse3D`.
+    """
+    t_start = time.perf_counter()
+    pts = check_points(points, "points", min_points=5)
+    omega = check_positive(perimeter, "perimeter")
+    s = check_positive(scale, "scale")
+    max_iter = check_int(max_iter, "max_iter", minimum=1)
+    tol = check_positive(tol, "tol")
+    if model not in ("ellipse", "saddle", "auto"):
+        raise ValueError(f"model must be 'ellipse', 'saddle' or 'auto', got {model!r}")
+    if weights is None:
+        wts = np.ones(pts.shape[0])
+    else:
+        wts = check_array(weights, "weights", shape=(pts.shape[0],))
+        if np.any(wts < 0.0) or not float(wts.sum()) > 0.0:
+            raise ValueError("weights must be non-negative and not all zero")
+    if init is not None and not isinstance(init, Ellipse3D):
+        raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
+    if not _LENGTH_LO <= omega <= _LENGTH_HI:
+        warn_length_scale(omega, "perimeter")
+    plane = _plane(pts, "points")
+    starts = _arc_starts(plane, omega)
+    if init is not None:
+        u0, v0, n0 = init.u.tolist(), init.v.tolist(), init.normal.tolist()
+        rows = [list(r) for r in zip(u0, v0, n0, strict=True)]
+        starts.insert(0, (init.center.tolist(), rows, init.a, init.b))
+    planar = _ArcProblem(pts, wts, omega, s, saddle=False)
+    best: _ArcState | None = None
+    for c0, rot0, a0, b0 in starts:
+        eta0 = min(max(0.5 * math.log(a0 / b0), -_ETA_MAX), _ETA_MAX)
+        state = _arc_descend(planar, (np.array(c0), np.array(rot0), eta0, 0.0), max_iter, tol)
+        if best is None or state[4].cost < best[4].cost:
+            best = state
+    if best is None:  # pragma: no cover - there is always a start
+        raise ValueError("points admit no start for the fit")
+    fits = [_arc_result(planar, best, pts, wts, s, saddle=False)]
+    if model != "ellipse":
+        bent = _ArcProblem(pts, wts, omega, s, saddle=True)
+        c, rot, eta = best[0], best[1], min(max(best[2], -_SADDLE_ETA_MAX), _SADDLE_ETA_MAX)
+        solved = _arc_descend(bent, (c, rot, eta, 0.0), max_iter, tol)
+        fits.append(_arc_result(bent, solved, pts, wts, s, saddle=True))
+    if model == "auto":
+        use = fits[1] if fits[1][1] < SADDLE_GAIN * fits[0][1] else fits[0]
+    else:
+        use = fits[-1]
+    ellipse, residual, w_in, uncertainty, h, state = use
+    return ArcFit(
+        ellipse=ellipse,
+        saddle=h,
+        model="saddle" if use is not fits[0] else "ellipse",
+        residual=residual,
+        inlier_fraction=w_in / planar.wsum,
+        uncertainty=uncertainty,
+        cost=state[4].cost,
+        success=state[6],
+        iterations=state[5],
+        time_s=time.perf_counter() - t_start,
+        message=state[7],
+    )
+
+
+def _arc_result(
+    prob: _ArcProblem,
+    state: _ArcState,
+    pts: FloatArray,
+    wts: FloatArray,
+    scale: float,
+    *,
+    saddle: bool,
+) -> tuple[Ellipse3D, float, float, float, float, _ArcState]:
+    """The ellipse, residual, inlier weight, uncertainty and saddle of a solved state."""
+    c, rot, _, _, ev, _, _, _ = state
+    a, b, h = ev.shape[0], ev.shape[1], ev.shape[2]
+    ellipse, _ = _canonical(c.tolist(), rot.tolist(), a, b, ev.t)
+    if b > a:
+        h = -h  # θ' = θ − π/2 turns cos 2θ into −cos 2θ'
+    dist = ev.d if saddle else ellipse.distance(pts)
+    inl = dist <= 3.0 * scale
+    w_in = float(wts[inl].sum())
+    residual = math.sqrt(float(wts[inl] @ dist[inl] ** 2) / w_in) if w_in > 0.0 else math.inf
+    return ellipse, residual, w_in, prob.uncertainty(ev, inl), float(h) if saddle else 0.0, state

@@ -494,9 +494,11 @@ def test_full_loop_bags_the_coffee_box_from_a_hard_start(seed: int) -> None:
     assert rep.success, rep.reason
     assert rep.outcome is Outcome.BAGGED and rep.reason == "bagged"
     assert rep.verdict is not None and rep.verdict.success
-    # our supervisor, from the path to the goal: the last command served AT_GOAL
+    # our supervisor, from the path toward the goal (the rim may reach the last waypoint
+    # and the goal on the same frame, so the last command sent may still be the path's)
     assert len(rep.phases) == rep.steps
-    assert rep.phases[0] is Phase.FOLLOW_PATH and rep.phases[-1] is Phase.AT_GOAL
+    assert rep.phases[0] is Phase.FOLLOW_PATH
+    assert rep.phases[-1] in (Phase.FOLLOW_PATH, Phase.AT_GOAL)
     assert set(rep.phases) <= {Phase.FOLLOW_PATH, Phase.HOLD_GATE, Phase.PLACE, Phase.AT_GOAL}
     truth = sim.rim()
     v = OBJ.bottom_vertices()

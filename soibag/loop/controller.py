@@ -205,9 +205,8 @@ class BaggingController:
         except ValueError as exc:
             raise ControlFault(f"bad cloud: {exc}", kind="lost_track") from exc
         if res.lost or res.nodes.shape != (self.task.n_x, 3):
-            raise ControlFault(
-                f"lost track of the rim ({res.n_points} points in the frame)", kind="lost_track"
-            )
+            why = res.reason or f"{res.n_points} points in the frame"
+            raise ControlFault(f"lost track of the rim: {why}", kind="lost_track")
         return self._checked(res.nodes, "the tracked rim")
 
     def _checked(

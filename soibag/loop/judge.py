@@ -70,8 +70,11 @@ class Outcome(enum.Enum):
     STALLED_AT_GOAL = "stalled_at_goal"
     #: The commands stayed zero (every guard, or the controller, held the arms still).
     IDLE = "idle"
-    #: The tracker lost the rim.
+    #: The tracker lost the rim during the run.
     LOST_TRACK = "lost_track"
+    #: The first frame showed too little of the rim to start (the tracker's reason names
+    #: the view: how much of the rim it shows, what hides the rest).
+    POOR_VIEW = "poor_view"
     #: No bagging SOI, or the planner found no path (at the start or on a re-plan).
     PLAN_FAILED = "plan_failed"
     #: Any other fault: the arm or camera raised, bad data, the rim strayed after the
