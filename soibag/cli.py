@@ -6,6 +6,7 @@
 ``soibag bench kernels``  kernel benchmarks, each against a reference in the same process
 ``soibag bench table2``   the paper's Table 2 reproduced (planning and closed-loop trials)
 ``soibag bench population``  the closed loop over many hard starts (ground-truth success)
+``soibag bench robustness``  the closed loop on generated objects under injected faults
 ``soibag --version``      the installed version
 """
 
@@ -394,6 +395,130 @@ def _population(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robustness(args: argparse.Namespace) -> int:
+    import concurrent.futures
+    from pathlib import Path
+
+    from soibag.benchmarks.robustness import (
+        FAULTS,
+        KINDS,
+        RobustnessTrial,
+        make_fault,
+        run_robustness,
+    )
+
+    name = "soibag bench robustness"
+    for flag, value, low in (
+        ("--objects", args.objects, 1),
+        ("--starts", args.starts, 1),
+        ("--workers", args.workers, 1),
+        ("--seed", args.seed, 0),
+    ):
+        if value < low:
+            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
+            return 2
+    if not 0.0 < args.max_scale <= 1.0:
+        print(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}", file=sys.stderr)
+        return 2
+    faults = [f.strip() for f in args.faults.split(",") if f.strip()]
+    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
+    unknown = [f for f in faults if f not in FAULTS]
+    if not faults or unknown:
+        print(
+            f"{name}: --faults: unknown fault(s) {', '.join(unknown) or '(none given)'}; "
+            f"known: {', '.join(FAULTS)}",
+            file=sys.stderr,
+        )
+        return 2
+    if len(set(faults)) != len(faults):
+        print(f"{name}: --faults: a fault is given twice: {args.faults}", file=sys.stderr)
+        return 2
+    bad_kinds = [k for k in kinds if k not in KINDS]
+    if not kinds or bad_kinds:
+        print(
+            f"{name}: --kinds: unknown kind(s) {', '.join(bad_kinds) or '(none given)'}; "
+            f"known: {', '.join(KINDS)}",
+            file=sys.stderr,
+        )
+        return 2
+    for f in faults:  # a fault the library cannot inject is refused before any run
+        try:
+            make_fault(f).check()
+        except NotImplementedError as exc:
+            print(f"{name}: --faults: {f}: {exc}", file=sys.stderr)
+            return 2
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not out.parent.is_dir():
+        print(f"{name}: --out {out}: no such directory", file=sys.stderr)
+        return 2
+    total = args.objects * args.starts * len(faults)
+    done = [0]
+
+    def progress(trial: RobustnessTrial) -> None:
+        done[0] += 1
+        what = "bagged" if trial.success else f"FAILED ({trial.outcome})"
+        if trial.false_success:
+            what += ", FALSE SUCCESS"
+        print(
+            f"[{done[0]}/{total}] {trial.obj.name} start {trial.start} {trial.fault}: "
+            f"{what}, {trial.steps} steps",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    kwargs: dict[str, Any] = {
+        "faults": faults,
+        "starts_per_object": args.starts,
+        "controller": args.controller,
+        "kinds": kinds,
+        "max_scale": args.max_scale,
+        "seed": args.seed,
+        "on_result": progress,
+    }
+    if args.workers == 1:
+        result = run_robustness(args.objects, **kwargs)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            result = run_robustness(args.objects, executor=pool, **kwargs)
+    print(result.to_markdown(), end="")
+    if out is not None:
+        out.write_text(result.to_json())
+        print(f"wrote {out}")
+    return 0
+
+
+def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
+    rob = bench_sub.add_parser(
+        "robustness",
+        parents=[verbose],
+        help="the closed loop on generated objects under injected faults (ground truth)",
+    )
+    rob.add_argument("--objects", type=int, default=8, help="generated objects (default 8)")
+    rob.add_argument("--starts", type=int, default=2, help="hard starts per object (default 2)")
+    rob.add_argument(
+        "--faults",
+        default="none,camera,perimeter",
+        help="comma-separated faults: none, camera, perimeter, slip, side_camera "
+        "(default none,camera,perimeter)",
+    )
+    rob.add_argument(
+        "--kinds", default="box,cylinder,prism", help="comma-separated object kinds (default all)"
+    )
+    rob.add_argument(
+        "--max-scale",
+        type=float,
+        default=1.0,
+        help="largest object size as a fraction of the feasibility limit (default 1)",
+    )
+    rob.add_argument(
+        "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name (default mpc)"
+    )
+    rob.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    rob.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    rob.add_argument("--out", default=None, help="write every run and the summary as JSON")
+    rob.set_defaults(func=_robustness)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="soibag",
@@ -508,6 +633,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     pop.add_argument("--out", default=None, help="write every run and the summary as JSON")
     pop.set_defaults(func=_population)
+    _add_robustness_parser(bench_sub, verbose)
     return parser
 
 

@@ -17,7 +17,7 @@ from soibag.hardware.protocols import DualArm
 from soibag.hardware.safety import SafetyLimits
 from soibag.objects import catalogue
 from soibag.scene import Box, Scene
-from soibag.sim import BagRimSim
+from soibag.sim import BagRimSim, GraspSlip
 
 
 def polygon_circumradius(perimeter: float, n: int) -> float:
@@ -481,3 +481,152 @@ def test_step_report_repr_is_one_line() -> None:
     sim = BagRimSim()
     text = repr(sim.last_step)
     assert text.startswith("StepReport(success=True") and "\n" not in text
+
+
+# ---------------------------------------------------------------- grasp slip (fault injection)
+
+
+def held_in_world(offsets: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Independent carry of gripper-frame points to the world: p_g + R(φ_g) o, (2, k, 3)."""
+    out = np.empty_like(offsets)
+    for g in range(2):
+        rot = Rotation.from_rotvec(pose[6 * g + 3 : 6 * g + 6])
+        out[g] = pose[6 * g : 6 * g + 3] + rot.apply(offsets[g])
+    return out
+
+
+def free_arcs(sim: BagRimSim) -> list[np.ndarray]:
+    """The rim's free arcs (node indices in ring order) between the two clamps."""
+    n = sim.n_nodes
+    clamped = set(sim.clamped.ravel().tolist())
+    start = int(sim.clamped[0, -1])
+    arcs: list[list[int]] = [[]]
+    for i in range(1, n + 1):
+        j = (start + i) % n
+        if j in clamped:
+            if arcs[-1]:
+                arcs.append([])
+        else:
+            arcs[-1].append(j)
+    return [np.array(a) for a in arcs if a]
+
+
+def test_a_scheduled_slip_moves_the_truth_but_not_what_the_gripper_believes() -> None:
+    slip = np.array([0.0, 0.0, -0.01])
+    sim = BagRimSim(n_nodes=24, faults=(GraspSlip(grasp=0, at_step=3, offset=slip),))
+    nominal = sim.held_offsets()
+    u = np.zeros(12)
+    u[2] = u[8] = 0.003  # raise both arms 3 mm per step
+    for k in range(1, 7):
+        sim.step(u)
+        assert sim.step_count == k
+        assert sim.last_step is not None and sim.last_step.success
+        np.testing.assert_array_equal(sim.held_offsets(), nominal)  # the gripper's belief
+        truth = sim.clamped_positions()
+        believed = held_in_world(nominal, sim.poses())
+        moved = np.linalg.norm(truth - believed, axis=2)
+        if k < 3:
+            np.testing.assert_allclose(moved, 0.0, atol=1e-12)
+            np.testing.assert_array_equal(sim.grasp_slip(), 0.0)
+        else:  # from the third step on, the left rim sits 1 cm lower in its gripper
+            np.testing.assert_allclose(truth[0] - believed[0], np.tile(slip, (3, 1)), atol=1e-12)
+            np.testing.assert_allclose(moved[1], 0.0, atol=1e-12)
+            np.testing.assert_allclose(sim.grasp_slip(), [slip, [0.0, 0.0, 0.0]], atol=1e-15)
+    # the rim keeps its length: the same nodes stay clamped, the edges are near rest length
+    assert abs(sim.strain) < 2e-3
+    np.testing.assert_allclose(edge_lengths(sim.rim()), sim.perimeter / 24, rtol=5e-3)
+
+
+def test_slipped_clamp_follows_a_rotated_gripper_at_its_new_offset() -> None:
+    sim = BagRimSim(n_nodes=24)
+    slip = np.array([0.004, 0.0, -0.008])
+    sim.slip(1, slip)
+    assert sim.step_count == 0  # a slip is not a control step
+    u = np.zeros(12)
+    u[9:12] = [0.05, -0.03, 0.04]  # turn the right gripper
+    for _ in range(4):
+        sim.step(u)
+        assert sim.last_step is not None and sim.last_step.success
+    truth = sim.clamped_positions()
+    expected = held_in_world(sim.held_offsets() + np.stack([np.zeros(3), slip])[:, None], sim.poses())
+    np.testing.assert_allclose(truth, expected, atol=1e-12)
+    assert np.linalg.norm(truth[1] - held_in_world(sim.held_offsets(), sim.poses())[1], axis=1).min() > 0.008
+
+
+def test_after_a_slip_the_hanging_arcs_match_a_scipy_chain() -> None:
+    """The slipped state is a true equilibrium: each free arc (no bending stiffness) is the
+    discrete hanging chain between its new end points, solved independently by SLSQP."""
+    n = 24
+    sim = BagRimSim(n_nodes=n, stiffness=0.0, axial_stiffness=1e4, separation=0.2)
+    sim.slip(0, (0.0, 0.0, -0.012))
+    assert sim.last_step is not None and sim.last_step.success
+    x = sim.rim()
+    l0 = sim.perimeter / n
+    arcs = free_arcs(sim)
+    assert len(arcs) == 2
+    for arc in arcs:
+        a, b = x[(arc[0] - 1) % n], x[(arc[-1] + 1) % n]
+        ref = _hanging_chain_reference(a, b, arc.size, l0)
+        np.testing.assert_allclose(x[arc], ref, atol=3e-4)
+    # the left end of each arc really dropped by the slip
+    left = sim.clamped[0]
+    np.testing.assert_allclose(x[left, 2] - x[sim.clamped[1], 2], -0.012, atol=1e-12)
+
+
+def test_a_refused_step_leaves_the_slip_pending() -> None:
+    sim = BagRimSim(n_nodes=24, faults=[GraspSlip(grasp=1, at_step=1, offset=(0.0, 0.0, -0.01))])
+    before = sim.rim()
+    tear = np.zeros(12)
+    tear[0], tear[6] = -0.2, 0.2
+    with pytest.raises(SafetyViolation, match="tear"):
+        sim.step(tear)
+    np.testing.assert_array_equal(sim.rim(), before)
+    assert sim.step_count == 0
+    np.testing.assert_array_equal(sim.grasp_slip(), 0.0)
+    sim.step(np.zeros(12))  # the next accepted step carries the slip
+    assert sim.step_count == 1
+    np.testing.assert_allclose(sim.grasp_slip()[1], [0.0, 0.0, -0.01])
+
+
+def test_the_same_faults_give_the_same_run() -> None:
+    faults = (GraspSlip(0, 2, (0.0, 0.003, -0.01)), GraspSlip(1, 3, (0.0, 0.0, -0.005)))
+    a, b = (BagRimSim(n_nodes=24, rng=3, faults=faults) for _ in range(2))
+    for u in typical_commands(2, 4):
+        a.step(u)
+        b.step(u)
+    np.testing.assert_array_equal(a.rim(), b.rim())
+    np.testing.assert_allclose(a.grasp_slip(), [[0.0, 0.003, -0.01], [0.0, 0.0, -0.005]])
+    assert a.faults == faults
+
+
+def test_bad_slips_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match=r"GraspSlip\.grasp"):
+        GraspSlip(grasp=2, at_step=1, offset=(0.0, 0.0, -0.01))
+    with pytest.raises(TypeError, match=r"GraspSlip\.grasp"):
+        GraspSlip(grasp=0.5, at_step=1, offset=(0.0, 0.0, -0.01))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"GraspSlip\.at_step"):
+        GraspSlip(grasp=0, at_step=0, offset=(0.0, 0.0, -0.01))
+    with pytest.raises(ValueError, match=r"GraspSlip\.offset"):
+        GraspSlip(grasp=0, at_step=1, offset=(0.0, float("nan"), 0.0))
+    with pytest.raises(ValueError, match=r"GraspSlip\.offset must have shape"):
+        GraspSlip(grasp=0, at_step=1, offset=(0.0, 0.01))
+    with pytest.raises(TypeError, match="faults must be a sequence"):
+        BagRimSim(n_nodes=16, faults=GraspSlip(0, 1, (0.0, 0.0, -0.01)))  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"faults\[0\]"):
+        BagRimSim(n_nodes=16, faults=("slip",))  # type: ignore[list-item]
+    sim = BagRimSim(n_nodes=16)
+    before = sim.rim()
+    with pytest.raises(ValueError, match=r"GraspSlip\.grasp"):
+        sim.slip(3, (0.0, 0.0, -0.01))
+    with pytest.raises(ValueError, match=r"GraspSlip\.offset"):
+        sim.slip(0, (0.0, 0.0, float("inf")))
+    with pytest.raises(ValueError, match="offset.*tear"):
+        sim.slip(0, (-0.3, 0.0, 0.0))  # would pull the rim apart
+    np.testing.assert_array_equal(sim.rim(), before)
+    np.testing.assert_array_equal(sim.grasp_slip(), 0.0)
+    obj = catalogue()["coffee_box"]
+    sim = BagRimSim(n_nodes=24, obj=obj)
+    up = obj.centroid - sim.clamped_positions()[0].mean(axis=0)
+    with pytest.raises(ValueError, match="offset.*object"):
+        sim.slip(0, up)  # would push the held rim into the box
+    assert GraspSlip(0, 1, (0.0, 0.0, -0.01)).describe() == "grasp 0 by (0.0, 0.0, -10.0) mm"

@@ -13,9 +13,10 @@ from collections.abc import Mapping
 from types import MappingProxyType
 
 from soibag.benchmarks.report import format_table, median_time
+from soibag.benchmarks.robustness import run_robustness
 from soibag.benchmarks.table2 import run_table2
 
-__all__ = ["KERNELS", "format_table", "median_time", "run_kernel", "run_table2"]
+__all__ = ["KERNELS", "format_table", "median_time", "run_kernel", "run_robustness", "run_table2"]
 
 #: Kernel name -> module path; each module defines ``run(quick: bool = False) -> str``.
 KERNELS: Mapping[str, str] = MappingProxyType(

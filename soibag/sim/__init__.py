@@ -1,10 +1,11 @@
 """The built-in bag simulator: a physical rim held by two arms."""
 
 from soibag.sim.camera import RimSource, SimDepthCamera, StaticRim, look_at
-from soibag.sim.rim import BagRimSim, RimPhysics, StepReport
+from soibag.sim.rim import BagRimSim, GraspSlip, RimPhysics, StepReport
 
 __all__ = [
     "BagRimSim",
+    "GraspSlip",
     "RimPhysics",
     "RimSource",
     "SimDepthCamera",

@@ -43,6 +43,13 @@ The iteration stops when the largest residual force on a free node is below the
 tolerance, or reports failure when the iteration or time budget runs out
 (:attr:`BagRimSim.last_step`).
 
+Fault injection.  A grasp can be made to slip: :meth:`BagRimSim.slip` at once, or a
+:class:`GraspSlip` scheduled with the constructor's ``faults`` at a given step.  The
+clamped nodes of that grasp then sit at their offsets plus the slip in the gripper's
+frame (they keep following the gripper rigidly there), while
+:meth:`BagRimSim.held_offsets` keeps returning the nominal offsets — what the gripper
+believes it holds — and :meth:`BagRimSim.clamped_positions` the ground truth.
+
 Cost.  With 64 nodes every array is small, so the time goes into the number of array
 operations rather than arithmetic.  Each gradient evaluation therefore also evaluates
 the six forward-difference probes of the bending Hessian in the same batch, and the
@@ -58,6 +65,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -84,7 +92,7 @@ if TYPE_CHECKING:
     from soibag.objects import BaggableObject
     from soibag.scene import Scene
 
-__all__ = ["BagRimSim", "RimPhysics", "StepReport"]
+__all__ = ["BagRimSim", "GraspSlip", "RimPhysics", "StepReport"]
 
 logger = logging.getLogger(__name__)
 
@@ -159,6 +167,61 @@ class RimPhysics:
     def node_weight(self) -> float:
         """Weight carried by each node, N (rim plus the fabric's lumped share)."""
         return (self.mass + self.fabric_share * self.fabric_mass) * self.gravity / self.n_nodes
+
+
+@dataclass(frozen=True)
+class GraspSlip:
+    """A grasp slip to inject into a :class:`BagRimSim` run (a fault of the gripper).
+
+    At the ``at_step``-th accepted call of :meth:`BagRimSim.step` (counted from 1 by
+    :attr:`BagRimSim.step_count`), together with that step's motion, the rim nodes that
+    grasp ``grasp`` clamps jump by ``offset`` relative to the gripper; from then on they
+    follow the gripper rigidly at their new offsets.  A step refused by a safety check
+    leaves the slip pending for the next accepted one.
+
+    Parameters
+    ----------
+    grasp : int
+        Which grasp slips: 0 the left, 1 the right (the rows of
+        :attr:`BagRimSim.clamped`).
+    at_step : int
+        The step (≥ 1) after which the slip is in the state: ``sim.step_count ==
+        at_step`` is the first state that shows it.
+    offset : array_like, shape (3,)
+        The jump of the clamped nodes in the gripper's frame at zero rotation (the frame
+        of :meth:`BagRimSim.held_offsets`), m; e.g. ``(0, 0, -0.01)``: the rim slides
+        1 cm down out of an unrotated gripper.
+
+    Raises
+    ------
+    ValueError, TypeError
+        A grasp other than 0 or 1, a step below 1, an offset that is not 3 finite
+        numbers (each message names the field).
+    """
+
+    grasp: int
+    at_step: int
+    offset: ArrayLike
+
+    def __post_init__(self) -> None:
+        grasp = check_int(self.grasp, "GraspSlip.grasp", minimum=0)
+        if grasp > 1:
+            raise ValueError(f"GraspSlip.grasp must be 0 (left) or 1 (right), got {grasp}")
+        object.__setattr__(self, "grasp", grasp)
+        object.__setattr__(self, "at_step", check_int(self.at_step, "GraspSlip.at_step", minimum=1))
+        off = check_vector(self.offset, "GraspSlip.offset", 3)
+        warn_length_scale(off, "GraspSlip.offset", low=0.0)
+        object.__setattr__(self, "offset", tuple(float(v) for v in off))
+
+    @property
+    def vector(self) -> FloatArray:
+        """The slip ``offset`` as an array, shape (3,), m."""
+        return np.array(self.offset, dtype=np.float64)
+
+    def describe(self) -> str:
+        """The slip in words, for logs: ``"grasp 0 by (0.0, 0.0, -10.0) mm"``."""
+        mm = ", ".join(f"{1e3 * v:.1f}" for v in self.vector)
+        return f"grasp {self.grasp} by ({mm}) mm"
 
 
 @dataclass(frozen=True, repr=False)
@@ -243,6 +306,9 @@ class BagRimSim:
         Newton iterations allowed per step.
     time_budget : float, optional
         Wall-clock budget of one step's solve, s.
+    faults : sequence of GraspSlip, optional
+        Faults to inject during the run, each at its step (:class:`GraspSlip`); for
+        example ``faults=(GraspSlip(grasp=0, at_step=40, offset=(0, 0, -0.01)),)``.
     **physical
         Any field of :class:`RimPhysics` except ``perimeter`` and ``n_nodes``:
         ``stiffness``, ``axial_stiffness``, ``rest_curvature``, ``mass``, ``fabric_mass``,
@@ -260,6 +326,10 @@ class BagRimSim:
     last_step : StepReport or None
         Diagnostics of the most recent equilibrium solve (the initial one after
         construction).
+    step_count : int
+        Accepted calls of :meth:`step` so far (a refused command does not count).
+    faults : tuple of GraspSlip
+        The scheduled faults (applied or pending).
 
     Notes
     -----
@@ -271,6 +341,14 @@ class BagRimSim:
     The pose vector follows the pipeline's convention (eq4): ``r = [p_L, φ_L, p_R, φ_R]``
     with rotation vectors ``φ``, and ``step(u)`` sets ``r ← r + u``.  The simulation is
     quasi-static: nothing moves between steps, so :meth:`stop` has nothing to halt.
+
+    Grasp slip (fault injection): after :meth:`slip` or a scheduled :class:`GraspSlip`,
+    grasp ``g``'s clamped nodes sit at ``p_g + R(φ_g)(o + s_g)``, ``o`` the nominal offset
+    and ``s_g`` the slip so far (:meth:`grasp_slip`); they follow the gripper rigidly there,
+    and the rest of the rim settles to the new equilibrium (the same nodes stay clamped,
+    so the arcs' rest lengths are unchanged).  :meth:`held_offsets` keeps returning ``o``:
+    a real gripper does not know it slipped; :meth:`clamped_positions` and :meth:`rim` are
+    the ground truth.
 
     Determinism: the same ``rng`` seed, parameters and commands give bit-for-bit the
     same rim, as long as no solve stops on its wall-clock ``time_budget`` (that one
@@ -297,6 +375,7 @@ class BagRimSim:
         tol: float = 1e-6,
         max_iterations: int = 100,
         time_budget: float = 0.5,
+        faults: Sequence[GraspSlip] = (),
         **physical: Any,
     ) -> None:
         perimeter = check_positive(perimeter, "perimeter")
@@ -319,6 +398,14 @@ class BagRimSim:
         self.max_iterations = check_int(max_iterations, "max_iterations", minimum=1)
         self.time_budget = check_positive(time_budget, "time_budget")
         self.limits = limits
+        if isinstance(faults, GraspSlip) or not isinstance(faults, Sequence):
+            raise TypeError(f"faults must be a sequence of GraspSlip, got {type(faults).__name__}")
+        for i, fault in enumerate(faults):
+            if not isinstance(fault, GraspSlip):
+                raise TypeError(f"faults[{i}] must be a GraspSlip, got {type(fault).__name__}")
+        self.faults: tuple[GraspSlip, ...] = tuple(faults)
+        self._pending: list[GraspSlip] = sorted(self.faults, key=lambda f: f.at_step)
+        self.step_count: int = 0
 
         if scene is not None and obj is None:
             obj = getattr(scene, "obj", None)
@@ -363,6 +450,8 @@ class BagRimSim:
             handles[g] = ring[centre_node] + np.array([0.0, 0.0, phys.handle_length])
         # grasp body-frame offsets of the clamped nodes (unrotated grippers)
         self._offsets: FloatArray = np.stack([ring[self.clamped[g]] - handles[g] for g in range(2)])
+        # what the grippers believe they hold (``_offsets`` moves when a grasp slips)
+        self._nominal_offsets: FloatArray = self._offsets.copy()
         self._pose: FloatArray = np.zeros(12)
         self._pose[0:3] = handles[0]
         self._pose[6:9] = handles[1]
@@ -413,7 +502,7 @@ class BagRimSim:
         SafetyViolation
             The command would drive a grasp into the object or a box, pull the grasps
             far enough apart to tear the rim, or (with ``limits``) break a safety limit.
-            The state is unchanged.
+            The state is unchanged (a slip due at this step stays pending).
         RobotError
             The solver produced a non-finite state (the previous state is kept).
 
@@ -421,6 +510,10 @@ class BagRimSim:
         -----
         A solve that does not converge within the budgets still moves to the best
         iterate; it is reported in :attr:`last_step` (``success=False``) and logged.
+
+        A scheduled :class:`GraspSlip` whose ``at_step`` is this step's number
+        (``step_count + 1``) or earlier is applied with this step's motion, and the safety
+        checks see the slipped grasp.
         """
         du = check_vector(u, "u", 12)
         if self.limits is not None:
@@ -433,15 +526,77 @@ class BagRimSim:
                     f"{float(np.max(np.abs(safe - du))):.3g}); refused"
                 )
         new_pose = self._pose + du
-        # refuse commands that would break the physics before touching the state
-        # (sampled along the way, so a grasp is not driven through a thin object)
-        self._check_grasps_clear(*(self._pose + frac * du for frac in (0.25, 0.5, 0.75, 1.0)))
-        clamp_new = self._clamp_positions(new_pose)
-        self._check_tear(new_pose, clamp_new)
+        due = [f for f in self._pending if f.at_step <= self.step_count + 1]
+        slip = np.zeros((2, 3))
+        for fault in due:
+            slip[fault.grasp] += fault.vector
+        old_offsets = self._offsets
+        self._offsets = old_offsets + slip[:, None, :]
+        try:
+            # refuse commands that would break the physics before touching the state
+            # (sampled along the way, so a grasp is not driven through a thin object)
+            self._check_grasps_clear(*(self._pose + frac * du for frac in (0.25, 0.5, 0.75, 1.0)))
+            clamp_new = self._clamp_positions(new_pose)
+            self._check_tear(new_pose, clamp_new)
+        except SafetyViolation:
+            self._offsets = old_offsets
+            raise
+        self._settle(new_pose, clamp_new, slip, old_offsets)
+        self.step_count += 1
+        for fault in due:
+            self._pending.remove(fault)
+            logger.info("step %d: %s slipped (fault injected)", self.step_count, fault.describe())
+
+    def slip(self, grasp: int, offset: ArrayLike) -> None:
+        """Make grasp ``grasp`` slip now: its clamped nodes jump by ``offset`` (a fault).
+
+        The rim settles to the new equilibrium at the current pose (no step is counted).
+        :meth:`held_offsets` does not change (the gripper does not know), while
+        :meth:`clamped_positions`, :meth:`rim` and :meth:`grasp_slip` show the slip.
+
+        Parameters
+        ----------
+        grasp : int
+            0 the left grasp, 1 the right.
+        offset : array_like, shape (3,)
+            The jump in the gripper's frame at zero rotation, m (world ``R(φ_g)·offset``).
+
+        Raises
+        ------
+        ValueError
+            A grasp other than 0 or 1, an offset that is not 3 finite numbers, or one that
+            would put the held rim inside the object or a box, or stretch the rim past
+            tearing (the state is unchanged).
+        RobotError
+            The solver produced a non-finite state (the previous state is kept).
+        """
+        g = GraspSlip(grasp=grasp, at_step=1, offset=offset)  # validates both
+        slip = np.zeros((2, 3))
+        slip[g.grasp] = g.vector
+        old_offsets = self._offsets
+        self._offsets = old_offsets + slip[:, None, :]
+        try:
+            self._check_grasps_clear(self._pose)
+            clamp_new = self._clamp_positions(self._pose)
+            self._check_tear(self._pose, clamp_new)
+        except SafetyViolation as exc:
+            self._offsets = old_offsets
+            raise ValueError(f"offset: cannot slip {g.describe()}: {exc}") from None
+        self._settle(self._pose.copy(), clamp_new, slip, old_offsets)
+        logger.info("%s slipped (fault injected)", g.describe())
+
+    def _settle(
+        self, new_pose: FloatArray, clamp_new: FloatArray, slip: FloatArray, old_offsets: FloatArray
+    ) -> None:
+        """Move to ``new_pose`` (its clamped nodes ``clamp_new``) and solve the equilibrium.
+
+        ``slip`` (2, 3), m: the jump of each grasp's nodes in its frame, already in
+        ``_offsets`` (``old_offsets`` before it); everything is restored if the solve fails.
+        """
         old_x, old_pose = self._x.copy(), self._pose.copy()
         old_tension = None if self._tension is None else self._tension.copy()
         old_contact = (self._contact_lambda.copy(), self._contact_normal.copy())
-        self._predict(old_pose, new_pose)
+        self._predict(old_pose, new_pose, slip)
         self._pose = new_pose
         self._x[self.clamped.ravel()] = clamp_new.reshape(-1, 3)
         report = self._solve(max_iterations=self.max_iterations, time_budget=self.time_budget)
@@ -449,6 +604,7 @@ class BagRimSim:
             self._x, self._pose, self._tension = old_x, old_pose, old_tension
             self._contact_lambda, self._contact_normal = old_contact
             self._x_equilibrium = old_x.copy()
+            self._offsets = old_offsets
             raise RobotError("rim equilibrium solve produced a non-finite state; step undone")
         self.last_step = report
         if not report.success:
@@ -513,9 +669,20 @@ class BagRimSim:
 
         A clamped node of grasp ``g`` is at ``p_g + R(φ_g) o`` for the pose
         ``[p_L, φ_L, p_R, φ_R]``: what :class:`~soibag.loop.GuardConfig`'s
-        ``held_points`` states for a real gripper.
+        ``held_points`` states for a real gripper.  These are the nominal offsets, what
+        the gripper believes it holds: a slip (:meth:`slip`, :class:`GraspSlip`) does not
+        change them; the truth is ``o + grasp_slip()[g]``.
         """
-        return self._offsets.copy()
+        return self._nominal_offsets.copy()
+
+    def grasp_slip(self) -> FloatArray:
+        """How far each grasp has slipped so far, shape (2, 3), m (ground truth).
+
+        In each gripper's frame at zero rotation: the clamped nodes of grasp ``g`` are at
+        ``p_g + R(φ_g)(held_offsets()[g] + grasp_slip()[g])``.  Zero without a fault.
+        """
+        out: FloatArray = self._offsets[:, 0] - self._nominal_offsets[:, 0]
+        return out
 
     def energy(self) -> float:
         """Total energy of the current state (without the step's friction), J."""
@@ -731,8 +898,14 @@ class BagRimSim:
     def _problem(self, *, friction: bool = True) -> _StepProblem:
         return _StepProblem(self, friction=friction)
 
-    def _predict(self, old_pose: FloatArray, new_pose: FloatArray) -> None:
-        """Warm start: move each free arc by a blend of its two grasps' rigid motions."""
+    def _predict(
+        self, old_pose: FloatArray, new_pose: FloatArray, slip: FloatArray | None = None
+    ) -> None:
+        """Warm start: move each free arc by a blend of its two grasps' rigid motions.
+
+        ``slip`` (2, 3), m: a jump of each grasp's clamped nodes in its frame (a fault),
+        blended into the free arcs the same way.
+        """
         x = self._x
         old_x = x.copy()
         r_old, r_new = self._grasp_rotations(old_pose, new_pose)
@@ -742,7 +915,10 @@ class BagRimSim:
         for g in range(2):
             p_old, p_new = old_pose[6 * g : 6 * g + 3], new_pose[6 * g : 6 * g + 3]
             rel = r_new[g] @ r_old[g].T
-            delta += self._blend[g][:, None] * (p_new + (pts - p_old) @ rel.T - pts)
+            move = p_new + (pts - p_old) @ rel.T - pts
+            if slip is not None:
+                move += r_new[g] @ slip[g]
+            delta += self._blend[g][:, None] * move
         x[free] = pts + delta
         if self.obj is not None or self._boxes:
             # keep the prediction out of the contact band: a node predicted deeper than it
