@@ -548,9 +548,10 @@ def test_slipped_clamp_follows_a_rotated_gripper_at_its_new_offset() -> None:
         sim.step(u)
         assert sim.last_step is not None and sim.last_step.success
     truth = sim.clamped_positions()
-    expected = held_in_world(sim.held_offsets() + np.stack([np.zeros(3), slip])[:, None], sim.poses())
-    np.testing.assert_allclose(truth, expected, atol=1e-12)
-    assert np.linalg.norm(truth[1] - held_in_world(sim.held_offsets(), sim.poses())[1], axis=1).min() > 0.008
+    slipped = sim.held_offsets() + np.stack([np.zeros(3), slip])[:, None]
+    np.testing.assert_allclose(truth, held_in_world(slipped, sim.poses()), atol=1e-12)
+    believed = held_in_world(sim.held_offsets(), sim.poses())
+    assert np.linalg.norm(truth[1] - believed[1], axis=1).min() > 0.008
 
 
 def test_after_a_slip_the_hanging_arcs_match_a_scipy_chain() -> None:
@@ -620,13 +621,13 @@ def test_bad_slips_raise_clear_errors() -> None:
         sim.slip(3, (0.0, 0.0, -0.01))
     with pytest.raises(ValueError, match=r"GraspSlip\.offset"):
         sim.slip(0, (0.0, 0.0, float("inf")))
-    with pytest.raises(ValueError, match="offset.*tear"):
+    with pytest.raises(ValueError, match=r"offset.*tear"):
         sim.slip(0, (-0.3, 0.0, 0.0))  # would pull the rim apart
     np.testing.assert_array_equal(sim.rim(), before)
     np.testing.assert_array_equal(sim.grasp_slip(), 0.0)
     obj = catalogue()["coffee_box"]
     sim = BagRimSim(n_nodes=24, obj=obj)
     up = obj.centroid - sim.clamped_positions()[0].mean(axis=0)
-    with pytest.raises(ValueError, match="offset.*object"):
+    with pytest.raises(ValueError, match=r"offset.*object"):
         sim.slip(0, up)  # would push the held rim into the box
     assert GraspSlip(0, 1, (0.0, 0.0, -0.01)).describe() == "grasp 0 by (0.0, 0.0, -10.0) mm"

@@ -14,6 +14,8 @@ One module per concern:
 * :mod:`~soibag.loop.task` — :class:`BaggingTask`, what to bag;
 * :mod:`~soibag.loop.judge` — the success test :func:`judge_bagging`, :class:`Outcome`;
 * :mod:`~soibag.loop.guards` — grasp distance, tool and held points;
+* :mod:`~soibag.loop.grasps` — grasp-slip detection;
+* :mod:`~soibag.loop.cameras` — stale frames, several cameras;
 * :mod:`~soibag.loop.targets` — pacing along ``G``, the vertical rise, re-alignment;
 * :mod:`~soibag.loop.stall` — :class:`StallDetector`;
 * :mod:`~soibag.loop.model_check` — is the Jacobian estimate still predicting?
@@ -34,6 +36,7 @@ from soibag.loop.config import (
     ServoConfig,
 )
 from soibag.loop.controller import BaggingController
+from soibag.loop.grasps import GraspConfig, GraspMonitor
 from soibag.loop.guards import GuardConfig, keep_grasp_distance, keep_tools_clear
 from soibag.loop.judge import (
     BaggingVerdict,
@@ -61,6 +64,8 @@ __all__ = [
     "ControlFault",
     "GateConfig",
     "GoalConfig",
+    "GraspConfig",
+    "GraspMonitor",
     "GuardConfig",
     "JacobianConfig",
     "JudgeConfig",

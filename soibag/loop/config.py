@@ -19,6 +19,7 @@ from typing import Any
 
 from soibag._format import summary_repr
 from soibag.loop.fields import config_field, validate_fields
+from soibag.loop.grasps import GraspConfig
 from soibag.loop.guards import GuardConfig
 from soibag.loop.judge import JudgeConfig
 from soibag.loop.model_check import JacobianConfig, ModelCheckConfig
@@ -249,6 +250,7 @@ _SECTIONS: dict[str, type] = {
     "model": ModelCheckConfig,
     "jacobian": JacobianConfig,
     "guards": GuardConfig,
+    "grasps": GraspConfig,
     "judge": JudgeConfig,
     "perception": PerceptionConfig,
 }
@@ -274,6 +276,8 @@ class LoopConfig:
         The probe and the Broyden update.
     guards : GuardConfig, optional
         Saturation, grasp distance, tool clearance, idling.
+    grasps : GraspConfig, optional
+        Grasp-slip detection (with ``guards.held_points`` configured).
     judge : JudgeConfig, optional
         The success test's tolerances.
     perception : PerceptionConfig, optional
@@ -299,6 +303,7 @@ class LoopConfig:
     model: ModelCheckConfig = field(default_factory=ModelCheckConfig)
     jacobian: JacobianConfig = field(default_factory=JacobianConfig)
     guards: GuardConfig = field(default_factory=GuardConfig)
+    grasps: GraspConfig = field(default_factory=GraspConfig)
     judge: JudgeConfig = field(default_factory=JudgeConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     supervisor: str = "auto"

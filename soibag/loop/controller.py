@@ -32,6 +32,7 @@ from soibag.control import ShapeController, check_controller, make_controller
 from soibag.ellipse_fit import BaggingSOI
 from soibag.errors import ControlFault
 from soibag.loop.config import LoopConfig
+from soibag.loop.grasps import GraspMonitor
 from soibag.loop.guards import CommandGuard, default_limits
 from soibag.loop.judge import BaggingVerdict, Outcome, rim_penetration, rim_stretch
 from soibag.loop.model_check import ModelCheck
@@ -125,6 +126,9 @@ class BaggingController:
             self.limits, surface, guards.tool_clearance, guards.held_points, guards.grasp_margin
         )
         self.model = ModelCheck(cfg.model, cfg.jacobian, task.n_x)
+        # slip is judged against where the grippers hold the rim: only with held points
+        held = guards.held_points
+        self.grasps = None if held is None else GraspMonitor(cfg.grasps, held_offsets=held)
         self.soi: BaggingSOI | None = None
         self.plan_result: SOIPlan | None = None
         self.state: LoopState | None = None
@@ -271,9 +275,11 @@ class BaggingController:
         self.controller.reset()  # a warm start from the old path would be wrong for the new one
         return self.plan_result
 
-    def start(self, x0: ArrayLike) -> None:
+    def start(self, x0: ArrayLike) -> LoopState:
         """Set the loop up on the first tracked rim: the bagging SOI, ``G`` if the supervisor
-        follows one, the supervisor's first phase.  :meth:`step` calls it if needed.
+        follows one, the supervisor's first phase (:meth:`step` calls it if needed).
+
+        Returns the loop's :class:`~soibag.loop.state.LoopState`.
 
         Raises
         ------
@@ -287,6 +293,7 @@ class BaggingController:
             state.new_plan(self.plan_result if self.plan_result is not None else self.plan(x))
         self.state = state
         self.supervisor.start(state, x)
+        return state
 
     # -- the loop ------------------------------------------------------------------------
     def step(
@@ -318,18 +325,14 @@ class BaggingController:
         """
         t0 = time.perf_counter()
         r = self._checked(poses, "poses", (12,))
-        x = (
-            self._checked(cloud_or_rim, "the rim estimate")
-            if estimated
-            else self.observe(cloud_or_rim)
-        )
+        est = estimated
+        x = self._checked(cloud_or_rim, "the rim estimate") if est else self.observe(cloud_or_rim)
+        if self.grasps is not None:  # raises ControlFault on a slip
+            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()
-        if self.state is None:
-            self.start(x)
-        state = self.state
-        assert state is not None  # start() sets it
+        state = self.state if self.state is not None else self.start(x)
         state.max_penetration = max(state.max_penetration, rim_penetration(x, self.task.obj))
         state.max_stretch = max(state.max_stretch, rim_stretch(x, self.task.perimeter))
         targets = self.supervisor.update(state, x)
