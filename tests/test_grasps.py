@@ -30,6 +30,9 @@ GRASP_ANGLES = (math.pi, 0.0)  # left at -x, right at +x
 HELD_SPREAD = 0.1  # rad either side of the grasp: three held points about 1 cm apart
 OCCLUDED = 0.025  # m: cloud points this close to a held centre are hidden by the gripper
 
+#: The monitor is off by default (its false alarms on the population): these tests turn it on.
+ON = GraspConfig(enabled=True)
+
 
 def circle(theta: np.ndarray) -> np.ndarray:
     return CENTRE + RADIUS * np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=1)
@@ -146,7 +149,7 @@ def test_offset_along_the_hold_axis_matches_a_hand_computation_for_a_turned_grip
         cloud.append(centre + rot.apply(local))
         cloud.append(centre + rot.apply([0.2, 0.0, 0.0]))  # far away: not counted
     rim = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # unused with a cloud
-    mon = GraspMonitor(GraspConfig(baseline_frames=2), held_offsets=offsets)
+    mon = GraspMonitor(GraspConfig(enabled=True, baseline_frames=2), held_offsets=offsets)
     np.testing.assert_allclose(mon.axes, [[0.0, 0.0, -1.0]] * 2, atol=1e-15)
     for _ in range(2):  # the baselines are learnt first
         reading = mon.update(rim, pose, cloud=np.vstack(cloud))
@@ -193,7 +196,7 @@ def test_tracked_rim_is_matched_by_nearness_not_by_index() -> None:
     for phase, shift in ((0.0, 0), (0.05, 7), (0.13, 19)):
         theta = phase + np.arange(32) * 2.0 * math.pi / 32
         nodes = np.roll(sagging(theta), shift, axis=0)
-        mon = GraspMonitor(GraspConfig(baseline_frames=1), held_offsets=offsets)
+        mon = GraspMonitor(GraspConfig(enabled=True, baseline_frames=1), held_offsets=offsets)
         mon.update(nodes, pose)  # learns
         reading = mon.update(nodes, pose)
         assert reading.sources == ("rim", "rim")
@@ -209,7 +212,7 @@ def test_tracked_rim_is_matched_by_nearness_not_by_index() -> None:
 @pytest.mark.parametrize("use_cloud", [True, False])
 def test_a_one_centimetre_slip_is_detected_within_the_confirmation_frames(use_cloud: bool) -> None:
     offsets, _ = scene()
-    cfg = GraspConfig()
+    cfg = GraspConfig(enabled=True)
     mon = GraspMonitor(cfg, held_offsets=offsets)
     k, reason, readings = run(mon, 200, slip_at=120, use_cloud=use_cloud)
     assert k == 120 + cfg.confirm_frames - 1  # the second frame that shows it
@@ -228,7 +231,7 @@ def test_a_one_centimetre_slip_is_detected_within_the_confirmation_frames(use_cl
 
 def test_the_right_gripper_is_named_and_a_fault_stays_until_reset() -> None:
     offsets, _ = scene()
-    mon = GraspMonitor(held_offsets=offsets)
+    mon = GraspMonitor(ON, held_offsets=offsets)
     k, reason, _ = run(mon, 60, slip_at=30, grasp=1, slip=0.015)
     assert k == 31
     assert "the right gripper's rim moved 1" in reason and "left" not in reason
@@ -245,7 +248,7 @@ def test_the_right_gripper_is_named_and_a_fault_stays_until_reset() -> None:
 @pytest.mark.parametrize("use_cloud", [True, False])
 def test_tracking_noise_of_a_few_mm_over_hundreds_of_frames_is_no_slip(use_cloud: bool) -> None:
     offsets, _ = scene()
-    mon = GraspMonitor(held_offsets=offsets)
+    mon = GraspMonitor(ON, held_offsets=offsets)
     k, reason, readings = run(mon, 400, jitter=0.003, use_cloud=use_cloud, seed=3)
     assert k is None, reason
     drift = np.array([r.drift for r in readings])
@@ -256,7 +259,7 @@ def test_inward_and_lateral_moves_are_not_slips() -> None:
     """Only the rim sliding out of the fingers counts (see the module docstring)."""
     offsets, _ = scene()
     for direction in (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])):
-        mon = GraspMonitor(held_offsets=offsets)
+        mon = GraspMonitor(ON, held_offsets=offsets)
         k, reason, readings = run(mon, 60, slip_at=20, slip=0.01, direction=direction)
         assert k is None, reason
         assert max(r.drift[0] for r in readings) < 0.002
@@ -268,7 +271,7 @@ def test_the_drift_is_the_same_in_a_turned_world() -> None:
     turn = Rotation.from_rotvec([0.4, -0.7, 0.3])
     for use_cloud in (True, False):
         rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)  # the same frames
-        plain, turned = GraspMonitor(held_offsets=offsets), GraspMonitor(held_offsets=offsets)
+        plain, turned = GraspMonitor(ON, held_offsets=offsets), GraspMonitor(ON, held_offsets=offsets)
         for k in range(12):
             s = 0.004 if k >= 8 else 0.0  # a 4 mm drift: judged, below the bound
             nodes, cloud, pose = frame(rng_a, slip=s)
@@ -282,7 +285,7 @@ def test_the_drift_is_the_same_in_a_turned_world() -> None:
 
 def test_a_gripper_hidden_from_the_cloud_is_judged_from_the_tracked_rim() -> None:
     offsets, _ = scene()
-    cfg = GraspConfig(baseline_frames=3, min_points=5)
+    cfg = GraspConfig(enabled=True, baseline_frames=3, min_points=5)
     mon = GraspMonitor(cfg, held_offsets=offsets)
     rng = np.random.default_rng(0)
     with pytest.raises(ControlFault, match=r"the left gripper's rim moved 1[0-9] mm") as info:
@@ -294,7 +297,7 @@ def test_a_gripper_hidden_from_the_cloud_is_judged_from_the_tracked_rim() -> Non
             assert reading.sources == (expected, "cloud" if k >= 3 else "none")
     assert info.value.kind == "fault"
     assert k == 5  # judged from the rim from frame 3, the slip from frame 4: 2 frames
-    reading = GraspMonitor(held_offsets=offsets).update(nodes, pose, cloud=np.zeros((0, 3)))
+    reading = GraspMonitor(ON, held_offsets=offsets).update(nodes, pose, cloud=np.zeros((0, 3)))
     assert not reading.seen.any()  # an empty cloud shows nothing
 
 
@@ -303,7 +306,7 @@ def test_a_tracker_jump_vouched_for_by_the_cloud_is_no_slip() -> None:
     cloud shows no change: no fault; when the cloud then loses that rim, the tracked rim
     is judged against its new bias, so only a real slip after that is found."""
     offsets, _ = scene()
-    mon = GraspMonitor(held_offsets=offsets)
+    mon = GraspMonitor(ON, held_offsets=offsets)
     rng = np.random.default_rng(4)
     for k in range(40):
         bias = 0.015 if k >= 10 else 0.0
@@ -317,7 +320,7 @@ def test_a_tracker_jump_vouched_for_by_the_cloud_is_no_slip() -> None:
             nodes, cloud, pose = frame(rng, slip=0.01, node_bias=0.015, hide=(0,))
             mon.update(nodes, pose, cloud=cloud)
     # the same jump without a cloud to vouch for the grasp is (rightly) taken for a slip
-    alone = GraspMonitor(held_offsets=offsets)
+    alone = GraspMonitor(ON, held_offsets=offsets)
     with pytest.raises(ControlFault, match="left"):
         for k in range(30):
             nodes, _, pose = frame(rng, node_bias=0.015 if k >= 10 else 0.0)
@@ -326,7 +329,7 @@ def test_a_tracker_jump_vouched_for_by_the_cloud_is_no_slip() -> None:
 
 def test_frames_with_and_without_a_cloud_mix_and_disabled_never_raises() -> None:
     offsets, _ = scene()
-    mon = GraspMonitor(GraspConfig(baseline_frames=2), held_offsets=offsets)
+    mon = GraspMonitor(GraspConfig(enabled=True, baseline_frames=2), held_offsets=offsets)
     rng = np.random.default_rng(2)
     for k in range(3):
         nodes, cloud, pose = frame(rng)
@@ -346,7 +349,7 @@ def test_frames_with_and_without_a_cloud_mix_and_disabled_never_raises() -> None
 
 
 def test_tool_points_only_use_the_tool_frame_down_axis() -> None:
-    mon = GraspMonitor()
+    mon = GraspMonitor(ON)
     np.testing.assert_array_equal(mon.axes, [[0.0, 0.0, -1.0]] * 2)
     assert mon.held_offsets.shape == (2, 1, 3)
     k, reason, _ = run(mon, 40, slip_at=20, use_cloud=False)  # the rim is 3 cm below the tools
@@ -359,7 +362,7 @@ def test_tool_points_only_use_the_tool_frame_down_axis() -> None:
 def test_bad_input_raises_value_errors_naming_the_argument() -> None:
     offsets, pose = scene()
     nodes, cloud, _ = frame(np.random.default_rng(0))
-    mon = GraspMonitor(held_offsets=offsets)
+    mon = GraspMonitor(ON, held_offsets=offsets)
     bad_rim = nodes.copy()
     bad_rim[3, 1] = np.nan
     with pytest.raises(ValueError, match="rim contains NaN"):
@@ -382,11 +385,11 @@ def test_bad_input_raises_value_errors_naming_the_argument() -> None:
         mon.update(nodes, pose, cloud=cloud.ravel())
     assert mon.frames == 0 and mon.last is None  # nothing was taken in
     with pytest.raises(ValueError, match=r"held_offsets must have shape \(2, N, 3\)"):
-        GraspMonitor(held_offsets=np.zeros((3, 1, 3)))
+        GraspMonitor(ON, held_offsets=np.zeros((3, 1, 3)))
     with pytest.raises(ValueError, match="held_offsets contains NaN"):
-        GraspMonitor(held_offsets=np.full((2, 1, 3), np.nan))
+        GraspMonitor(ON, held_offsets=np.full((2, 1, 3), np.nan))
     with pytest.raises(ValueError, match="held_offsets must hold at least one point"):
-        GraspMonitor(held_offsets=np.zeros((2, 0, 3)))
+        GraspMonitor(ON, held_offsets=np.zeros((2, 0, 3)))
     with pytest.raises(TypeError, match="config must be a GraspConfig"):
         GraspMonitor({"bound": 0.01})  # type: ignore[arg-type]
 
@@ -399,7 +402,7 @@ def test_config_fields_are_validated_with_their_units() -> None:
     with pytest.raises(ValueError, match=r"grasps\.confirm_frames \(frames\)"):
         GraspConfig(confirm_frames=0)
     with pytest.raises(TypeError, match=r"grasps\.baseline_frames \(frames\)"):
-        GraspConfig(baseline_frames=2.5)  # type: ignore[arg-type]
+        GraspConfig(enabled=True, baseline_frames=2.5)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match=r"grasps\.enabled"):
         GraspConfig(enabled=1)  # type: ignore[arg-type]
     assert GraspConfig(adapt_frames=0).adapt_frames == 0  # a fixed baseline
@@ -426,7 +429,7 @@ def raise_run(
     sim = BagRimSim(**start, faults=() if slip is None else (slip,))
     camera = SimDepthCamera(sim, rng=seed)
     tracker = SPRTracker(32, perimeter=0.68)
-    monitors = {s: GraspMonitor(held_offsets=sim.held_offsets()) for s in ("cloud", "rim")}
+    monitors = {s: GraspMonitor(ON, held_offsets=sim.held_offsets()) for s in ("cloud", "rim")}
     found: dict[str, tuple[int | None, str]] = {"cloud": (None, ""), "rim": (None, "")}
     u = np.zeros(12)
     u[2] = u[8] = 0.003
@@ -465,3 +468,20 @@ def test_simulated_slip_of_the_right_grasp_is_named() -> None:
     for k, reason in found.values():
         assert k is not None and 51 <= k <= 52
         assert "the right gripper's rim moved" in reason
+
+
+def test_the_loop_stops_on_a_slip_when_the_monitor_is_on() -> None:
+    from soibag.loop import BaggingTask, GuardConfig, LoopConfig, Outcome, run_bagging
+    from soibag.objects import catalogue
+    from soibag.scenarios import bagging_start
+    from soibag.sim import BagRimSim, GraspSlip, SimDepthCamera
+
+    box = catalogue()["coffee_box"]
+    slip = GraspSlip(grasp=1, at_step=70, offset=(0.0, 0.0, -0.01))  # 22 steps after the probe
+    sim = BagRimSim(**bagging_start(box, 1000), faults=(slip,))
+    cfg = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()), grasps=ON)
+    rep = run_bagging(sim, SimDepthCamera(sim, rng=0), BaggingTask(box, 0.68), config=cfg,
+                      max_steps=60, rng=0)  # fmt: skip
+    assert rep.outcome is Outcome.FAULT and "grasp slipped: the right gripper" in rep.reason
+    assert 22 <= rep.steps <= 25  # stopped within a few periods of the slip
+    assert LoopConfig().grasps.enabled is False  # off by default

@@ -669,12 +669,16 @@ class FaultSetup:
         cameras (:func:`~soibag.loop.run_bagging` fuses their clouds).
     detail : str
         The fault as drawn, in words (empty for none).
+    loop_options : dict
+        :meth:`~soibag.loop.LoopConfig.with_options` for the trial's loop (a fault whose
+        detector is off by default turns it on).
     """
 
     start: dict[str, Any]
     perimeter: float
     camera: Callable[[BagRimSim, int], DepthCamera | tuple[DepthCamera, ...]] = _default_camera
     detail: str = ""
+    loop_options: dict[str, Any] = field(default_factory=dict)
 
 
 def _unit(gen: np.random.Generator) -> FloatArray:
@@ -883,7 +887,9 @@ class GraspSlipFault(Fault):
         start = {**base.start, "faults": (*base.start.get("faults", ()), slip)}
         side = "left" if grasp == 0 else "right"
         detail = f"{side} grasp slips {100 * self.distance:.1f} cm down at sim step {self.at_step}"
-        return replace(base, start=start, detail=detail)
+        # the loop's slip detector is off by default: this class measures it
+        options = {**base.loop_options, "grasps.enabled": True}
+        return replace(base, start=start, detail=detail, loop_options=options)
 
 
 @dataclass(frozen=True)
@@ -1143,6 +1149,7 @@ def run_robustness_trial(
     sim = BagRimSim(**setup.start)
     camera = setup.camera(sim, start.seed)
     config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
+    config = config.with_options(setup.loop_options)
     rep = run_bagging(
         sim,
         camera,

@@ -51,7 +51,10 @@ class GraspConfig:
     Parameters
     ----------
     enabled : bool, optional
-        ``False`` turns the monitor off (it measures nothing and never raises).
+        Turn the monitor on (off by default: over the 160 hard starts of
+        ``soibag bench population`` it stopped 4 runs without a slip, at drifts of
+        6–8 mm, against 6–11 mm measured for a 1 cm slip; a bound that separates the two
+        needs a better witness of the held rim than these channels).
     bound : float, optional
         Outward drift of the rim from its baseline, along the hold axis, that counts as a
         slip, m.
@@ -85,7 +88,7 @@ class GraspConfig:
     numbers are on the loop's documentation page ("Grasp slip").
     """
 
-    enabled: bool = config_field(True, "flag", "flag")
+    enabled: bool = config_field(False, "flag", "flag")
     bound: float = config_field(0.006, "m", "positive")
     confirm_frames: int = config_field(2, "frames", "count")
     baseline_frames: int = config_field(5, "frames", "count")
