@@ -271,7 +271,8 @@ def test_the_drift_is_the_same_in_a_turned_world() -> None:
     turn = Rotation.from_rotvec([0.4, -0.7, 0.3])
     for use_cloud in (True, False):
         rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)  # the same frames
-        plain, turned = GraspMonitor(ON, held_offsets=offsets), GraspMonitor(ON, held_offsets=offsets)
+        plain = GraspMonitor(ON, held_offsets=offsets)
+        turned = GraspMonitor(ON, held_offsets=offsets)
         for k in range(12):
             s = 0.004 if k >= 8 else 0.0  # a 4 mm drift: judged, below the bound
             nodes, cloud, pose = frame(rng_a, slip=s)
