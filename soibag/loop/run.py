@@ -195,8 +195,10 @@ def run_bagging(
         try:
             x0 = observe_now()
         except ControlFault as exc:  # no rim to start from: the view's fault
-            kind = "poor_view" if exc.kind == "lost_track" else exc.kind
-            raise ControlFault(exc.reason, kind=kind) from exc
+            if exc.kind != "lost_track":
+                raise
+            why = exc.reason.removeprefix("lost track of the rim: ")
+            raise ControlFault(f"cannot start: {why}", kind="poor_view") from exc
         setup["first_frame"] = time.perf_counter() - t0
         m0 = measures(x0)
         header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"],
