@@ -1039,8 +1039,8 @@ def _visible_fraction(
         j = _nearest(blk, samples)
         diff = blk - samples[j]
         near = np.einsum("ij,ij->i", diff, diff) <= r2
-        w = np.ones(blk.shape[0]) if wts is None else wts[s0 : s0 + 8192]
-        np.add.at(mass, j[near], w[near])
+        w = None if wts is None else wts[s0 : s0 + 8192][near]
+        mass += np.bincount(j[near], weights=w, minlength=k)
     filled = np.sort(mass[mass > 0.0])
     if filled.size == 0:
         return 0.0
