@@ -1,77 +1,23 @@
 """The closed bagging loop under its former name: :mod:`soibag.loop` re-exported.
 
 Every public name this module had is importable from here as before; the loop itself
-lives in :mod:`soibag.loop`, one module per concern.
+lives in :mod:`soibag.loop`, one module per concern, and the polygon helpers in
+:mod:`soibag.geometry`.
 """
 
+from soibag import loop
 from soibag.geometry import (
     encircle_placement,
     points_in_polygon,
     polygon_distance,
     signed_clearance,
 )
-from soibag.loop import (
-    STAGES,
-    TRANSITIONS,
-    BaggingController,
-    BaggingReport,
-    BaggingTask,
-    BaggingVerdict,
-    ControlFault,
-    GateConfig,
-    GoalConfig,
-    GuardConfig,
-    JacobianConfig,
-    JudgeConfig,
-    LoopConfig,
-    ModelCheckConfig,
-    Outcome,
-    PathConfig,
-    PerceptionConfig,
-    Phase,
-    RunRecorder,
-    ServoConfig,
-    StallDetector,
-    judge_bagging,
-    keep_grasp_distance,
-    keep_tools_clear,
-    paced_targets,
-    rim_penetration,
-    rim_stretch,
-    run_bagging,
-)
+from soibag.loop import *  # noqa: F403 - this module is the loop's names under another name
 
 __all__ = [
-    "STAGES",
-    "TRANSITIONS",
-    "BaggingController",
-    "BaggingReport",
-    "BaggingTask",
-    "BaggingVerdict",
-    "ControlFault",
-    "GateConfig",
-    "GoalConfig",
-    "GuardConfig",
-    "JacobianConfig",
-    "JudgeConfig",
-    "LoopConfig",
-    "ModelCheckConfig",
-    "Outcome",
-    "PathConfig",
-    "PerceptionConfig",
-    "Phase",
-    "RunRecorder",
-    "ServoConfig",
-    "StallDetector",
+    *loop.__all__,
     "encircle_placement",
-    "judge_bagging",
-    "keep_grasp_distance",
-    "keep_tools_clear",
-    "paced_targets",
     "points_in_polygon",
     "polygon_distance",
-    "rim_penetration",
-    "rim_stretch",
-    "run_bagging",
     "signed_clearance",
 ]
