@@ -309,13 +309,7 @@ def farthest_point_sampling(points: ArrayLike, n: int, *, start: int = 0) -> NDA
     return out
 
 
-def _ring_arclength(ring: FloatArray) -> tuple[FloatArray, FloatArray]:
-    seg = np.roll(ring, -1, axis=0) - ring
-    lengths = np.linalg.norm(seg, axis=1)
-    return lengths, np.concatenate([[0.0], np.cumsum(lengths)])
-
-
-def resample_ring(ring: ArrayLike, n: int) -> FloatArray:
+def resample_ring(ring: ArrayLike, n: int, *, check: bool = True) -> FloatArray:
     """Resample a closed polyline at ``n`` points equally spaced in arc length.
 
     Parameters
@@ -324,31 +318,52 @@ def resample_ring(ring: ArrayLike, n: int) -> FloatArray:
         Ordered vertices of a closed polyline (the last connects back to the first).
     n : int
         Number of output points, at least 3.
+    check : bool, optional
+        Validate ``ring`` and ``n`` (default).  ``False`` is for trusted internal arrays
+        (float64, finite, shape (N, 3) with N >= 2, ``n >= 3``) on a hot path; the zero
+        length check is kept.
 
     Returns
     -------
     ndarray, shape (n, 3)
         Points along the polyline, the first one at ``ring[0]``, in the same direction,
         consecutive points ``L/n`` apart in arc length (``L`` the polyline's length).
+
+    Raises
+    ------
+    ValueError
+        A bad shape, NaN/inf, fewer than 2 points, ``n < 3`` (with ``check``), or a ring
+        of zero length.
     """
-    r = check_points(ring, "ring", min_points=2)
-    n = check_int(n, "n", minimum=3)
-    scale = float(np.max(np.abs(r - r[0])))
+    if check:
+        r = check_points(ring, "ring", min_points=2)
+        n = check_int(n, "n", minimum=3)
+    else:
+        r = np.asarray(ring)
+    m = r.shape[0]
+    closed = np.empty((m + 1, 3))
+    closed[:m] = r
+    closed[m] = r[0]
+    step = closed[1:] - closed[:-1]
+    scale = float(np.abs(closed - r[0]).max())
     if scale == 0.0:
         raise ValueError("ring has zero length (all points coincide)")
     # arc lengths of a rescaled copy when squared lengths would overflow or underflow
     # (the parameters are scale-free; the points are interpolated on the ring itself)
-    unit = (r - r[0]) / scale if not 1e-100 < scale < 1e100 else r
-    lengths, cum = _ring_arclength(unit)
-    total = cum[-1]
-    if total <= 0.0:
+    unit = step / scale if not 1e-100 < scale < 1e100 else step
+    lengths = np.sqrt(np.einsum("ij,ij->i", unit, unit))
+    cum = np.empty(m + 1)
+    cum[0] = 0.0
+    np.cumsum(lengths, out=cum[1:])
+    total = float(cum[-1])
+    if not total > 0.0:
         raise ValueError("ring has zero length (all points coincide)")
-    closed = np.vstack([r, r[:1]])
     s = np.arange(n) * (total / n)
-    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, r.shape[0] - 1)
+    idx = np.searchsorted(cum, s, side="right") - 1
+    np.clip(idx, 0, m - 1, out=idx)
     seg_len = lengths[idx]
-    t = np.divide(s - cum[idx], seg_len, out=np.zeros_like(s), where=seg_len > 0.0)
-    out: FloatArray = closed[idx] + t[:, None] * (closed[idx + 1] - closed[idx])
+    t = np.divide(s - cum[idx], seg_len, out=np.zeros(n), where=seg_len > 0.0)
+    out: FloatArray = closed[idx] + t[:, None] * step[idx]
     return out
 
 

@@ -1031,7 +1031,7 @@ def _visible_fraction(
     if not length > 0.0:
         return 0.0
     k = max(3, math.ceil(length / resolution))
-    samples = resample_ring(ring, k)
+    samples = resample_ring(ring, k, check=False)
     mass = np.zeros(k)
     r2 = radius * radius
     for s0 in range(0, pts.shape[0], 8192):  # (chunk, k) blocks

@@ -227,6 +227,22 @@ class TestResampleRing:
         out = resample_ring(sq, 4)
         np.testing.assert_allclose(out[:, :2], [[0, 0], [1, 0], [1, 1], [0, 1]], atol=1e-12)
 
+    def test_trusted_path_matches_brute_force(self) -> None:
+        # reference: walk the closed polyline at L/n steps by explicit segment search
+        rng = np.random.default_rng(3)
+        ring = rng.normal(size=(9, 3))
+        closed = np.vstack([ring, ring[:1]])
+        seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        ref = []
+        for s in np.arange(13) * cum[-1] / 13:
+            i = max(j for j in range(9) if cum[j] <= s)
+            ref.append(closed[i] + (s - cum[i]) / seg[i] * (closed[i + 1] - closed[i]))
+        for check in (True, False):
+            np.testing.assert_allclose(resample_ring(ring, 13, check=check), ref, atol=1e-12)
+        with pytest.raises(ValueError, match="zero length"):
+            resample_ring(np.ones((4, 3)), 5, check=False)
+
     def test_bad_input(self) -> None:
         with pytest.raises(ValueError, match="zero length"):
             resample_ring(np.ones((4, 3)), 5)
