@@ -226,6 +226,7 @@ def probe_jacobian(
     return_tol: float = 1e-6,
     max_return_steps: int = 10,
     limits: SafetyLimits | None = None,
+    guard: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
 ) -> FloatArray:
     """The initial Jacobian ``Ĵ_0`` from small ± motions of each degree of freedom.
 
@@ -263,6 +264,13 @@ def probe_jacobian(
         the grasps past their distance limit.  A probe cut short on one side gives a
         one-sided difference (the slope uses the measured poses); default None sends
         the motions as they are (an arm that saturates itself).
+    guard : callable, optional
+        ``guard(u (12,), r (12,)) -> (12,)``: every probe, undo and return motion passes
+        through it after ``limits`` — the loop's own command guard
+        (:meth:`soibag.loop.guards.CommandGuard.apply`), which takes out the motion that
+        would bring a gripper or a held point too close to the object or an obstacle.
+        A probe towards an obstacle is then cut on that side and measured one-sided, as
+        with ``limits``; the probe directions stay clear of anything near a grasp.
 
     Returns
     -------
@@ -304,9 +312,16 @@ def probe_jacobian(
     if limits is not None and not isinstance(limits, SafetyLimits):
         raise TypeError(f"limits must be a SafetyLimits or None, got {type(limits).__name__}")
 
+    if guard is not None and not callable(guard):
+        raise TypeError(f"guard must be callable or None, got {type(guard).__name__}")
+
     def send(u: FloatArray) -> FloatArray:
-        if limits is not None:
-            u = saturate(u, limits, check_array(arm.poses(), "arm.poses()", shape=(12,)))
+        if limits is not None or guard is not None:
+            r = check_array(arm.poses(), "arm.poses()", shape=(12,))
+            if limits is not None:
+                u = saturate(u, limits, r)
+            if guard is not None:
+                u = check_array(guard(u, r), "guard(u, r)", shape=(12,))
         arm.step(u)
         return u
 
@@ -329,8 +344,9 @@ def probe_jacobian(
             moved = rp - rm
             if not allowed >= min_motion * s[k]:
                 raise RobotError(
-                    f"probe of pose entry {k}: the safety limits allow only {allowed:.3g} "
-                    f"of motion (the probe asks {2.0 * s[k]:.3g})"
+                    f"probe of pose entry {k}: the safety limits and the guard allow only "
+                    f"{allowed:.3g} of motion (the probe asks {2.0 * s[k]:.3g}; near an "
+                    "obstacle or a limit on both sides)"
                 )
             if not moved >= min_motion * allowed:
                 raise RobotError(

@@ -793,3 +793,32 @@ def test_side_camera_pose_by_hand() -> None:
         side_camera_pose([0.0, 0.0])
     with pytest.raises(TypeError, match="elevation"):
         side_camera_pose(target, elevation="up")  # type: ignore[arg-type]
+
+
+def test_the_scenes_obstacles_are_drawn_and_hide_the_rim_under_them() -> None:
+    from soibag.geometry import Box
+    from soibag.objects import catalogue
+    from soibag.scene import Scene
+    from soibag.sim import BagRimSim
+
+    obj = catalogue()["coffee_box"]
+    plain = BagRimSim(obj=obj)
+    x = np.asarray(plain.rim())
+    # a plate over the rim's +y half, between the rim and the object's bottom
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    top = np.array([0.0, 0.5 * hi[1] + 0.02, hi[2] + 0.02])  # clear of the grasps (y = 0)
+    plate = Box(center=top, size=[0.4, hi[1], 0.01])
+    walled = BagRimSim(obj=obj, scene=Scene(obj, obstacles=(plate,)))
+    np.testing.assert_allclose(walled.rim(), x)  # the plant is the same
+    a = SimDepthCamera(plain, rng=0).render()
+    b = SimDepthCamera(walled, rng=0).render()
+    # the plate's pixels: object-coloured solid at the plate's depth (camera 1 m above)
+    u, z = SimDepthCamera(walled, rng=0).project((top + np.array([0.0, 0.0, 0.005]))[None])
+    col, row = (round(float(v)) for v in u[0])
+    assert b.labels[row, col] == LABEL_OBJECT and a.labels[row, col] != LABEL_OBJECT
+    assert float(b.clean_depth[row, col]) == pytest.approx(float(z[0]), abs=2e-3)
+    # the rim under the plate is hidden: its +y half is gone from the image
+    seen_a = np.count_nonzero(a.labels == LABEL_RIM)
+    seen_b = np.count_nonzero(b.labels == LABEL_RIM)
+    assert 0.3 * seen_a < seen_b < 0.7 * seen_a
+    assert lo[1] < 0.0 < hi[1]

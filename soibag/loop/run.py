@@ -208,7 +208,12 @@ def run_bagging(
         t0 = time.perf_counter()
         jc = cfg.jacobian
         probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
-        bc.set_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+        # the probe's motions pass through the loop's own guard: none drives a gripper
+        # or a held point towards the object or an obstacle (that side is cut)
+        guard = bc.guard.apply
+        bc.set_jacobian(
+            probe_jacobian(arm, observe_now, step=probe, limits=bc.limits, guard=guard)
+        )
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = observe_now()
@@ -234,7 +239,9 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+                bc.offer_jacobian(
+                    probe_jacobian(arm, observe_now, step=probe, limits=bc.limits, guard=guard)
+                )
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue

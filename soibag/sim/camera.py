@@ -1,4 +1,4 @@
-"""A simulated RGB-D camera that renders the bag rim, the object and the grippers.
+"""A simulated RGB-D camera that renders the bag rim, the object, obstacles and the grippers.
 
 :class:`SimDepthCamera` stands in for the paper's Intel RealSense D455, mounted eye-to-hand
 above the workspace and looking straight down at 640×480 (Sec. V-A, "Experimental
@@ -8,7 +8,8 @@ set-up").  It renders, with a numpy z-buffer and no OpenGL:
   has a green rim "for ease of perception" — by casting each pixel's ray against the exact
   capsule (cylinder + spherical caps) of every rim segment inside that segment's
   screen-space footprint;
-* the object (``sim.obj.mesh``) and simple box-shaped grippers at the two grasp poses
+* the object (``sim.obj.mesh``), the scene's obstacles (``sim.scene.obstacles``, boxes,
+  when the source has a scene) and simple box-shaped grippers at the two grasp poses
   (``sim.poses()``) by triangle rasterisation, with barycentric, perspective-correct depth
   vectorised over the pixels of each triangle's bounding box;
 * an optional table plane, or no reading behind the scene;
@@ -239,7 +240,8 @@ class RimSource(Protocol):
     ``poses()`` the arm poses ``(12,)`` ``[p_L, φ_L, p_R, φ_R]`` (metres, rotation vectors)
     where the grippers are drawn.  A source may also have an ``obj`` attribute: a
     :class:`~soibag.objects.BaggableObject`, anything with a ``mesh`` holding ``vertices``
-    (V, 3) and outward-wound ``faces`` (F, 3), or ``None``.
+    (V, 3) and outward-wound ``faces`` (F, 3), or ``None``; and a ``scene`` attribute
+    whose ``obstacles`` (boxes with ``corners`` (8, 3)) are drawn as solid geometry.
     :class:`~soibag.sim.rim.BagRimSim` is one; :class:`StaticRim` wraps a fixed ring (a
     :class:`~soibag.synthetic.RimCurve`'s nodes, say).
     """
@@ -350,6 +352,16 @@ class StaticRim:
     def poses(self) -> FloatArray:
         """The arm poses, shape (12,) (a copy)."""
         return self._poses.copy()
+
+
+def _scene_boxes(sim: Any) -> FloatArray:
+    """The corners of the source's scene obstacles (``sim.scene.obstacles``, boxes with
+    ``corners`` (8, 3)), shape (B, 8, 3), m; (0, 8, 3) without a scene."""
+    scene = getattr(sim, "scene", None)
+    obstacles = getattr(scene, "obstacles", ()) if scene is not None else ()
+    if not obstacles:
+        return np.zeros((0, 8, 3))
+    return np.stack([np.asarray(box.corners, dtype=np.float64) for box in obstacles])
 
 
 def _check_color(value: object, name: str) -> tuple[int, int, int]:
@@ -790,7 +802,7 @@ class SimDepthCamera:
         opts = self._options
         rim = check_ring(sim.rim(), "sim.rim()")
         W, H = self._intrinsics.width, self._intrinsics.height
-        static = self._static_layer(getattr(sim, "obj", None))
+        static = self._static_layer(getattr(sim, "obj", None), _scene_boxes(sim))
         layers = [self._tube_layer(rim)]
         if opts.render_grippers:
             poses = check_vector(sim.poses(), "sim.poses()", 12)
@@ -855,8 +867,9 @@ class SimDepthCamera:
         rgb = s[:, None] * np.asarray(base, dtype=np.float64)
         return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
-    def _static_layer(self, obj: Any) -> _StaticCache:
-        """Background (+ table) and the object, cached while the object is unchanged."""
+    def _static_layer(self, obj: Any, boxes: FloatArray) -> _StaticCache:
+        """Background (+ table), the object and the obstacles' boxes (``boxes``: their
+        corners, (B, 8, 3)), cached while they are unchanged."""
         if obj is not None:
             mesh = getattr(obj, "mesh", None)
             if mesh is None or not hasattr(mesh, "vertices") or not hasattr(mesh, "faces"):
@@ -868,6 +881,19 @@ class SimDepthCamera:
             verts = np.zeros((0, 3))
             faces = np.zeros((0, 3), dtype=np.int64)
             key = (0, 0)
+        if obj is not None:
+            if verts.ndim != 2 or verts.shape[1] != 3 or not np.all(np.isfinite(verts)):
+                raise ValueError("sim.obj.mesh.vertices must be a finite (V, 3) array")
+            if (
+                faces.ndim != 2
+                or faces.shape[1] != 3
+                or (faces.size and (faces.min() < 0 or faces.max() >= len(verts)))
+            ):
+                raise ValueError("sim.obj.mesh.faces must be a (F, 3) array of vertex indices")
+        if boxes.shape[0]:  # the obstacles: solid boxes the camera cannot see through
+            box_faces = BOX_TRIANGLES[None] + 8 * np.arange(boxes.shape[0])[:, None, None]
+            faces = np.concatenate([faces, box_faces.reshape(-1, 3) + verts.shape[0]])
+            verts = np.concatenate([verts, boxes.reshape(-1, 3)])
         c = self._static
         if (
             c is not None
@@ -878,15 +904,6 @@ class SimDepthCamera:
             and np.array_equal(c.faces, faces)
         ):
             return c
-        if obj is not None:
-            if verts.ndim != 2 or verts.shape[1] != 3 or not np.all(np.isfinite(verts)):
-                raise ValueError("sim.obj.mesh.vertices must be a finite (V, 3) array")
-            if (
-                faces.ndim != 2
-                or faces.shape[1] != 3
-                or (faces.size and (faces.min() < 0 or faces.max() >= len(verts)))
-            ):
-                raise ValueError("sim.obj.mesh.faces must be a (F, 3) array of vertex indices")
         opts = self._options
         W, H = self._intrinsics.width, self._intrinsics.height
         zbuf = np.full(W * H, np.inf, dtype=np.float32)
@@ -907,7 +924,7 @@ class SimDepthCamera:
             cos = np.array([up * self._light_world[2]])
             color[hit] = self._shade(cos, opts.table_color)[0]
             labels[hit] = LABEL_TABLE
-        if obj is not None and len(faces):
+        if len(faces):
             layer = self._triangle_layer(verts[faces], opts.object_color, LABEL_OBJECT, cull=False)
             _composite([layer], zbuf, color, labels)
         clean = np.where(np.isfinite(zbuf), zbuf, np.float32(0.0)).astype(np.float32)
