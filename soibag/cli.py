@@ -7,6 +7,7 @@
 ``soibag bench table2``   the paper's Table 2 reproduced (planning and closed-loop trials)
 ``soibag bench population``  the closed loop over many hard starts (ground-truth success)
 ``soibag bench robustness``  the closed loop on generated objects under injected faults
+``soibag bench obstacles``   the closed loop in the obstacle scenes
 ``soibag --version``      the installed version
 """
 
@@ -487,6 +488,49 @@ def _robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def _obstacles(args: argparse.Namespace) -> int:
+    import concurrent.futures
+    from pathlib import Path
+
+    from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
+
+    name = "soibag bench obstacles"
+    for flag, value, low in (("--starts", args.starts, 1), ("--workers", args.workers, 1),
+                             ("--seed", args.seed, 0)):  # fmt: skip
+        if value < low:
+            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
+            return 2
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    unknown = [s for s in scenes if s not in OBSTACLE_SCENES]
+    if not scenes or unknown:
+        print(f"{name}: --scenes: unknown scene(s) {', '.join(unknown) or '(none given)'}; "
+              f"known: {', '.join(OBSTACLE_SCENES)}", file=sys.stderr)  # fmt: skip
+        return 2
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not out.parent.is_dir():
+        print(f"{name}: --out {out}: no such directory", file=sys.stderr)
+        return 2
+    total, done = len(scenes) * args.starts, [0]
+
+    def progress(t: ObstacleTrial) -> None:
+        done[0] += 1
+        what = "bagged" if t.success else f"FAILED ({t.outcome})"
+        print(f"[{done[0]}/{total}] {t.scene} start {t.start}: {what}, {t.steps} steps",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    kwargs: dict[str, Any] = {"seed": args.seed, "on_result": progress}
+    if args.workers == 1:
+        result = run_obstacles(scenes, args.starts, **kwargs)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            result = run_obstacles(scenes, args.starts, executor=pool, **kwargs)
+    print(result.to_markdown(), end="")
+    if out is not None:
+        out.write_text(result.to_json())
+        print(f"wrote {out}")
+    return 0
+
+
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
         "robustness",
@@ -634,6 +678,21 @@ def _parser() -> argparse.ArgumentParser:
     pop.add_argument("--out", default=None, help="write every run and the summary as JSON")
     pop.set_defaults(func=_population)
     _add_robustness_parser(bench_sub, verbose)
+    obs = bench_sub.add_parser(
+        "obstacles",
+        parents=[verbose],
+        help="the closed loop in the obstacle scenes (ground truth)",
+    )
+    obs.add_argument("--starts", type=int, default=8, help="starts per scene (default 8)")
+    obs.add_argument(
+        "--scenes",
+        default="narrow_passage,cluttered_shelf,overhang",
+        help="comma-separated scenes (default narrow_passage,cluttered_shelf,overhang)",
+    )
+    obs.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    obs.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    obs.add_argument("--out", default=None, help="write every run as JSON")
+    obs.set_defaults(func=_obstacles)
     return parser
 
 
