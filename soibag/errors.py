@@ -45,11 +45,13 @@ class ControlFault(SoibagError, RuntimeError):
     ----------
     reason : str
         What went wrong, for the report.
-    kind : {"fault", "lost_track", "poor_view", "plan_failed"}, optional
-        The run's outcome this fault makes (:class:`soibag.loop.Outcome`'s value).
+    kind : {"fault", "lost_track", "poor_view", "plan_failed", "camera_pose"}, optional
+        The run's outcome this fault makes (:class:`soibag.loop.Outcome`'s value);
+        ``"camera_pose"``: the camera's reported pose was measured off by more than the
+        loop corrects (:mod:`soibag.loop.calibration`).
     """
 
-    KINDS = ("fault", "lost_track", "poor_view", "plan_failed")
+    KINDS = ("fault", "lost_track", "poor_view", "plan_failed", "camera_pose")
 
     def __init__(self, reason: str, *, kind: str = "fault") -> None:
         super().__init__(reason)

@@ -13,11 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from soibag._format import summary_repr
 from soibag._validate import (
     check_array,
     check_direction,
     check_int,
     check_points,
+    check_positive,
     check_rigid_transform,
     check_rotation,
     check_vector,
@@ -26,7 +28,9 @@ from soibag.geometry import COLLINEAR_RTOL
 
 __all__ = [
     "Frame",
+    "PoseCorrection",
     "align_ring",
+    "estimate_camera_correction",
     "farthest_point_sampling",
     "plane_frame",
     "resample_ring",
@@ -434,3 +438,242 @@ def align_ring(ring: ArrayLike, reference: ArrayLike) -> FloatArray:
     r = check_points(ring, "ring", min_points=3)
     src = r[::-1] if rev else r
     return np.roll(src, -shift, axis=0)
+
+
+# -- the residual correction of a camera's pose (its calibration checked) ---------------
+
+
+@dataclass(frozen=True, repr=False)
+class PoseCorrection:
+    """The residual rigid correction of a camera's reported pose.
+
+    Attributes
+    ----------
+    T_world_camera : ndarray, shape (4, 4)
+        The corrected camera pose: ``correction @ reported``.
+    correction : ndarray, shape (4, 4)
+        The world-frame rigid transform ``C`` that moves the points as the reported pose
+        places them onto where they are: ``C p_seen ≈ p_world``.
+    translation : float
+        How far ``C`` moves the (weighted) centroid of the points as seen, m: the
+        camera's error where it was measured.
+    rotation : float
+        The rotation angle of ``C``, rad.
+    rms : float
+        Root mean square of the residuals ``|C p_seen − p_world|`` left after the
+        correction, m (unweighted).
+    rms_before : float
+        The same before it (``|p_seen − p_world|``), m.
+    translation_std : float
+        Standard deviation of ``translation`` from the residual scatter (the square root
+        of the trace of its covariance), m: ``inf`` when there are no spare equations.
+    rotation_std : float
+        The same for the rotation vector, rad.
+    n_points : int
+        Correspondences used.
+    centroid : ndarray, shape (3,)
+        Where ``translation`` is measured: the weighted centroid of the points as seen,
+        world frame, m.
+    """
+
+    T_world_camera: FloatArray
+    correction: FloatArray
+    translation: float
+    rotation: float
+    rms: float
+    rms_before: float
+    translation_std: float
+    rotation_std: float
+    n_points: int
+    centroid: FloatArray
+
+    __repr__ = summary_repr
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    """Cross-product matrices ``[v]×`` of rows ``v`` (N, 3) -> (N, 3, 3)."""
+    out = np.zeros((v.shape[0], 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def _information(weights: ArrayLike | None, n: int) -> FloatArray:
+    """Per-correspondence information matrices (n, 3, 3) from ``weights``."""
+    if weights is None:
+        return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape == (n,):
+        if not np.all(np.isfinite(w)) or np.any(w < 0.0):
+            raise ValueError("weights must be finite and non-negative")
+        return w[:, None, None] * np.eye(3)
+    w = check_array(w, "weights", shape=(n, 3, 3))
+    if not np.allclose(w, np.swapaxes(w, 1, 2), atol=1e-12 * max(1.0, float(np.abs(w).max()))):
+        raise ValueError("weights of shape (N, 3, 3) must be symmetric")
+    if np.any(np.linalg.eigvalsh(w) < -1e-12 * max(1.0, float(np.abs(w).max()))):
+        raise ValueError("weights of shape (N, 3, 3) must be positive semi-definite")
+    return w
+
+
+def estimate_camera_correction(
+    world_points: ArrayLike,
+    camera_points: ArrayLike,
+    T_world_camera: ArrayLike,
+    *,
+    weights: ArrayLike | None = None,
+    rotation: bool = True,
+    rotation_stiffness: float = 0.0,
+    iterations: int = 20,
+) -> PoseCorrection:
+    """The residual rigid correction of ``T_world_camera`` from point correspondences.
+
+    Points known in the world frame (``world_points``, for example the rim points the
+    grippers hold) and the same points as the camera sees them (``camera_points``, in
+    the camera's frame) give the correction ``C`` that minimises the weighted squared
+    residuals ``Σ_i (C p_i − w_i)ᵀ W_i (C p_i − w_i) + k |φ|²`` with
+    ``p_i = T_world_camera · q_i`` (where the reported pose places the seen points),
+    ``φ`` the rotation vector of ``C`` and ``k`` the ``rotation_stiffness``.  With
+    isotropic equal weights and no stiffness this is the closed-form rigid fit of Kabsch
+    (SVD), to which the Gauss–Newton iterations used here converge.
+
+    Parameters
+    ----------
+    world_points : array_like, shape (N, 3)
+        The points where they are, world frame, m.
+    camera_points : array_like, shape (N, 3)
+        The same points as the camera sees them, camera frame, m.
+    T_world_camera : array_like, shape (4, 4)
+        The camera's reported pose (camera → world).
+    weights : array_like, shape (N,) or (N, 3, 3), optional
+        Each correspondence's weight, or its information matrix in the world frame
+        (symmetric positive semi-definite, 1/m²: a point known only across a line gets a
+        rank-2 matrix).  Default: all 1.
+    rotation : bool, optional
+        Estimate the rotation as well (at least 3 non-collinear points); ``False``: a
+        translation only (at least 1 point).
+    rotation_stiffness : float, optional
+        ``k``, m² (in the weights' units times m²): a prior that keeps a poorly observed
+        rotation small (0: none; then the points must not be collinear).
+    iterations : int, optional
+        Gauss–Newton iterations at most (they stop once the update is below 1e-12).
+
+    Returns
+    -------
+    PoseCorrection
+        ``T_world_camera`` corrected, ``C``, the translation (m) at the points' centroid
+        and the rotation (rad) of ``C``, the RMS residual before and after (m).
+
+    Raises
+    ------
+    ValueError
+        Shapes that differ or are wrong, non-finite values, a pose that is not rigid, bad
+        weights; too few correspondences (the message gives the count needed: 3 for a
+        rotation, 1 for a translation); collinear points (or weights that leave a
+        direction unobserved) with ``rotation=True`` and no stiffness.
+    """
+    w_pts = check_points(world_points, "world_points", min_points=0)
+    q_pts = check_points(camera_points, "camera_points", min_points=0)
+    if w_pts.shape != q_pts.shape:
+        raise ValueError(
+            f"world_points and camera_points must have the same shape, got {w_pts.shape} "
+            f"and {q_pts.shape}"
+        )
+    T = check_rigid_transform(T_world_camera, "T_world_camera")
+    k = check_positive(rotation_stiffness, "rotation_stiffness", allow_zero=True)
+    iters = check_int(iterations, "iterations", minimum=1)
+    n = w_pts.shape[0]
+    need = 3 if rotation else 1
+    if n < need:
+        what = "a rotation and a translation" if rotation else "a translation"
+        raise ValueError(
+            f"{n} correspondence(s) given: estimating {what} needs at least {need} "
+            f"{'non-collinear ' if rotation else ''}points"
+        )
+    info = _information(weights, n)
+    p = q_pts @ T[:3, :3].T + T[:3, 3]
+    mass = np.trace(info, axis1=1, axis2=2)
+    if float(mass.sum()) <= 0.0:
+        raise ValueError("weights are all zero: no correspondence is observed")
+    c = (mass @ p) / float(mass.sum())
+    info_sum = info.sum(axis=0)
+    ev = np.linalg.eigvalsh(info_sum)
+    if ev[0] <= 1e-9 * ev[-1]:
+        raise ValueError(
+            "the weights leave a direction of the translation unobserved: the "
+            "correspondences' information matrices must together span all of 3-D"
+        )
+    dp = p - c
+    if rotation and k == 0.0:
+        sv = np.linalg.svd(dp * np.sqrt(mass)[:, None], compute_uv=False)
+        if sv[1] <= COLLINEAR_RTOL**0.5 * max(sv[0], 1e-300):
+            raise ValueError(
+                f"the {n} correspondences are collinear (or coincide): a rotation needs at "
+                "least 3 non-collinear points (or a rotation_stiffness)"
+            )
+    R = np.eye(3)
+    t = np.zeros(3)
+    dim = 6 if rotation else 3
+    reg = np.zeros((dim, dim))
+    if rotation:
+        reg[3:, 3:] = k * np.eye(3)
+    A = np.eye(dim)
+    for _ in range(iters):
+        q = dp @ R.T
+        resid = q + c + t - w_pts
+        J = np.zeros((n, 3, dim))
+        J[:, :, :3] = np.eye(3)
+        if rotation:
+            J[:, :, 3:] = -_skew(q)
+        JW = np.einsum("nij,njk->nik", np.swapaxes(J, 1, 2), info)
+        A = np.einsum("nij,njk->ik", JW, J) + reg
+        g = np.einsum("nij,nj->i", JW, resid)
+        if rotation:
+            g[3:] += k * _log_rotation(R)
+        try:
+            delta = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError as exc:  # pragma: no cover - guarded by the checks
+            raise ValueError(f"the correspondences do not determine the correction: {exc}") from exc
+        t = t + delta[:3]
+        if rotation:
+            x, y, z = delta[3:].tolist()
+            R = np.array(rotvec_rows(x, y, z)) @ R
+        if float(np.max(np.abs(delta))) < 1e-12:
+            break
+    C = np.eye(4)
+    C[:3, :3] = R
+    C[:3, 3] = c + t - R @ c
+    after = dp @ R.T + c + t - w_pts
+    rms = float(np.sqrt(np.mean(np.sum(after**2, axis=1))))
+    rms_before = float(np.sqrt(np.mean(np.sum((p - w_pts) ** 2, axis=1))))
+    dof = 3 * n - dim
+    chi2 = float(np.einsum("ni,nij,nj->", after, info, after))
+    if dof > 0:
+        cov = (chi2 / dof) * np.linalg.inv(A)
+        t_std = float(np.sqrt(max(0.0, float(np.trace(cov[:3, :3])))))
+        r_std = float(np.sqrt(max(0.0, float(np.trace(cov[3:, 3:]))))) if rotation else 0.0
+    else:
+        t_std, r_std = math.inf, (math.inf if rotation else 0.0)
+    return PoseCorrection(
+        T_world_camera=C @ T,
+        correction=C,
+        translation=float(np.linalg.norm(t)),
+        rotation=float(np.linalg.norm(_log_rotation(R))),
+        rms=rms,
+        rms_before=rms_before,
+        translation_std=t_std,
+        rotation_std=r_std,
+        n_points=n,
+        centroid=c,
+    )
+
+
+def _log_rotation(R: FloatArray) -> FloatArray:
+    """The rotation vector of ``R`` (3,), rad (away from π; the corrections are small)."""
+    angle = math.acos(max(-1.0, min(1.0, 0.5 * (float(np.trace(R)) - 1.0))))
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = math.sin(angle)
+    if s < 1e-12:
+        return 0.5 * axis
+    out: FloatArray = axis * (0.5 * angle / s)
+    return out

@@ -174,6 +174,24 @@ class CameraRig:
         self.depth_offset = depth_offset
         self.voxel = voxel
         self.poses: list[FloatArray] | None = None  # the first frames' T_world_camera
+        #: Per camera, the world-frame correction ``C`` (4, 4) of its reported pose found
+        #: by the camera check (:mod:`soibag.loop.calibration`), or None: its clouds are
+        #: mapped by ``C`` (as if its frames reported ``C @ T_world_camera``).
+        self.corrections: list[FloatArray | None] = [None] * len(self.readers)
+
+    def correct(self, index: int, correction: FloatArray) -> None:
+        """From now on map camera ``index``'s clouds by ``correction`` (4, 4), world frame."""
+        self.corrections[index] = np.array(correction, dtype=np.float64)
+
+    def clouds(self, frames: Sequence[RGBDFrame]) -> list[FloatArray]:
+        """Each camera's world-frame rim cloud (N_i, 3), m, with its correction applied."""
+        out = []
+        for f, c in zip(frames, self.corrections, strict=True):
+            pts = rim_cloud(f, depth_offset=self.depth_offset)
+            if c is not None:
+                pts = pts @ c[:3, :3].T + c[:3, 3]
+            out.append(pts)
+        return out
 
     def capture(self) -> list[RGBDFrame]:
         """One new frame of every camera (the first time: their poses checked)."""
@@ -195,5 +213,8 @@ class CameraRig:
 
     def cloud(self, frames: Sequence[RGBDFrame]) -> FloatArray:
         """The world-frame rim cloud (N, 3), m: one camera's as it is, several fused."""
-        clouds = [rim_cloud(f, depth_offset=self.depth_offset) for f in frames]
-        return clouds[0] if len(clouds) == 1 else fuse_clouds(clouds, voxel=self.voxel)
+        return self.fuse(self.clouds(frames))
+
+    def fuse(self, clouds: Sequence[FloatArray]) -> FloatArray:
+        """One camera's cloud as it is, several fused (:func:`~soibag.perception.fuse_clouds`)."""
+        return clouds[0] if len(clouds) == 1 else fuse_clouds(list(clouds), voxel=self.voxel)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from soibag._format import summary_repr
+from soibag.loop.calibration import CalibrationConfig
 from soibag.loop.fields import config_field, validate_fields
 from soibag.loop.grasps import GraspConfig
 from soibag.loop.guards import GuardConfig
@@ -29,6 +30,7 @@ from soibag.spr_gmm import SPRConfig
 
 __all__ = [
     "SUPERVISORS",
+    "CalibrationConfig",
     "GateConfig",
     "GoalConfig",
     "GuardConfig",
@@ -253,6 +255,7 @@ _SECTIONS: dict[str, type] = {
     "grasps": GraspConfig,
     "judge": JudgeConfig,
     "perception": PerceptionConfig,
+    "calibration": CalibrationConfig,
 }
 
 
@@ -282,6 +285,9 @@ class LoopConfig:
         The success test's tolerances.
     perception : PerceptionConfig, optional
         The camera's reading.
+    calibration : CalibrationConfig, optional
+        The camera-pose check during the Jacobian probe (with ``guards.held_points``
+        configured).
     supervisor : {"auto", "path", "servo"}, optional
         ``"path"``: ours — follow ``G`` through the gate, placement, lift and
         re-centring; ``"servo"``: the servo baselines' static ``x†`` then ``x*``;
@@ -306,6 +312,7 @@ class LoopConfig:
     grasps: GraspConfig = field(default_factory=GraspConfig)
     judge: JudgeConfig = field(default_factory=JudgeConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     supervisor: str = "auto"
     planner: str = "cbirrt"
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)

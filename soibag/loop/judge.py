@@ -75,6 +75,10 @@ class Outcome(enum.Enum):
     #: The first frame showed too little of the rim to start (the tracker's reason names
     #: the view: how much of the rim it shows, what hides the rest).
     POOR_VIEW = "poor_view"
+    #: The camera's reported pose was measured off (at the rim the grippers hold) by more
+    #: than the loop corrects: the run stopped after the Jacobian probe, the message
+    #: names the measured offset (:mod:`soibag.loop.calibration`).
+    CAMERA_POSE = "camera_pose"
     #: No bagging SOI, or the planner found no path (at the start or on a re-plan).
     PLAN_FAILED = "plan_failed"
     #: Any other fault: the arm or camera raised, bad data, the rim strayed after the

@@ -162,14 +162,14 @@ class BaggingReport:
 
 
 def _verdict(header: Mapping[str, Any], observed: Sequence[Mapping[str, Any]],
-             last: FloatArray) -> BaggingVerdict:  # fmt: skip
+             last: FloatArray, extra_margin: float = 0.0) -> BaggingVerdict:  # fmt: skip
     pen = max([float(header.get("x0_penetration", 0.0))] + [s["penetration"] for s in observed])
     st = max([float(header.get("x0_stretch", -1.0))] + [s["stretch"] for s in observed])
     return judge_bagging(
         last, np.asarray(header["bottom_vertices"], dtype=np.float64), gamma=float(header["gamma"]),
         penetration=pen, stretch=st, penetration_tol=float(header["penetration_tol"]),
         max_stretch=float(header["max_stretch"]),
-        enclose_margin=float(header.get("enclose_margin", 0.0)),
+        enclose_margin=float(header.get("enclose_margin", 0.0)) + extra_margin,
     )  # fmt: skip
 
 
@@ -204,7 +204,9 @@ def build_report(
         vals = np.asarray([sum(s["timings"][k] for k in keys) for s in steps])
         timings[name] = float(np.median(vals))
         timings_p95[name] = float(np.percentile(vals, 95))
-    verdict = _verdict(header, observed, estimates[-1]) if estimates.shape[0] else None
+    # the camera check's residual widens the enclose margin (soibag.loop.calibration)
+    extra = float(((end or {}).get("calibration") or {}).get("margin", 0.0))
+    verdict = _verdict(header, observed, estimates[-1], extra) if estimates.shape[0] else None
     final_error = math.inf
     goal = header.get("x_star", plan.waypoints[-1] if plan is not None else None)
     if verdict is not None and goal is not None:

@@ -15,6 +15,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from soibag.broyden import probe_jacobian
 from soibag.control import ShapeController
 from soibag.errors import ControlFault
 from soibag.hardware.protocols import DepthCamera, DualArm
+from soibag.loop.calibration import CameraCalibrator, check_correction
 from soibag.loop.cameras import (
     CameraRig,
     SamePoseError,
@@ -44,6 +46,7 @@ from soibag.loop.record import (
 from soibag.loop.task import BaggingTask
 from soibag.perception import DEFAULT_FUSION_VOXEL
 from soibag.planning import SOIPlan
+from soibag.spr_gmm import SPRTracker
 
 __all__ = ["run_bagging"]
 
@@ -183,8 +186,62 @@ def run_bagging(
         if recorder is not None:
             recorder.write(record)
 
+    held = cfg.guards.held_points
+    calibrators: list[CameraCalibrator] = []
+    if cfg.calibration.enabled and held is not None:
+        calibrators = [CameraCalibrator(cfg.calibration, held_offsets=held) for _ in cameras]
+    elif cfg.calibration.enabled:
+        logger.info("camera check skipped: guards.held_points is not configured")
+    collecting = [bool(calibrators)]
+    calibration: dict[str, Any] = {"checked": False}
+
     def observe_now() -> FloatArray:
-        return bc.observe(rig.cloud(rig.capture()))
+        frames = rig.capture()
+        clouds = rig.clouds(frames)
+        if collecting[0]:
+            r_now = np.asarray(arm.poses(), dtype=np.float64)
+            for cal, f, c in zip(calibrators, frames, clouds, strict=True):
+                cal.add(c, r_now, f.T_world_camera)
+        return bc.observe(rig.fuse(clouds))
+
+    def check_cameras(J: FloatArray) -> FloatArray:
+        """Estimate each camera's pose error from the probe; correct it or stop."""
+        collecting[0] = False
+        extra = 0.0
+        for i, cal in enumerate(calibrators):
+            name = rig.readers[i].name
+            est = cal.estimate()
+            if est is None:
+                logger.warning("%s: pose not checked (the held rim was seen in too few "
+                               "frames)", name)  # fmt: skip
+                calibration.setdefault("unchecked", []).append(i)
+                continue
+            calibration.setdefault("cameras", []).append({
+                "camera": i, "translation": est.translation, "rotation": est.rotation,
+                "rms": est.rms, "translation_std": est.translation_std,
+                "rotation_std": est.rotation_std, "n_points": est.n_points,
+                "correction": est.correction,
+            })  # fmt: skip
+            margin = check_correction(est, cfg.calibration, name=name)
+            logger.info("%s: pose off by %.1f mm and %.2f deg; corrected (margin +%.1f mm)",
+                        name, 1e3 * est.translation, np.degrees(est.rotation),
+                        1e3 * margin)  # fmt: skip
+            rig.correct(i, est.correction)
+            extra = max(extra, margin)
+            if len(cameras) == 1:  # the tracker and the Jacobian into the corrected frame
+                C = est.correction
+                nodes = bc.tracker.nodes
+                if nodes is not None:
+                    bc.tracker = SPRTracker(task.n_x, cfg.tracker_config, perimeter=task.perimeter,
+                                            initial=nodes @ C[:3, :3].T + C[:3, 3])  # fmt: skip
+                J = np.einsum("ij,njk->nik", C[:3, :3], J.reshape(task.n_x, 3, 12)).reshape(
+                    3 * task.n_x, 12)
+        calibration["checked"] = bool(calibration.get("cameras"))
+        calibration["margin"] = extra
+        if extra > 0.0:
+            bc.config = replace(cfg, judge=replace(
+                cfg.judge, enclose_margin=cfg.judge.enclose_margin + extra))  # fmt: skip
+        return J
 
     def measures(x: FloatArray) -> dict[str, float]:
         return {"penetration": rim_penetration(x, task.obj),
@@ -208,7 +265,10 @@ def run_bagging(
         t0 = time.perf_counter()
         jc = cfg.jacobian
         probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
-        bc.set_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+        J0 = probe_jacobian(arm, observe_now, step=probe, limits=bc.limits)
+        if calibrators:
+            J0 = check_cameras(J0)
+        bc.set_jacobian(J0)
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = observe_now()
@@ -281,6 +341,7 @@ def run_bagging(
     end = _round_trip({
         "type": "end", "outcome": outcome, "fault": None if fault is None else fault.reason,
         "setup_s": setup, "n_replans": bc.n_replans, "time_s": time.perf_counter() - t_run,
+        "calibration": calibration,
     })  # fmt: skip
     emit(end)
     if plan is not None:

@@ -1,0 +1,231 @@
+"""The camera's calibration checked by the task: estimator, locator, loop, helper."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from soibag.benchmarks.robustness import PoseErrorCamera
+from soibag.errors import ControlFault
+from soibag.frames import estimate_camera_correction
+from soibag.loop import BaggingTask, GuardConfig, LoopConfig, Outcome, run_bagging
+from soibag.loop.calibration import (
+    CalibrationConfig,
+    CameraCalibrator,
+    calibrate_camera,
+    check_correction,
+    locate_held_rim,
+)
+from soibag.objects import catalogue
+from soibag.scenarios import bagging_start
+from soibag.sim import BagRimSim, SimDepthCamera
+
+CAMERA = np.eye(4)
+CAMERA[:3, :3] = Rotation.from_rotvec([math.pi, 0.0, 0.0]).as_matrix()
+CAMERA[:3, 3] = [0.0, 0.0, 1.4]
+
+
+def _error(t: np.ndarray, rv: np.ndarray) -> np.ndarray:
+    E = np.eye(4)
+    E[:3, :3] = Rotation.from_rotvec(rv).as_matrix()
+    E[:3, 3] = t
+    return E
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The closed-form rigid fit dst ≈ R src + t (4, 4)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, cd - R @ cs
+    return out
+
+
+# -- the estimator ------------------------------------------------------------------------
+def test_estimator_recovers_the_injected_pose_and_matches_kabsch() -> None:
+    rng = np.random.default_rng(0)
+    world = rng.uniform(-0.2, 0.2, (30, 3)) + [0.0, 0.0, 0.3]
+    reported = _error([0.012, -0.009, 0.006], [0.01, -0.02, 0.015]) @ CAMERA
+    cam = (world - CAMERA[:3, 3]) @ CAMERA[:3, :3]  # the points in the true camera frame
+    noisy = cam + rng.normal(0.0, 2e-4, cam.shape)
+    est = estimate_camera_correction(world, noisy, reported)
+    assert np.abs(est.T_world_camera[:3, 3] - CAMERA[:3, 3]).max() < 2e-3
+    angle = Rotation.from_matrix(est.T_world_camera[:3, :3] @ CAMERA[:3, :3].T).magnitude()
+    assert angle < 2e-3
+    # the closed form on the same data: seen points (through the reported pose) -> world
+    seen = noisy @ reported[:3, :3].T + reported[:3, 3]
+    assert np.allclose(est.correction, _kabsch(seen, world), atol=1e-9)
+    assert est.rms < 1e-3 < est.rms_before
+    assert est.n_points == 30
+
+
+def test_estimator_translation_only_and_anisotropic_weights() -> None:
+    world = np.array([[0.0, 0.0, 0.3], [0.1, 0.0, 0.3], [0.0, 0.1, 0.3]])
+    reported = _error([0.01, 0.02, -0.005], [0.0, 0.0, 0.0]) @ CAMERA
+    cam = (world - CAMERA[:3, 3]) @ CAMERA[:3, :3]
+    est = estimate_camera_correction(world[:1], cam[:1], reported, rotation=False)
+    assert np.allclose(est.correction[:3, 3], [-0.01, -0.02, 0.005], atol=1e-12)
+    assert est.translation == pytest.approx(math.hypot(0.01, 0.02, 0.005))
+    # each point seen only across x or y (rank-2 information), together they span 3-D
+    w = np.array([np.diag([0.0, 1.0, 1.0]), np.diag([1.0, 0.0, 1.0]), np.eye(3)])
+    est2 = estimate_camera_correction(world, cam, reported, weights=w, rotation=False)
+    assert np.allclose(est2.correction[:3, 3], [-0.01, -0.02, 0.005], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("world", "kwargs", "match"),
+    [
+        (np.zeros((2, 3)), {}, "needs at least 3"),
+        (np.zeros((0, 3)), {"rotation": False}, "needs at least 1"),
+        (np.c_[np.linspace(0, 1, 5), np.zeros(5), np.zeros(5)], {}, "collinear"),
+    ],
+)
+def test_estimator_refuses_too_few_or_collinear(world: np.ndarray, kwargs: dict[str, object],
+                                                match: str) -> None:  # fmt: skip
+    with pytest.raises(ValueError, match=match):
+        estimate_camera_correction(world, world, CAMERA, **kwargs)  # type: ignore[arg-type]
+
+
+def test_estimator_bad_input() -> None:
+    p = np.random.default_rng(1).normal(size=(5, 3))
+    with pytest.raises(ValueError, match="same shape"):
+        estimate_camera_correction(p, p[:4], CAMERA)
+    with pytest.raises(ValueError, match="T_world_camera"):
+        estimate_camera_correction(p, p, np.ones((4, 4)))
+    with pytest.raises(ValueError, match="finite"):
+        estimate_camera_correction(p, np.full((5, 3), np.nan), CAMERA)
+    with pytest.raises(ValueError, match="unobserved"):
+        estimate_camera_correction(p, p, CAMERA, weights=np.tile(np.diag([1.0, 1.0, 0.0]),
+                                                                 (5, 1, 1)), rotation=False)
+    with pytest.raises(ValueError, match="non-negative"):
+        estimate_camera_correction(p, p, CAMERA, weights=-np.ones(5))
+    # collinear but with a rotation prior: accepted
+    line = np.c_[np.linspace(0, 1, 5), np.zeros(5), np.zeros(5)]
+    est = estimate_camera_correction(line, line, np.eye(4), rotation_stiffness=1e-3)
+    assert est.translation < 1e-12 and est.rotation < 1e-12
+
+
+# -- locating the held rim in the simulator ------------------------------------------------
+def _sim(name: str = "coffee_box", seed: int = 2) -> BagRimSim:
+    return BagRimSim(**bagging_start(catalogue()[name], seed))
+
+
+def test_locate_held_rim_on_the_simulator() -> None:
+    sim = _sim()
+    cam = SimDepthCamera(sim, rng=0)
+    frame = cam.capture()
+    from soibag.perception import rim_cloud
+
+    cloud = rim_cloud(frame)
+    cal = CameraCalibrator(held_offsets=sim.held_offsets())
+    centres, tangents = cal.held(sim.poses())
+    truth = sim.clamped_positions().mean(axis=1)
+    cfg = CalibrationConfig()
+    for g in range(2):
+        sg = locate_held_rim(cloud, centres[g], tangents[g], window=cfg.window,
+                             eye=frame.T_world_camera[:3, 3],
+                             occluder_height=cfg.occluder_height, min_gap=cfg.min_gap)  # fmt: skip
+        assert sg is not None
+        err = sg.point - truth[g]
+        n = np.cross([0.0, 0.0, 1.0], sg.tangent)
+        assert abs(err @ n) < 0.002 and abs(err[2]) < 0.004 and abs(err @ sg.tangent) < 0.004
+    assert locate_held_rim(np.zeros((0, 3)), centres[0], tangents[0]) is None
+    with pytest.raises(ValueError, match="vertical"):
+        locate_held_rim(cloud, centres[0], [0.0, 0.0, 1.0])
+
+
+# -- calibrate_camera on the simulator -----------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "seed", "t_err", "r_err"),
+    [
+        ("coffee_box", 2, [0.010, -0.008, 0.004], [0.010, 0.015, -0.012]),
+        ("grapefruit", 1, [-0.012, 0.006, -0.005], [-0.02, 0.005, 0.018]),
+        ("canned_pineapple", 2, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+    ],
+)
+def test_calibrate_camera_measures_the_injected_offset(name: str, seed: int, t_err: list[float],
+                                                      r_err: list[float]) -> None:  # fmt: skip
+    sim = _sim(name, seed)
+    inner = SimDepthCamera(sim, rng=seed)
+    true_T = inner.T_world_camera
+    cam = PoseErrorCamera(inner, t_err, r_err)
+    r0 = sim.poses().copy()
+    T, res = calibrate_camera(sim, cam, held_points=sim.held_offsets(), step=0.005)
+    assert np.allclose(sim.poses(), r0, atol=1e-6)  # back at the start
+    # the offset at the rim (where it matters): the true point vs where each pose puts it
+    c = res.centroid
+    q = np.linalg.inv(true_T) @ np.r_[c, 1.0]
+    reported = cam.capture().T_world_camera
+    before = float(np.linalg.norm((reported @ q)[:3] - c))
+    after = float(np.linalg.norm((T @ q)[:3] - c))
+    assert after < 0.004, (before, after)
+    assert abs(res.translation - before) < 0.004
+    if before > 0.01:
+        assert after < 0.2 * before
+
+
+def test_calibrate_camera_bad_input() -> None:
+    sim = _sim()
+    cam = SimDepthCamera(sim, rng=0)
+    held = sim.held_offsets()
+    with pytest.raises(TypeError, match="DepthCamera"):
+        calibrate_camera(sim, object(), held_points=held)
+    with pytest.raises(TypeError, match="DualArm"):
+        calibrate_camera(object(), cam, held_points=held)
+    with pytest.raises(ValueError, match="at least 4"):
+        calibrate_camera(sim, cam, held_points=held, motions=np.zeros((2, 12)))
+    line = np.zeros((6, 12))
+    line[:, 0] = np.linspace(-0.005, 0.005, 6)
+    with pytest.raises(ValueError, match="collinear"):
+        calibrate_camera(sim, cam, held_points=held, motions=line)
+    with pytest.raises(ValueError, match="held_offsets"):
+        calibrate_camera(sim, cam, held_points=np.zeros((3, 3)))
+
+
+def test_check_correction_bound_and_margin() -> None:
+    world = np.random.default_rng(2).uniform(-0.1, 0.1, (10, 3))
+    cam = (world - CAMERA[:3, 3]) @ CAMERA[:3, :3]
+    far = estimate_camera_correction(world, cam, _error([0.06, 0.0, 0.0], [0, 0, 0]) @ CAMERA)
+    with pytest.raises(ControlFault, match=r"off by 6\.0 cm") as info:
+        check_correction(far, CalibrationConfig())
+    assert info.value.kind == "camera_pose"
+    near = estimate_camera_correction(world, cam, _error([0.01, 0.0, 0.0], [0, 0, 0]) @ CAMERA)
+    assert 0.0 <= check_correction(near, CalibrationConfig()) < 0.003
+    with pytest.raises(ValueError, match="calibration.max_translation"):
+        CalibrationConfig(max_translation=-1.0)
+
+
+# -- the loop ------------------------------------------------------------------------------
+def _run(t_err: list[float], r_err: list[float], name: str = "coffee_box",
+         seed: int = 2) -> tuple[object, BagRimSim]:  # fmt: skip
+    obj = catalogue()[name]
+    sim = BagRimSim(**bagging_start(obj, seed))
+    cam = PoseErrorCamera(SimDepthCamera(sim, rng=seed), t_err, r_err)
+    config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
+    rep = run_bagging(sim, cam, BaggingTask(obj, 0.68, gamma=0.05), config=config, rng=seed)
+    return rep, sim
+
+
+def test_loop_corrects_a_small_offset_and_bags() -> None:
+    d = 0.015 / math.sqrt(2.0)
+    a = math.radians(1.5) / math.sqrt(2.0)
+    rep, sim = _run([d, d, 0.0], [a, 0.0, a])
+    from soibag.loop import judge_bagging
+
+    truth = judge_bagging(sim.rim(), catalogue()["coffee_box"].bottom_vertices(), gamma=0.05)
+    assert rep.success, rep.reason  # type: ignore[attr-defined]
+    assert truth.success, truth.reason
+
+
+def test_loop_refuses_a_large_offset_naming_it() -> None:
+    rep, _ = _run([0.06, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert not rep.success  # type: ignore[attr-defined]
+    assert rep.outcome is Outcome.CAMERA_POSE  # type: ignore[attr-defined]
+    assert "pose is off by" in rep.reason and " cm and " in rep.reason  # type: ignore[attr-defined]
+    measured = float(rep.reason.split("off by ")[1].split(" cm")[0])  # type: ignore[attr-defined]
+    assert abs(measured - 6.0) < 0.5
