@@ -674,6 +674,7 @@ def _log_rotation(R: FloatArray) -> FloatArray:
     axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     s = math.sin(angle)
     if s < 1e-12:
-        return 0.5 * axis
+        small: FloatArray = 0.5 * axis
+        return small
     out: FloatArray = axis * (0.5 * angle / s)
     return out

@@ -49,7 +49,7 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 # -- the estimator ------------------------------------------------------------------------
 def test_estimator_recovers_the_injected_pose_and_matches_kabsch() -> None:
     rng = np.random.default_rng(0)
-    world = rng.uniform(-0.2, 0.2, (30, 3)) + [0.0, 0.0, 0.3]
+    world = rng.uniform(-0.2, 0.2, (30, 3)) + np.array([0.0, 0.0, 0.3])
     reported = _error([0.012, -0.009, 0.006], [0.01, -0.02, 0.015]) @ CAMERA
     cam = (world - CAMERA[:3, 3]) @ CAMERA[:3, :3]  # the points in the true camera frame
     noisy = cam + rng.normal(0.0, 2e-4, cam.shape)
@@ -196,7 +196,7 @@ def test_check_correction_bound_and_margin() -> None:
     assert info.value.kind == "camera_pose"
     near = estimate_camera_correction(world, cam, _error([0.01, 0.0, 0.0], [0, 0, 0]) @ CAMERA)
     assert 0.0 <= check_correction(near, CalibrationConfig()) < 0.003
-    with pytest.raises(ValueError, match="calibration.max_translation"):
+    with pytest.raises(ValueError, match=r"calibration\.max_translation"):
         CalibrationConfig(max_translation=-1.0)
 
 

@@ -403,7 +403,7 @@ class CameraCalibrator:
                     )
                     C = result.correction
                     e = p_seen @ C[:3, :3].T + C[:3, 3] - w_pts
-                    chi = np.sqrt(np.einsum("ni,nij,nj->n", e, weights, e)) * 1.0
+                    chi = np.sqrt(np.einsum("ni,nij,nj->n", e, weights, e))
                     scale = max(float(np.median(chi[keep])), 0.5 * cfg.normal_sigma)
                     new_keep = chi <= 4.0 * scale + cfg.normal_sigma
                     few = np.count_nonzero(new_keep) < cfg.min_frames
@@ -415,7 +415,9 @@ class CameraCalibrator:
                 self.last = None
                 return None
             self.n_sightings = int(np.count_nonzero(keep))
-            E = np.linalg.inv(result.correction)
+            if result is None:  # pragma: no cover - the loop above always fits once
+                return None
+            E = np.asarray(np.linalg.inv(result.correction), dtype=np.float64)
         self.last = result
         return result
 
@@ -535,7 +537,7 @@ def calibrate_camera(
         )
     offset = math.pi * DEFAULT_TUBE_RADIUS / 4.0 if depth_offset is None else float(depth_offset)
     seen_cloud = cloud if cloud is not None else (
-        lambda f: rim_cloud(f, depth_offset=offset))  # type: ignore[arg-type]  # fmt: skip
+        lambda f: rim_cloud(f, depth_offset=offset))  # fmt: skip
 
     def send(u: FloatArray) -> None:
         if limits is not None:
