@@ -16,6 +16,8 @@ One module per concern:
 * :mod:`~soibag.loop.guards` — grasp distance, tool and held points;
 * :mod:`~soibag.loop.grasps` — grasp-slip detection;
 * :mod:`~soibag.loop.cameras` — stale frames, several cameras;
+* :mod:`~soibag.loop.calibration` — the camera's pose checked from the held rim,
+  :func:`calibrate_camera`;
 * :mod:`~soibag.loop.targets` — pacing along ``G``, the vertical rise, re-alignment;
 * :mod:`~soibag.loop.stall` — :class:`StallDetector`;
 * :mod:`~soibag.loop.model_check` — is the Jacobian estimate still predicting?
@@ -27,6 +29,7 @@ One module per concern:
 """
 
 from soibag.errors import ControlFault
+from soibag.loop.calibration import CalibrationConfig, calibrate_camera
 from soibag.loop.config import (
     GateConfig,
     GoalConfig,
@@ -61,6 +64,7 @@ __all__ = [
     "BaggingReport",
     "BaggingTask",
     "BaggingVerdict",
+    "CalibrationConfig",
     "ControlFault",
     "GateConfig",
     "GoalConfig",
@@ -78,6 +82,7 @@ __all__ = [
     "RunRecorder",
     "ServoConfig",
     "StallDetector",
+    "calibrate_camera",
     "judge_bagging",
     "keep_grasp_distance",
     "keep_tools_clear",
