@@ -9,7 +9,9 @@ camera's render and the simulator's step are reported beside it but are the plan
 controller).  The reference beside each run is the same loop from the same start with the
 MPC solved by its cvxpy/Clarabel reference backend, which a user would otherwise write.
 The summary gives the median of the runs' median cycles, the worst run's median and the
-worst run's 95th percentile.
+worst run's 95th percentile; a second summary times the same bags seen by two cameras (the
+top-down one and :func:`~soibag.sim.camera.side_camera_pose`'s, clouds fused by
+:func:`~soibag.loop.run_bagging`), fast backend only.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from soibag.loop import BaggingReport, BaggingTask, GuardConfig, LoopConfig, run
 from soibag.objects import catalogue
 from soibag.scenarios import PAPER_OBJECTS, bagging_start
 from soibag.sim import BagRimSim, SimDepthCamera
+from soibag.sim.camera import side_camera_pose
 
 __all__ = ["run"]
 
@@ -28,12 +31,17 @@ BUDGET_MS = 8.0
 _STAGES = ("perception", "tracking", "jacobian", "control")
 
 
-def _run(name: str, seed: int, backend: str) -> BaggingReport:
+def _run(name: str, seed: int, backend: str, *, side: bool = False) -> BaggingReport:
     obj = catalogue()[name]
     sim = BagRimSim(**bagging_start(obj, 1000 + seed))
+    cameras = [SimDepthCamera(sim, rng=seed)]
+    if side:  # a second camera beside the scene, its cloud fused with the top-down one's
+        target = np.r_[obj.centroid[:2], obj.bottom_height - 0.15]
+        pose = side_camera_pose(target)
+        cameras.append(SimDepthCamera(sim, rng=seed + 1, T_world_camera=pose))
     return run_bagging(
         sim,
-        SimDepthCamera(sim, rng=seed),
+        cameras,
         BaggingTask(obj, 0.68),
         controller="mpc",
         controller_options={"backend": backend},
@@ -116,4 +124,17 @@ def run(quick: bool = False) -> str:
         f"p95 {max(p95s):.2f} ms; budget {BUDGET_MS:.0f} ms: "
         f"{'met' if max(p95s) <= BUDGET_MS else 'missed'}"
     )
+    if not quick:
+        # the same bags seen by two cameras: the cycle fuses their clouds
+        two = [_run(name, seed, "fast", side=True) for name in names for seed in seeds]
+        med2 = [r.timings["cycle"] * 1e3 for r in two]
+        p2 = [r.timings_p95["cycle"] * 1e3 for r in two]
+        perc = [r.timings["perception"] * 1e3 for r in two]
+        summary += (
+            f"\nwith a top-down and a side camera (clouds fused), fast backend over "
+            f"{len(two)} runs: median cycle {np.median(med2):.2f} ms (perception "
+            f"{np.median(perc):.2f} ms), worst run median {max(med2):.2f} ms, worst run p95 "
+            f"{max(p2):.2f} ms ({sum(r.success for r in two)}/{len(two)} bagged); budget "
+            f"{BUDGET_MS:.0f} ms: {'met' if max(p2) <= BUDGET_MS else 'missed'}"
+        )
     return head + "\n" + table + "\n" + summary
