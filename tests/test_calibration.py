@@ -229,3 +229,27 @@ def test_loop_refuses_a_large_offset_naming_it() -> None:
     assert "pose is off by" in rep.reason and " cm and " in rep.reason  # type: ignore[attr-defined]
     measured = float(rep.reason.split("off by ")[1].split(" cm")[0])  # type: ignore[attr-defined]
     assert abs(measured - 6.0) < 0.5
+
+
+def test_correct_frame_moves_the_estimate_and_widens_the_margin() -> None:
+    from soibag.loop import BaggingController
+    from soibag.perception import rim_cloud
+
+    obj = catalogue()["coffee_box"]
+    sim = BagRimSim(**bagging_start(obj, 1000))
+    bc = BaggingController(BaggingTask(obj, 0.68))
+    x = bc.observe(rim_cloud(SimDepthCamera(sim, rng=0).capture()))
+    C = np.eye(4)
+    C[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.02]).as_matrix()
+    C[:3, 3] = [0.01, -0.005, 0.002]
+    before = bc.config.judge.enclose_margin
+    bc.correct_frame(C, margin=0.004)
+    np.testing.assert_allclose(bc.tracker.nodes, x @ C[:3, :3].T + C[:3, 3], atol=1e-12)
+    assert bc.config.judge.enclose_margin == pytest.approx(before + 0.004)
+    with pytest.raises(ValueError, match="correction"):
+        bc.correct_frame(2.0 * np.eye(4))
+    with pytest.raises(ValueError, match="margin"):
+        bc.correct_frame(np.eye(4), margin=-1.0)
+    bc.start(bc.tracker.nodes)
+    with pytest.raises(ValueError, match="the run has started"):
+        bc.correct_frame(np.eye(4))

@@ -21,12 +21,13 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from soibag._validate import as_rng
+from soibag._validate import as_rng, check_positive, check_rigid_transform
 from soibag.broyden import BroydenJacobian
 from soibag.control import ShapeController, check_controller, make_controller
 from soibag.ellipse_fit import BaggingSOI
@@ -223,6 +224,43 @@ class BaggingController:
         if not np.all(np.isfinite(a)):
             raise ControlFault(f"{what} holds NaN or infinite values")
         return a
+
+    def correct_frame(self, correction: ArrayLike, *, margin: float = 0.0) -> None:
+        """Move the loop's estimates into a corrected world frame, before :meth:`start`.
+
+        After a camera's pose has been found off (:mod:`soibag.loop.calibration`) and its
+        later clouds are mapped by ``correction``, the tracker's nodes are mapped too (so
+        the next frame is tracked from where the rim is in the corrected frame), and the
+        success verdict's enclosure margin grows by ``margin``: the calibration's residual
+        left after the correction.
+
+        Parameters
+        ----------
+        correction : array_like, shape (4, 4)
+            The rigid correction ``C``: corrected world point = ``C`` applied to the
+            reported one.
+        margin : float, optional
+            Added to ``judge.enclose_margin``, m (>= 0).
+
+        Raises
+        ------
+        ValueError
+            Not a rigid transform, a negative margin, or a run already started.
+        """
+        C = check_rigid_transform(correction, "correction")
+        margin = check_positive(margin, "margin", allow_zero=True)
+        if self.state is not None:
+            raise ValueError("correct_frame is for the set-up: the run has started")
+        nodes = self.tracker.nodes
+        if nodes is not None:
+            cfg = self.config
+            self.tracker = SPRTracker(self.task.n_x, cfg.tracker_config,
+                                      perimeter=self.task.perimeter,
+                                      initial=nodes @ C[:3, :3].T + C[:3, 3])  # fmt: skip
+        if margin > 0.0:
+            judge = self.config.judge
+            judge = replace(judge, enclose_margin=judge.enclose_margin + margin)
+            self.config = replace(self.config, judge=judge)
 
     def set_jacobian(self, J0: ArrayLike) -> None:
         """Start the Broyden estimate (:meth:`~soibag.loop.model_check.ModelCheck.set`).

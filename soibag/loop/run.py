@@ -15,7 +15,6 @@ import json
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -46,7 +45,6 @@ from soibag.loop.record import (
 from soibag.loop.task import BaggingTask
 from soibag.perception import DEFAULT_FUSION_VOXEL
 from soibag.planning import SOIPlan
-from soibag.spr_gmm import SPRTracker
 
 __all__ = ["run_bagging"]
 
@@ -230,17 +228,12 @@ def run_bagging(
             extra = max(extra, margin)
             if len(cameras) == 1:  # the tracker and the Jacobian into the corrected frame
                 C = est.correction
-                nodes = bc.tracker.nodes
-                if nodes is not None:
-                    bc.tracker = SPRTracker(task.n_x, cfg.tracker_config, perimeter=task.perimeter,
-                                            initial=nodes @ C[:3, :3].T + C[:3, 3])  # fmt: skip
+                bc.correct_frame(C)
                 J = np.einsum("ij,njk->nik", C[:3, :3], J.reshape(task.n_x, 3, 12)).reshape(
                     3 * task.n_x, 12)
         calibration["checked"] = bool(calibration.get("cameras"))
         calibration["margin"] = extra
-        if extra > 0.0:
-            bc.config = replace(cfg, judge=replace(
-                cfg.judge, enclose_margin=cfg.judge.enclose_margin + extra))  # fmt: skip
+        bc.correct_frame(np.eye(4), margin=extra)
         return J
 
     def measures(x: FloatArray) -> dict[str, float]:
