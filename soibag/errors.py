@@ -12,6 +12,7 @@ __all__ = [
     "CameraError",
     "ControlFault",
     "InfeasibleError",
+    "PerimeterWarning",
     "PlanningFailed",
     "RobotAlarm",
     "RobotBadCommand",
@@ -28,6 +29,7 @@ __all__ = [
     "RobotTimeout",
     "SafetyViolation",
     "SoibagError",
+    "SoibagWarning",
 ]
 
 
@@ -174,3 +176,15 @@ class RobotFault(RobotError):
 
 class CameraError(SoibagError, RuntimeError):
     """A camera failed: no frame within the timeout, or a frame set without depth or colour."""
+
+
+class SoibagWarning(UserWarning):
+    """Base class of the warnings soibag issues for a user to see (``warnings.warn``)."""
+
+
+class PerimeterWarning(SoibagWarning):
+    """The bag's perimeter the task gives disagrees with the one the loop measured.
+
+    The loop carries on with the measurement (:mod:`soibag.loop.perimeter`); the run's
+    report says so too.
+    """

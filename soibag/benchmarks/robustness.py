@@ -12,6 +12,9 @@ each under a set of *faults* the trial injects:
   reports a ``T_world_camera`` off by up to 2 cm and 2° (:class:`PoseErrorCamera`);
 * :class:`PerimeterError` (``"perimeter"``): the task is told a perimeter 5 % too long
   or too short, the simulated bag unchanged;
+* :class:`UnknownPerimeter` (``"unknown_perimeter"``): the task is told no perimeter
+  (``perimeter=None``): the loop measures it at the first frame
+  (:mod:`soibag.loop.perimeter`);
 * :class:`GraspSlipFault` (``"slip"``): one grasp slips 1 cm down at a given simulator
   step (:class:`soibag.sim.rim.GraspSlip`);
 * :class:`SideCamera` (``"side_camera"``): a second camera beside the scene
@@ -90,6 +93,7 @@ __all__ = [
     "RobustnessStart",
     "RobustnessTrial",
     "SideCamera",
+    "UnknownPerimeter",
     "generate_object_specs",
     "generate_objects",
     "make_fault",
@@ -662,8 +666,8 @@ class FaultSetup:
     start : dict
         Keyword arguments of :class:`~soibag.sim.BagRimSim`
         (:func:`~soibag.scenarios.bagging_start`'s, perhaps with ``faults``).
-    perimeter : float
-        The perimeter the task is told, m.
+    perimeter : float or None
+        The perimeter the task is told, m (None: not told).
     camera : callable
         ``camera(sim, seed)``: the camera the loop reads (seed: its noise), or a tuple of
         cameras (:func:`~soibag.loop.run_bagging` fuses their clouds).
@@ -675,7 +679,7 @@ class FaultSetup:
     """
 
     start: dict[str, Any]
-    perimeter: float
+    perimeter: float | None
     camera: Callable[[BagRimSim, int], DepthCamera | tuple[DepthCamera, ...]] = _default_camera
     detail: str = ""
     loop_options: dict[str, Any] = field(default_factory=dict)
@@ -832,8 +836,39 @@ class PerimeterError(Fault):
         """
         sign = 1.0 if rng.uniform() < 0.5 else -1.0
         factor = 1.0 + sign * self.relative
-        detail = f"task perimeter {base.perimeter * factor:.3f} m ({100 * (factor - 1):+.0f} %)"
-        return replace(base, perimeter=base.perimeter * factor, detail=detail)
+        omega = PERIMETER if base.perimeter is None else base.perimeter
+        detail = f"task perimeter {omega * factor:.3f} m ({100 * (factor - 1):+.0f} %)"
+        return replace(base, perimeter=omega * factor, detail=detail)
+
+
+@dataclass(frozen=True)
+class UnknownPerimeter(Fault):
+    """The task is told no perimeter (``BaggingTask(perimeter=None)``).
+
+    Notes
+    -----
+    The loop measures the perimeter at the first frame from the visible arcs and refines
+    it on well-seen tracked rims while running (:mod:`soibag.loop.perimeter`); a first
+    frame too poor to measure it is refused (``poor_view``), naming the view.
+    """
+
+    name: ClassVar[str] = "unknown_perimeter"
+
+    def setup(self, base: FaultSetup, rng: np.random.Generator) -> FaultSetup:
+        """The set-up with the task's perimeter None.
+
+        Parameters
+        ----------
+        base : FaultSetup
+            The faultless set-up.
+        rng : numpy.random.Generator
+            The trial's fault generator (unused).
+
+        Returns
+        -------
+        FaultSetup
+        """
+        return replace(base, perimeter=None, detail="task perimeter unknown (None)")
 
 
 @dataclass(frozen=True)
@@ -972,7 +1007,14 @@ class SideCamera(Fault):
 FAULTS: Mapping[str, type[Fault]] = MappingProxyType(
     {
         cls.name: cls
-        for cls in (NoFault, CameraPoseError, PerimeterError, GraspSlipFault, SideCamera)
+        for cls in (
+            NoFault,
+            CameraPoseError,
+            PerimeterError,
+            UnknownPerimeter,
+            GraspSlipFault,
+            SideCamera,
+        )
     }
 )
 
@@ -983,8 +1025,8 @@ def make_fault(fault: str | Fault) -> Fault:
     Parameters
     ----------
     fault : str or Fault
-        A key of :data:`FAULTS` (``"none"``, ``"camera"``, ``"perimeter"``, ``"slip"``,
-        ``"side_camera"``) or a :class:`Fault`.
+        A key of :data:`FAULTS` (``"none"``, ``"camera"``, ``"perimeter"``,
+        ``"unknown_perimeter"``, ``"slip"``, ``"side_camera"``) or a :class:`Fault`.
 
     Returns
     -------

@@ -23,6 +23,7 @@ from soibag.loop.grasps import GraspConfig
 from soibag.loop.guards import GuardConfig
 from soibag.loop.judge import JudgeConfig
 from soibag.loop.model_check import JacobianConfig, ModelCheckConfig
+from soibag.loop.perimeter import PerimeterConfig
 from soibag.perception import DEFAULT_TUBE_RADIUS
 from soibag.planning import PlannerConfig
 from soibag.spr_gmm import SPRConfig
@@ -38,6 +39,7 @@ __all__ = [
     "ModelCheckConfig",
     "PathConfig",
     "PerceptionConfig",
+    "PerimeterConfig",
     "ServoConfig",
 ]
 
@@ -253,6 +255,7 @@ _SECTIONS: dict[str, type] = {
     "grasps": GraspConfig,
     "judge": JudgeConfig,
     "perception": PerceptionConfig,
+    "perimeter": PerimeterConfig,
 }
 
 
@@ -282,6 +285,8 @@ class LoopConfig:
         The success test's tolerances.
     perception : PerceptionConfig, optional
         The camera's reading.
+    perimeter : PerimeterConfig, optional
+        Measuring and checking the bag's perimeter (:mod:`soibag.loop.perimeter`).
     supervisor : {"auto", "path", "servo"}, optional
         ``"path"``: ours — follow ``G`` through the gate, placement, lift and
         re-centring; ``"servo"``: the servo baselines' static ``x†`` then ``x*``;
@@ -306,6 +311,7 @@ class LoopConfig:
     grasps: GraspConfig = field(default_factory=GraspConfig)
     judge: JudgeConfig = field(default_factory=JudgeConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    perimeter: PerimeterConfig = field(default_factory=PerimeterConfig)
     supervisor: str = "auto"
     planner: str = "cbirrt"
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)

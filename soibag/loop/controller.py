@@ -9,6 +9,12 @@ The supervisor (:attr:`LoopConfig.supervisor`): ``"path"`` — ours, following `
 ``x*`` (:class:`~soibag.loop.supervisor.ServoSupervisor`); ``"auto"`` picks by the
 controller's ``follows_path``.  :attr:`BaggingController.phase` is its phase now.
 
+Perimeter: with ``task.perimeter=None`` the first frame measures it (or the run is
+refused naming the view); a given one is checked there and on well-seen rims while
+running, and replaced by the measurement when it is inconsistent with it
+(:mod:`soibag.loop.perimeter`: the policy; :attr:`BaggingController.perimeter`,
+:attr:`~BaggingController.perimeter_source`, :attr:`~BaggingController.perimeter_events`).
+
 Model check: when the Jacobian estimate has kept promising progress that did not come
 (:class:`~soibag.loop.model_check.ModelCheck`), :attr:`BaggingController.wants_probe` is
 set and the caller should re-probe and pass the result to
@@ -19,7 +25,9 @@ measured motions better) or :meth:`~BaggingController.set_jacobian`; both clear 
 from __future__ import annotations
 
 import logging
+import math
 import time
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -30,19 +38,29 @@ from soibag._validate import as_rng
 from soibag.broyden import BroydenJacobian
 from soibag.control import ShapeController, check_controller, make_controller
 from soibag.ellipse_fit import BaggingSOI
-from soibag.errors import ControlFault
+from soibag.errors import ControlFault, PerimeterWarning
+from soibag.geometry import ring_length
+from soibag.hardware.safety import SafetyLimits
 from soibag.loop.config import LoopConfig
 from soibag.loop.grasps import GraspMonitor
 from soibag.loop.guards import CommandGuard, default_limits
-from soibag.loop.judge import BaggingVerdict, Outcome, rim_penetration, rim_stretch
+from soibag.loop.judge import BaggingVerdict, Outcome, rim_penetration
 from soibag.loop.model_check import ModelCheck
+from soibag.loop.perimeter import (
+    PerimeterEvent,
+    PerimeterMonitor,
+    describe_switch,
+    inconsistent,
+    nan_if_none,
+)
 from soibag.loop.phases import Phase
 from soibag.loop.state import LoopState
 from soibag.loop.supervisor import PathSupervisor, ServoSupervisor
 from soibag.loop.task import BaggingTask, plan_task, task_soi
+from soibag.perimeter import PerimeterMeasurement, measure_perimeter
 from soibag.planning import SOIPlan
 from soibag.scene import Scene
-from soibag.spr_gmm import SPRTracker
+from soibag.spr_gmm import SPRResult, SPRTracker
 
 __all__ = ["BaggingController"]
 
@@ -103,8 +121,22 @@ class BaggingController:
         if not isinstance(cfg, LoopConfig):
             raise TypeError(f"config must be a LoopConfig, got {type(cfg).__name__}")
         self.task, self.config = task, cfg
-        guards = cfg.guards
-        self.limits = guards.limits if guards.limits is not None else default_limits(task.perimeter)
+        #: The perimeter the task gave (None: unknown), m.
+        self.given_perimeter: float | None = task.perimeter
+        #: Where :attr:`perimeter` came from: ``"given"``, ``"measured"`` (the task gave
+        #: None), ``"corrected"`` (the given one was inconsistent with a measurement) or
+        #: ``"unknown"`` (not measured yet).
+        self.perimeter_source = "unknown" if task.perimeter is None else "given"
+        #: Every perimeter measurement and what was done with it.
+        self.perimeter_events: list[PerimeterEvent] = []
+        self.perimeter_monitor = PerimeterMonitor(cfg.perimeter)
+        self.last_track: SPRResult | None = None
+        self._switches = 0
+        self._steps = 0
+        self._max_length = -math.inf
+        self._first_measured = False
+        self._disputed: PerimeterMeasurement | None = None
+        self._limits: SafetyLimits | None = cfg.guards.limits
         if isinstance(controller, str):
             self.controller_name = controller
             ctrl = make_controller(controller, task.n_x, **dict(controller_options or {}))
@@ -120,14 +152,12 @@ class BaggingController:
         self.supervisor = PathSupervisor(self.plan) if kind == "path" else ServoSupervisor()
         self._rng = as_rng(rng)
         self.tracker = SPRTracker(task.n_x, cfg.tracker_config, perimeter=task.perimeter)
-        obstacles = () if task.scene is None else task.scene.obstacles
-        surface = Scene(task.obj, obstacles=obstacles).signed_distance_and_normal
-        self.guard = CommandGuard(
-            self.limits, surface, guards.tool_clearance, guards.held_points, guards.grasp_margin
-        )
+        self.guard: CommandGuard | None = None
+        if task.perimeter is not None:
+            self._build_guard(task.perimeter)
         self.model = ModelCheck(cfg.model, cfg.jacobian, task.n_x)
         # slip is judged against where the grippers hold the rim: only with held points
-        held = guards.held_points
+        held = cfg.guards.held_points
         self.grasps = None if held is None else GraspMonitor(cfg.grasps, held_offsets=held)
         self.soi: BaggingSOI | None = None
         self.plan_result: SOIPlan | None = None
@@ -136,6 +166,141 @@ class BaggingController:
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
+
+    def _build_guard(self, perimeter: float) -> None:
+        guards = self.config.guards
+        if guards.limits is None:
+            self._limits = default_limits(perimeter)
+        task = self.task
+        obstacles = () if task.scene is None else task.scene.obstacles
+        surface = Scene(task.obj, obstacles=obstacles).signed_distance_and_normal
+        limits = self.limits
+        self.guard = CommandGuard(
+            limits, surface, guards.tool_clearance, guards.held_points, guards.grasp_margin
+        )
+
+    @property
+    def limits(self) -> SafetyLimits:
+        """The saturation of the commands (``guards.limits`` or :func:`default_limits`).
+
+        Raises
+        ------
+        ControlFault
+            The task's perimeter is unknown and no frame has measured it yet (the
+            default limits depend on it).
+        """
+        if self._limits is None:
+            raise ControlFault("the perimeter is not measured yet: observe a first frame")
+        return self._limits
+
+    # -- the perimeter -------------------------------------------------------------------
+    @property
+    def perimeter(self) -> float | None:
+        """The perimeter in use, m (None before a frame measured an unknown one)."""
+        return self.task.perimeter
+
+    def _use_perimeter(self, omega: float, source: str) -> None:
+        """Switch the task, the tracker, the guard and the SOI to ``omega`` (m)."""
+        self.task = self.task.with_perimeter(omega)
+        self.perimeter_source = source
+        self.tracker.perimeter = self.task.perimeter
+        self._build_guard(omega)
+        self.soi = None
+
+    def _event(self, m: PerimeterMeasurement, action: str, before: float | None,
+               message: str) -> None:  # fmt: skip
+        step = self._steps - 1 if self.state is not None else -1
+        ev = PerimeterEvent(step, m, action, nan_if_none(before),
+                            nan_if_none(self.perimeter), message)  # fmt: skip
+        self.perimeter_events.append(ev)
+
+    def _first_frame_perimeter(self, cloud: ArrayLike) -> None:
+        """Measure the perimeter at the first frame; use, check or refuse (the policy)."""
+        self._first_measured = True
+        given = self.given_perimeter
+        if given is not None and not self.config.perimeter.check_first_frame:
+            return
+        try:
+            m = measure_perimeter(cloud, where="the first frame")
+        except ValueError as exc:
+            if given is None:
+                raise ControlFault(f"cannot measure the perimeter: {exc}",
+                                   kind="poor_view") from exc  # fmt: skip
+            logger.info("perimeter not checked at the first frame: %s", exc)
+            return
+        tol = self.config.perimeter.tolerance
+        if given is None:
+            if not m.ok:
+                msg = f"cannot measure the perimeter: {m.reason}"
+                self._event(m, "refused", None, msg)
+                raise ControlFault(msg, kind="poor_view")
+            self._use_perimeter(m.perimeter, "measured")
+            msg = f"perimeter measured at the first frame: {m.describe()}"
+            logger.info(msg)
+            self._event(m, "used", None, msg)
+        elif not m.ok:
+            msg = f"perimeter {given:.3f} m not checked at the first frame: {m.reason}"
+            logger.info(msg)
+            self._event(m, "unchecked", given, msg)
+        elif inconsistent(given, m, tol) and m.method != "arc_fit":
+            msg = describe_switch(given, m, True, "at the first frame")
+            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            logger.warning(msg)
+            self._use_perimeter(m.perimeter, "corrected")
+            self._switches += 1
+            self._event(m, "corrected", given, msg)
+        elif inconsistent(given, m, tol):
+            rel = given / m.perimeter - 1.0
+            msg = (
+                f"the perimeter given ({given:.3f} m) is {abs(rel):.1%} "
+                f"{'longer' if rel > 0.0 else 'shorter'} than the rim's, measured at the "
+                f"first frame as {m.describe()}: keeping the given value until the rim is "
+                "seen whole"
+            )
+            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            logger.warning(msg)
+            self._disputed = m
+            self._event(m, "disputed", given, msg)
+        else:
+            msg = f"perimeter {given:.3f} m consistent with the first frame's {m.describe()}"
+            logger.info(msg)
+            self._event(m, "consistent", given, msg)
+
+    def _monitor_perimeter(self, x: FloatArray) -> None:
+        """Add a well-seen tracked rim to the monitor; switch when inconsistent."""
+        cfg = self.config.perimeter
+        res = self.last_track
+        if not cfg.monitor or res is None or res.lost or self.perimeter is None:
+            return
+        if not self.perimeter_monitor.add(x, res.visible_fraction):
+            return
+        m = self.perimeter_monitor.estimate()
+        if m is None or self._switches >= cfg.max_switches:
+            return
+        before = self.perimeter
+        if not inconsistent(before, m, cfg.tolerance):
+            return
+        given = self.perimeter_source in ("given", "corrected")
+        msg = describe_switch(before, m, given, "on the tracked rim")
+        if given:
+            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            logger.warning(msg)
+        else:
+            logger.info(msg)
+        self._use_perimeter(m.perimeter, "corrected" if given else "measured")
+        self._switches += 1
+        self.perimeter_monitor.reset()
+        self._event(m, "corrected" if given else "refined", before, msg)
+        state = self.state
+        if state is None:
+            return
+        state.soi = self.bagging_soi()
+        state.max_stretch = self._max_length / m.perimeter - 1.0
+        if (cfg.replan and isinstance(self.supervisor, PathSupervisor)
+                and not state.encircles and not self.phase.terminal):  # fmt: skip
+            state.new_plan(self.plan(x))
+            self.supervisor.enter(state, Phase.FOLLOW_PATH)
+            logger.info("re-planned with the measured perimeter %.3f m", m.perimeter)
 
     # -- what the loop is doing ----------------------------------------------------------
     @property
@@ -202,12 +367,34 @@ class BaggingController:
         Raises
         ------
         ControlFault
-            The track is lost or the estimate is not finite.
+            The track is lost or the estimate is not finite; or, at the first frame of a
+            task whose perimeter is None, the view does not allow measuring it
+            (``kind="poor_view"``).
         """
+        first = not self._first_measured and self.tracker.nodes is None
+        if first:
+            self._first_frame_perimeter(cloud)
         try:
             res = self.tracker.update(cloud)
+            disputed = self._disputed
+            if first and res.lost and disputed is not None and self._switches == 0:
+                # the first frame shows no rim of the given length: try the measured one
+                before = self.perimeter
+                self._use_perimeter(disputed.perimeter, "corrected")
+                self._switches += 1
+                retry = self.tracker.update(cloud)
+                msg = (
+                    f"the first frame cannot be completed with the perimeter given "
+                    f"({before:.3f} m: {res.reason}); using the measured "
+                    f"{disputed.describe()}"
+                )
+                warnings.warn(msg, PerimeterWarning, stacklevel=2)
+                logger.warning(msg)
+                self._event(disputed, "corrected", before, msg)
+                res = retry
         except ValueError as exc:
             raise ControlFault(f"bad cloud: {exc}", kind="lost_track") from exc
+        self.last_track = res
         if res.lost or res.nodes.shape != (self.task.n_x, 3):
             why = res.reason or f"{res.n_points} points in the frame"
             raise ControlFault(f"lost track of the rim: {why}", kind="lost_track")
@@ -257,7 +444,17 @@ class BaggingController:
     def bagging_soi(self) -> BaggingSOI:
         """The task's bagging SOI (:func:`~soibag.loop.task.task_soi`), computed once."""
         if self.soi is None:
-            self.soi = task_soi(self.task)
+            try:
+                self.soi = task_soi(self.task)
+            except ControlFault as exc:
+                ev = self.perimeter_events[-1] if self.perimeter_events else None
+                if self.perimeter_source == "given" or ev is None:
+                    raise
+                raise ControlFault(
+                    f"{exc.reason} (with the perimeter measured as "
+                    f"{ev.measurement.describe()}; give the bag's perimeter if it is known)",
+                    kind=exc.kind,
+                ) from exc
         return self.soi
 
     def plan(self, x0: ArrayLike) -> SOIPlan:
@@ -326,15 +523,22 @@ class BaggingController:
         t0 = time.perf_counter()
         r = self._checked(poses, "poses", (12,))
         est = estimated
+        self._steps += 1
+        if est:
+            self.last_track = None  # the caller's estimate: no visible fraction to judge by
         x = self._checked(cloud_or_rim, "the rim estimate") if est else self.observe(cloud_or_rim)
+        if self.guard is None or self.perimeter is None:
+            raise ControlFault("the perimeter is unknown: observe a first frame before step()")
         if self.grasps is not None:  # raises ControlFault on a slip
             self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()
         state = self.state if self.state is not None else self.start(x)
+        self._monitor_perimeter(x)
         state.max_penetration = max(state.max_penetration, rim_penetration(x, self.task.obj))
-        state.max_stretch = max(state.max_stretch, rim_stretch(x, self.task.perimeter))
+        self._max_length = max(self._max_length, ring_length(x, check=False))
+        state.max_stretch = self._max_length / self.perimeter - 1.0
         targets = self.supervisor.update(state, x)
         if state.plan is not None:
             self.plan_result = state.plan

@@ -138,6 +138,18 @@ class BaggingReport:
         The commands sent, m and rad.
     time_s : float
         Wall-clock time of the whole run, s.
+    perimeter : float
+        The bag's perimeter the run ended with, m (``nan`` when it was never known: a
+        task with ``perimeter=None`` refused at the first frame).
+    perimeter_source : str
+        ``"given"``, ``"measured"`` (the task gave None), ``"corrected"`` (the given one
+        was inconsistent with a measurement and replaced) or ``"unknown"``
+        (:mod:`soibag.loop.perimeter`).
+    perimeter_events : tuple of dict
+        Every perimeter measurement and decision
+        (:meth:`soibag.loop.perimeter.PerimeterEvent.to_dict`: ``step``, ``action``,
+        ``before``, ``after``, ``method``, ``measured``, ``uncertainty``,
+        ``visible_fraction``, ``n_frames``, ``ok``, ``message``).
     """
 
     success: bool
@@ -157,14 +169,23 @@ class BaggingReport:
     errors: FloatArray
     commands: FloatArray
     time_s: float
+    perimeter: float = math.nan
+    perimeter_source: str = "given"
+    perimeter_events: tuple[dict[str, Any], ...] = ()
 
     __repr__ = summary_repr
 
 
 def _verdict(header: Mapping[str, Any], observed: Sequence[Mapping[str, Any]],
-             last: FloatArray) -> BaggingVerdict:  # fmt: skip
+             last: FloatArray, perimeter: float) -> BaggingVerdict:  # fmt: skip
     pen = max([float(header.get("x0_penetration", 0.0))] + [s["penetration"] for s in observed])
-    st = max([float(header.get("x0_stretch", -1.0))] + [s["stretch"] for s in observed])
+    lengths: list[Any] = [header.get("x0_length")] + [s.get("length") for s in observed]
+    if math.isfinite(perimeter) and None not in lengths:
+        # the stretch against the perimeter the run ended with (it may have been
+        # corrected during the run: :mod:`soibag.loop.perimeter`)
+        st = max(float(v) for v in lengths) / perimeter - 1.0
+    else:  # a record from before lengths were written
+        st = max([float(header.get("x0_stretch", -1.0))] + [s["stretch"] for s in observed])
     return judge_bagging(
         last, np.asarray(header["bottom_vertices"], dtype=np.float64), gamma=float(header["gamma"]),
         penetration=pen, stretch=st, penetration_tol=float(header["penetration_tol"]),
@@ -204,7 +225,9 @@ def build_report(
         vals = np.asarray([sum(s["timings"][k] for k in keys) for s in steps])
         timings[name] = float(np.median(vals))
         timings_p95[name] = float(np.percentile(vals, 95))
-    verdict = _verdict(header, observed, estimates[-1]) if estimates.shape[0] else None
+    ended = (end or {}).get("perimeter", header.get("perimeter"))
+    perimeter = math.nan if ended is None else float(ended)
+    verdict = _verdict(header, observed, estimates[-1], perimeter) if estimates.shape[0] else None
     final_error = math.inf
     goal = header.get("x_star", plan.waypoints[-1] if plan is not None else None)
     if verdict is not None and goal is not None:
@@ -245,6 +268,9 @@ def build_report(
         errors=np.asarray([s["error"] for s in steps], dtype=np.float64),
         commands=np.asarray([s["command"] for s in steps], dtype=np.float64).reshape(-1, 12),
         time_s=float(end["time_s"]) if end is not None else math.nan,
+        perimeter=perimeter,
+        perimeter_source=str((end or header).get("perimeter_source", "given")),
+        perimeter_events=tuple(dict(e) for e in (end or header).get("perimeter_events", ())),
     )
 
 

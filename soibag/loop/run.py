@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -24,6 +25,7 @@ from soibag._validate import check_int
 from soibag.broyden import probe_jacobian
 from soibag.control import ShapeController
 from soibag.errors import ControlFault
+from soibag.geometry import ring_length
 from soibag.hardware.protocols import DepthCamera, DualArm
 from soibag.loop.cameras import (
     CameraRig,
@@ -32,7 +34,7 @@ from soibag.loop.cameras import (
 )
 from soibag.loop.config import LoopConfig
 from soibag.loop.controller import BaggingController
-from soibag.loop.judge import Outcome, rim_penetration, rim_stretch
+from soibag.loop.judge import Outcome, rim_penetration
 from soibag.loop.record import (
     BaggingReport,
     RunRecorder,
@@ -161,7 +163,9 @@ def run_bagging(
     header: dict[str, Any] = {
         "type": "start",
         "object": task.obj.name,
-        "perimeter": task.perimeter,
+        "perimeter": task.perimeter,  # the one in use after the first frame (below)
+        "perimeter_given": task.perimeter,
+        "perimeter_source": bc.perimeter_source,
         "n_x": task.n_x,
         "gamma": task.gamma,
         "controller": bc.controller_name,
@@ -187,8 +191,10 @@ def run_bagging(
         return bc.observe(rig.cloud(rig.capture()))
 
     def measures(x: FloatArray) -> dict[str, float]:
-        return {"penetration": rim_penetration(x, task.obj),
-                "stretch": rim_stretch(x, task.perimeter)}  # fmt: skip
+        omega = bc.perimeter
+        length = ring_length(x, check=False)
+        return {"penetration": rim_penetration(x, task.obj), "length": length,
+                "stretch": math.nan if omega is None else length / omega - 1.0}  # fmt: skip
 
     try:
         t0 = time.perf_counter()
@@ -202,7 +208,9 @@ def run_bagging(
         setup["first_frame"] = time.perf_counter() - t0
         m0 = measures(x0)
         header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"],
-                      camera_poses=rig.poses)  # fmt: skip
+                      x0_length=m0["length"], camera_poses=rig.poses,
+                      perimeter=bc.perimeter, perimeter_source=bc.perimeter_source,
+                      perimeter_events=[e.to_dict() for e in bc.perimeter_events])  # fmt: skip
         header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
         emit(header)
         t0 = time.perf_counter()
@@ -281,6 +289,8 @@ def run_bagging(
     end = _round_trip({
         "type": "end", "outcome": outcome, "fault": None if fault is None else fault.reason,
         "setup_s": setup, "n_replans": bc.n_replans, "time_s": time.perf_counter() - t_run,
+        "perimeter": bc.perimeter, "perimeter_source": bc.perimeter_source,
+        "perimeter_events": [e.to_dict() for e in bc.perimeter_events],
     })  # fmt: skip
     emit(end)
     if plan is not None:

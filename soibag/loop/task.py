@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,8 +29,9 @@ class BaggingTask:
     ----------
     obj : BaggableObject
         The object; its bottom outline ``V`` gives the bagging SOI (eq20).
-    perimeter : float
-        The bag's nominal rim length ``ω``, m.
+    perimeter : float or None
+        The bag's nominal rim length ``ω``, m; ``None``: unknown, measured by the loop
+        at the first frame (:mod:`soibag.loop.perimeter`, which also checks a given one).
     n_x : int, optional
         Number of SOI keypoints.
     gamma : float, optional
@@ -46,11 +47,11 @@ class BaggingTask:
     TypeError
         ``obj`` is not a BaggableObject or ``scene`` not a Scene.
     ValueError
-        A non-positive perimeter, gamma or bound, or fewer than 3 keypoints.
+        A non-positive or non-finite perimeter, gamma or bound, or fewer than 3 keypoints.
     """
 
     obj: BaggableObject
-    perimeter: float
+    perimeter: float | None
     n_x: int = 32
     gamma: float = 0.05
     scene: Scene | None = None
@@ -65,10 +66,25 @@ class BaggingTask:
             raise TypeError(f"obj must be a BaggableObject, got {type(self.obj).__name__}")
         if self.scene is not None and not isinstance(self.scene, Scene):
             raise TypeError(f"scene must be a Scene or None, got {type(self.scene).__name__}")
-        object.__setattr__(self, "perimeter", check_positive(self.perimeter, "perimeter (m)"))
+        if self.perimeter is not None:
+            object.__setattr__(self, "perimeter", check_positive(self.perimeter, "perimeter (m)"))
         object.__setattr__(self, "n_x", check_int(self.n_x, "n_x", minimum=3))
         for name in ("gamma", "lambda1", "lambda2", "lambda3"):
             object.__setattr__(self, name, check_positive(getattr(self, name), name))
+
+    @property
+    def known_perimeter(self) -> float:
+        """``perimeter``, m; raises ``ValueError`` when it is None (not measured yet)."""
+        if self.perimeter is None:
+            raise ValueError(
+                "the task's perimeter is unknown (None): measure it first (the loop does, "
+                "at the first frame)"
+            )
+        return self.perimeter
+
+    def with_perimeter(self, perimeter: float) -> BaggingTask:
+        """The same task with ``perimeter`` (m): a measured one in place of None."""
+        return replace(self, perimeter=perimeter)
 
     @property
     def planning_scene(self) -> Scene:
@@ -92,10 +108,13 @@ def task_soi(task: BaggingTask) -> BaggingSOI:
     ------
     ControlFault
         No bagging SOI satisfies C1–C3 (``kind="plan_failed"``).
+    ValueError
+        The task's perimeter is None (:attr:`BaggingTask.known_perimeter`).
     """
+    omega = task.known_perimeter
     try:
         return bagging_soi(
-            task.obj.bottom_vertices(), task.perimeter, task.n_x, lambda1=task.lambda1,
+            task.obj.bottom_vertices(), omega, task.n_x, lambda1=task.lambda1,
             lambda2=task.lambda2, lambda3=task.lambda3, gamma=task.gamma,
         )  # fmt: skip
     except (SoibagError, ValueError) as exc:
@@ -136,11 +155,14 @@ def plan_task(
     ------
     ControlFault
         The planner failed (``kind="plan_failed"``).
+    ValueError
+        The task's perimeter is None (:attr:`BaggingTask.known_perimeter`).
     """
+    omega = task.known_perimeter
     try:
         plan = plan_soi_path(
             x0, align_ring(soi.x_dagger, x0), align_ring(soi.x_star, x0),
-            perimeter=task.perimeter, scene=task.planning_scene, planner=planner,
+            perimeter=omega, scene=task.planning_scene, planner=planner,
             config=config, rng=rng,
         )  # fmt: skip
     except (PlanningFailed, ValueError) as exc:
