@@ -42,6 +42,7 @@ from soibag._validate import (
     check_ring,
     check_unit_interval,
 )
+from soibag.frames import plane_frame
 from soibag.perception import voxel_downsample
 from soibag.spr_gmm import (
     START_MAX_RESIDUAL,
@@ -58,6 +59,7 @@ __all__ = [
     "MEASURE_MAX_UNCERTAINTY",
     "PROFILE_RISE",
     "RING_FLOOR",
+    "RING_MIN_ROUNDNESS",
     "RING_NODES",
     "TRACKED_MIN_VISIBLE",
     "PerimeterMeasurement",
@@ -85,6 +87,10 @@ TRACKED_MIN_VISIBLE = 0.8
 RING_FLOOR = 0.01
 #: Keypoints of that ring.
 RING_NODES = 64
+#: Least isoperimetric ratio ``4πA/L²`` of that ring (``A`` its area in its plane) for
+#: its length to count: a ring folded onto a visible arc encloses nothing (an ellipse of
+#: axis ratio 0.1 has 0.24, a circle 1).
+RING_MIN_ROUNDNESS = 0.15
 
 # The measurement's voxel (the completion's: 5 mm), its scan and its search.
 _VOXEL = 0.005
@@ -92,6 +98,7 @@ _N_SCAN = 7
 _MAX_ITER = 30
 _XTOL = 1e-3  # relative tolerance of the length search
 _CURVATURE_STEP = 0.02  # relative step of the profile's curvature
+_END = 0.02  # a minimum this close to an end of the range (relative) is not one
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -188,6 +195,14 @@ def tracked_rim_length(nodes: ArrayLike) -> float:
     return float(np.linalg.norm(np.diff(spline(t), axis=0), axis=1).sum())
 
 
+def _plane_area(nodes: FloatArray) -> float:
+    """Area enclosed by a ring in its best-fit plane (shoelace), m²."""
+    frame = plane_frame(nodes)
+    xy = frame.from_world(nodes)[:, :2]
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * abs(float(x @ np.roll(y, -1) - y @ np.roll(x, -1)))
+
+
 def _fit(xv: FloatArray, cw: FloatArray, omega: float, init: ArcFit | None, model: str) -> ArcFit:
     return fit_ellipse_arcs(
         xv, omega, weights=cw, model=model, init=None if init is None else init.ellipse,
@@ -226,7 +241,7 @@ def _profile(
     c_lo = _fit(xv, cw, best - h, fit, model).cost
     c_hi = _fit(xv, cw, best + h, fit, model).cost
     curvature = (c_lo + c_hi - 2.0 * fit.cost) / (h * h)
-    at_end = best <= lo * (1.0 + _XTOL) or best >= hi * (1.0 - _XTOL)
+    at_end = best <= lo * (1.0 + _END) or best >= hi * (1.0 - _END)
     if curvature <= 0.0 or at_end:
         half = math.inf
     else:
@@ -248,8 +263,10 @@ def measure_perimeter(
 
     A frame that shows most of the rim: a ring of :data:`RING_NODES` keypoints registered
     to it (:class:`~soibag.spr_gmm.SPRTracker`, no perimeter) that the frame shows over
-    at least :data:`TRACKED_MIN_VISIBLE` of its length gives the answer, its length
-    (:func:`tracked_rim_length`, ``method="ring"``, uncertainty :data:`RING_FLOOR`).
+    at least :data:`TRACKED_MIN_VISIBLE` of its length, and that encloses an area (its
+    isoperimetric ratio at least :data:`RING_MIN_ROUNDNESS`: not folded onto a visible
+    arc), gives the answer, its length (:func:`tracked_rim_length`, ``method="ring"``,
+    uncertainty :data:`RING_FLOOR`).
     Otherwise (``method="arc_fit"``) the closed curve of
     :func:`~soibag.stable_projection.fit_ellipse_arcs` (``model``: the saddle of a rim
     hanging from two grasps — which includes the planar ellipse — or the planar
@@ -319,19 +336,6 @@ def measure_perimeter(
         raise ValueError(
             f"cloud has {xv.shape[0]} distinct points (5 mm apart), the measurement needs 5"
         )
-    if xv.shape[0] >= RING_NODES:  # a well-seen rim: the registered ring's own length
-        res = SPRTracker(RING_NODES).update(xv, weights=cw)
-        if not res.lost and res.visible_fraction >= TRACKED_MIN_VISIBLE:
-            try:
-                length = tracked_rim_length(res.nodes)
-            except ValueError:
-                length = math.nan
-            if math.isfinite(length):
-                return PerimeterMeasurement(
-                    perimeter=length, uncertainty=RING_FLOOR * length,
-                    visible_fraction=res.visible_fraction, method="ring", n_frames=1,
-                    ok=True, reason="", fit=None, time_s=time.perf_counter() - t0,
-                )  # fmt: skip
     if bounds is None:
         centred = xv - xv.mean(axis=0)
         axes = np.linalg.svd(centred, full_matrices=False)[2]
@@ -343,6 +347,20 @@ def measure_perimeter(
         hi = check_positive(bounds[1], "bounds[1] (m)")
         if not lo < hi:
             raise ValueError(f"bounds must be (lo, hi) with lo < hi, got {bounds}")
+    if xv.shape[0] >= RING_NODES:  # a well-seen rim: the registered ring's own length
+        res = SPRTracker(RING_NODES).update(xv, weights=cw)
+        if not res.lost and res.visible_fraction >= TRACKED_MIN_VISIBLE:
+            try:
+                length = tracked_rim_length(res.nodes)
+                roundness = 4.0 * math.pi * _plane_area(res.nodes) / length**2
+            except ValueError:
+                length, roundness = math.nan, 0.0
+            if math.isfinite(length) and roundness >= RING_MIN_ROUNDNESS:
+                return PerimeterMeasurement(
+                    perimeter=length, uncertainty=RING_FLOOR * length,
+                    visible_fraction=res.visible_fraction, method="ring", n_frames=1,
+                    ok=True, reason="", fit=None, time_s=time.perf_counter() - t0,
+                )  # fmt: skip
     omega, fit, half = _profile(xv, cw, lo, hi, model)
     half = max(half, ARC_FIT_FLOOR * omega)
     dense = fit.equal_arc_points(max(3, math.ceil(omega / VISIBLE_RESOLUTION)))
@@ -368,9 +386,9 @@ def measure_perimeter(
             else f"lengths from {omega - half:.3f} to {omega + half:.3f} m"
         )  # fmt: skip
         reason = (
-            f"{where} does not determine the perimeter: the {vis:.0%} of the rim in view "
-            f"admits closed curves of {span} (more than ±{max_uncertainty:.0%}); the rest "
-            "is hidden from this camera"
+            f"{where} does not determine the perimeter: the {vis * omega:.2f} m of the rim "
+            f"in view admits closed curves of {span} (more than ±{max_uncertainty:.0%}); the "
+            "rest is hidden from this camera"
         )
     return PerimeterMeasurement(
         perimeter=omega,

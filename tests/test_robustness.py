@@ -30,6 +30,7 @@ from soibag.benchmarks.robustness import (
     RobustnessStart,
     RobustnessTrial,
     SideCamera,
+    UnknownPerimeter,
     generate_object_specs,
     generate_objects,
     make_fault,
@@ -256,6 +257,13 @@ def test_perimeter_error_scales_the_task_only() -> None:
         PerimeterError(relative=1.0)
 
 
+def test_unknown_perimeter_tells_the_task_none() -> None:
+    setup = UnknownPerimeter().setup(_base(), np.random.default_rng(0))
+    assert setup.perimeter is None and "unknown" in setup.detail
+    assert setup.start["separation"] == 0.15  # the simulated bag untouched
+    assert isinstance(make_fault("unknown_perimeter"), UnknownPerimeter)
+
+
 def test_grasp_slip_is_scheduled_in_the_simulator() -> None:
     setup = GraspSlipFault().setup(_base(), np.random.default_rng(0))
     (slip,) = setup.start["faults"]
@@ -277,7 +285,9 @@ def test_side_camera_adds_a_second_camera() -> None:
 
 
 def test_make_fault() -> None:
-    assert set(FAULTS) == {"none", "camera", "perimeter", "slip", "side_camera"}
+    assert set(FAULTS) == {
+        "none", "camera", "perimeter", "unknown_perimeter", "slip", "side_camera"
+    }  # fmt: skip
     assert isinstance(make_fault("none"), NoFault)
     f = CameraPoseError(translation=0.01)
     assert make_fault(f) is f

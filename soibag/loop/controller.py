@@ -135,7 +135,7 @@ class BaggingController:
         self._steps = 0
         self._max_length = -math.inf
         self._first_measured = False
-        self._disputed: PerimeterMeasurement | None = None
+        self._first_ok: PerimeterMeasurement | None = None
         self._limits: SafetyLimits | None = cfg.guards.limits
         if isinstance(controller, str):
             self.controller_name = controller
@@ -229,6 +229,8 @@ class BaggingController:
             logger.info("perimeter not checked at the first frame: %s", exc)
             return
         tol = self.config.perimeter.tolerance
+        if m.ok:
+            self._first_ok = m
         if given is None:
             if not m.ok:
                 msg = f"cannot measure the perimeter: {m.reason}"
@@ -259,12 +261,39 @@ class BaggingController:
             )
             warnings.warn(msg, PerimeterWarning, stacklevel=3)
             logger.warning(msg)
-            self._disputed = m
             self._event(m, "disputed", given, msg)
         else:
             msg = f"perimeter {given:.3f} m consistent with the first frame's {m.describe()}"
             logger.info(msg)
             self._event(m, "consistent", given, msg)
+
+    def _first_frame_retry(self, cloud: ArrayLike, res: SPRResult) -> SPRResult:
+        """Track the first frame again with the measured perimeter when the given one
+        cannot be the rim's there: no rim of that length in view, or a ring built with it
+        more than the planner's ``perimeter_rtol`` longer or shorter (the policy)."""
+        m, given = self._first_ok, self.perimeter
+        if m is None or given is None or self.perimeter_source != "given" or self._switches:
+            return res
+        rtol = self.config.planner_config.perimeter_rtol
+        if res.lost:
+            why = res.reason
+        else:
+            ratio = ring_length(res.nodes, check=False) / given
+            if abs(ratio - 1.0) <= rtol:
+                return res
+            why = f"the ring built with it is {ratio:.2f} times as long"
+        self._use_perimeter(m.perimeter, "corrected")
+        self._switches += 1
+        self.tracker.reset()
+        retry = self.tracker.update(cloud)
+        msg = (
+            f"the first frame cannot be completed with the perimeter given ({given:.3f} m: "
+            f"{why}); using the measured {m.describe()}"
+        )
+        warnings.warn(msg, PerimeterWarning, stacklevel=3)
+        logger.warning(msg)
+        self._event(m, "corrected", given, msg)
+        return retry
 
     def _monitor_perimeter(self, x: FloatArray) -> None:
         """Add a well-seen tracked rim to the monitor; switch when inconsistent."""
@@ -376,22 +405,8 @@ class BaggingController:
             self._first_frame_perimeter(cloud)
         try:
             res = self.tracker.update(cloud)
-            disputed = self._disputed
-            if first and res.lost and disputed is not None and self._switches == 0:
-                # the first frame shows no rim of the given length: try the measured one
-                before = self.perimeter
-                self._use_perimeter(disputed.perimeter, "corrected")
-                self._switches += 1
-                retry = self.tracker.update(cloud)
-                msg = (
-                    f"the first frame cannot be completed with the perimeter given "
-                    f"({before:.3f} m: {res.reason}); using the measured "
-                    f"{disputed.describe()}"
-                )
-                warnings.warn(msg, PerimeterWarning, stacklevel=2)
-                logger.warning(msg)
-                self._event(disputed, "corrected", before, msg)
-                res = retry
+            if first:
+                res = self._first_frame_retry(cloud, res)
         except ValueError as exc:
             raise ControlFault(f"bad cloud: {exc}", kind="lost_track") from exc
         self.last_track = res
