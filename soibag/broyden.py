@@ -226,6 +226,7 @@ def probe_jacobian(
     return_tol: float = 1e-6,
     max_return_steps: int = 10,
     limits: SafetyLimits | None = None,
+    guard: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
 ) -> FloatArray:
     """The initial Jacobian ``Ĵ_0`` from small ± motions of each degree of freedom.
 
@@ -263,6 +264,11 @@ def probe_jacobian(
         the grasps past their distance limit.  A probe cut short on one side gives a
         one-sided difference (the slope uses the measured poses); default None sends
         the motions as they are (an arm that saturates itself).
+    guard : callable, optional
+        ``guard(u, r) -> u``: the loop's command guard (for example
+        :meth:`soibag.loop.guards.CommandGuard.apply`, which keeps the grippers and the
+        rim they hold clear of the object and the obstacles).  It chooses each entry's
+        probe directions (see Notes); default None probes both directions.
 
     Returns
     -------
@@ -271,6 +277,15 @@ def probe_jacobian(
 
     Notes
     -----
+    *Directions.*  With a ``guard``, before probing entry ``k`` each direction ``±s_k e_k``
+    is offered to it at the current pose: a direction the guard changes (beyond what
+    ``limits`` alone do) would bring a gripper or its held rim too near the object or an
+    obstacle, and is not sent.  Both clear: the central difference above.  One clear:
+    a one-sided difference in that direction, against an observation at the start pose
+    (``(x⁺ − x_0)/(r⁺_k − r_{0,k})``; the same two observations).  Neither: a
+    :class:`~soibag.errors.RobotError` naming the entry, before it moves.  A grasp beside
+    an obstacle is so never probed into it.
+
     The slope of a rotation entry uses the difference of the measured rotation vectors,
     which is the applied increment for small probes away from ``|φ| = π`` (where the
     rotation vector wraps).  Each motion is undone right after its observation, so a
@@ -284,7 +299,8 @@ def probe_jacobian(
     RobotError
         A probe motion that was not executed, the limits leaving less than
         ``min_motion · s_k`` of motion along entry ``k`` in both directions together,
-        or an arm that does not return to its start.  On any error the arm is stopped
+        the guard refusing both directions of an entry, or an arm that does not return
+        to its start.  On any error the arm is stopped
         (``arm.stop()``) before it propagates.
     """
     if not isinstance(arm, DualArm):
@@ -303,12 +319,23 @@ def probe_jacobian(
     max_return_steps = check_int(max_return_steps, "max_return_steps", minimum=0)
     if limits is not None and not isinstance(limits, SafetyLimits):
         raise TypeError(f"limits must be a SafetyLimits or None, got {type(limits).__name__}")
+    if guard is not None and not callable(guard):
+        raise TypeError(f"guard must be a callable guard(u, r) -> u, got {type(guard).__name__}")
 
     def send(u: FloatArray) -> FloatArray:
         if limits is not None:
             u = saturate(u, limits, check_array(arm.poses(), "arm.poses()", shape=(12,)))
         arm.step(u)
         return u
+
+    def clear(u: FloatArray) -> bool:
+        """The guard leaves the (limited) probe motion ``u`` as it is."""
+        if guard is None:
+            return True
+        r = check_array(arm.poses(), "arm.poses()", shape=(12,))
+        want = u if limits is None else saturate(u, limits, r)
+        got = np.asarray(guard(u, r), dtype=np.float64)
+        return got.shape == (12,) and bool(np.allclose(got, want, rtol=1e-9, atol=1e-12))
 
     try:
         r0 = check_array(arm.poses(), "arm.poses()", shape=(12,)).copy()
@@ -317,15 +344,30 @@ def probe_jacobian(
         for k in range(12):
             e = np.zeros(12)
             e[k] = s[k]
+            signs = [sign for sign in (1.0, -1.0) if clear(sign * e)]
+            if not signs:
+                raise RobotError(
+                    f"probe of pose entry {k}: both directions would bring a gripper or "
+                    "the rim it holds too near the object or an obstacle"
+                )
+            if len(signs) == 1:
+                logger.info("probe of pose entry %d: one-sided (%+g), the other side is "
+                            "blocked", k, signs[0])  # fmt: skip
             samples: list[tuple[FloatArray, float]] = []
             allowed = 0.0  # the motion along k the limits let through, both sides
-            for sign in (1.0, -1.0):
+            if len(signs) == 1:  # the start pose as the other side
+                r = check_array(arm.poses(), "arm.poses()", shape=(12,))
+                samples.append((_observe(observe, n_x, settle), float(r[k])))
+            for sign in signs:
                 u = send(sign * e)
                 allowed += sign * float(u[k])
                 r = check_array(arm.poses(), "arm.poses()", shape=(12,))
                 samples.append((_observe(observe, n_x, settle), float(r[k])))
                 send(-u)
-            (xp, rp), (xm, rm) = samples
+            if signs == [1.0]:  # [start, +]
+                (xm, rm), (xp, rp) = samples
+            else:  # [+, −] or [−, start]
+                (xp, rp), (xm, rm) = samples
             moved = rp - rm
             if not allowed >= min_motion * s[k]:
                 raise RobotError(

@@ -76,7 +76,10 @@ def run_bagging(
     """Bag ``task.obj`` with two arms and depth camera(s): the closed loop of Sec. IV-D.
 
     First frame: track the rim, compute the bagging SOI, probe the Jacobian (each of the
-    12 DoF in turn, the arms returned to their start), plan ``G`` (for our supervisor).
+    12 DoF in turn, the arms returned to their start; each probe motion offered to the
+    loop's command guard first, so a direction that would bring a gripper too near the
+    object or an obstacle is left out: :func:`~soibag.broyden.probe_jacobian`), plan
+    ``G`` (for our supervisor).
     Then each period: capture, ``rim_cloud``, track, Broyden update, supervisor,
     controller, guards, ``arm.step`` — until the supervisor is done or gives up,
     ``max_steps`` is reached, or a fault.  The arms are stopped at the end whatever
@@ -216,7 +219,9 @@ def run_bagging(
         t0 = time.perf_counter()
         jc = cfg.jacobian
         probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
-        bc.set_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+        guard = None if bc.guard is None else bc.guard.apply  # keeps the grippers clear
+        bc.set_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits,
+                                       guard=guard))  # fmt: skip
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = observe_now()
@@ -242,7 +247,9 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits))
+                guard = None if bc.guard is None else bc.guard.apply
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe,
+                                                 limits=bc.limits, guard=guard))  # fmt: skip
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue
