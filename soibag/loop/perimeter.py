@@ -252,7 +252,23 @@ class PerimeterMonitor:
 def describe_switch(
     before: float, measurement: PerimeterMeasurement, given: bool, where: str
 ) -> str:
-    """The message of a switch: "the perimeter given (0.714 m) is 5.1 % longer than ..."."""
+    """The message of a switch: "the perimeter given (0.714 m) is 5.1% longer than ...".
+
+    Parameters
+    ----------
+    before : float
+        The perimeter in use, m.
+    measurement : PerimeterMeasurement
+        The measurement it is replaced by.
+    given : bool
+        ``before`` is the task's (else an earlier measurement).
+    where : str
+        Where it was measured ("on the tracked rim").
+
+    Returns
+    -------
+    str
+    """
     rel = before / measurement.perimeter - 1.0
     what = "given" if given else "measured before"
     way = "longer" if rel > 0.0 else "shorter"
@@ -264,5 +280,15 @@ def describe_switch(
 
 
 def nan_if_none(value: float | None) -> float:
-    """``value``, or ``nan`` for None (a perimeter not known yet)."""
+    """``value``, or ``nan`` for None (a perimeter not known yet).
+
+    Parameters
+    ----------
+    value : float or None
+        A perimeter, m.
+
+    Returns
+    -------
+    float
+    """
     return math.nan if value is None else float(value)
