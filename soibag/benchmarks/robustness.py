@@ -50,6 +50,7 @@ import json
 import math
 import statistics
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from types import MappingProxyType
@@ -66,7 +67,7 @@ from soibag.benchmarks.closed_loop import ground_truth_verdict
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
-from soibag.errors import InfeasibleError
+from soibag.errors import InfeasibleError, PerimeterWarning
 from soibag.hardware.protocols import DepthCamera, RGBDFrame
 from soibag.loop import BaggingTask, GuardConfig, LoopConfig, judge_bagging, run_bagging
 from soibag.objects import CATALOGUE_BOTTOM, BaggableObject
@@ -1115,6 +1116,13 @@ class RobustnessTrial:
     truth_reason : str
         The reason of :func:`~soibag.loop.judge_bagging` on the simulator's true rim (why
         the ground truth disagrees, for a false success).
+    perimeter : float
+        The perimeter the run ended with, m (``nan``: never known;
+        :attr:`~soibag.loop.BaggingReport.perimeter`).
+    perimeter_source : str
+        Where it came from (:attr:`~soibag.loop.BaggingReport.perimeter_source`).
+    true_perimeter : float
+        The simulated bag's perimeter, m.
     """
 
     obj: ObjectSpec
@@ -1131,6 +1139,9 @@ class RobustnessTrial:
     outcome: str
     reason: str
     truth_reason: str = ""
+    perimeter: float = math.nan
+    perimeter_source: str = ""
+    true_perimeter: float = math.nan
 
     __repr__ = summary_repr
 
@@ -1192,15 +1203,18 @@ def run_robustness_trial(
     camera = setup.camera(sim, start.seed)
     config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
     config = config.with_options(setup.loop_options)
-    rep = run_bagging(
-        sim,
-        camera,
-        BaggingTask(obj, setup.perimeter, gamma=GAMMA),
-        controller=controller,
-        config=config,
-        rng=start.seed,
-        controller_options=dict(options or {}),
-    )
+    with warnings.catch_warnings():
+        # a wrong perimeter is the fault under test: the trial records what the loop did
+        warnings.simplefilter("ignore", PerimeterWarning)
+        rep = run_bagging(
+            sim,
+            camera,
+            BaggingTask(obj, setup.perimeter, gamma=GAMMA),
+            controller=controller,
+            config=config,
+            rng=start.seed,
+            controller_options=dict(options or {}),
+        )
     truth = judge_bagging(sim.rim(), obj.bottom_vertices(), gamma=GAMMA)
     return RobustnessTrial(
         obj=start.obj,
@@ -1217,6 +1231,9 @@ def run_robustness_trial(
         outcome=rep.outcome.value,
         reason=str(rep.reason),
         truth_reason=str(truth.reason),
+        perimeter=float(rep.perimeter),
+        perimeter_source=str(rep.perimeter_source),
+        true_perimeter=float(sim.perimeter),
     )
 
 
@@ -1421,7 +1438,7 @@ class Robustness:
         table = format_table(
             ["object", "fault", "bagged", "95 % interval", "false", "median steps"], rows
         )
-        lines = [head, table]
+        lines = [head, table, *self._perimeter_lines()]
         false = self.false_successes
         lines.append(f"false successes: {len(false)}")
         lines += [f"- {self._line(t)}; the ground truth: {t.truth_reason}" for t in false]
@@ -1430,6 +1447,32 @@ class Robustness:
         lines += [f"- {self._line(t)}" for t in failed]
         lines.append(f"wall time {self.wall_s:.0f} s")
         return "\n".join(lines) + "\n"
+
+    def _perimeter_lines(self) -> list[str]:
+        """Per perimeter class: where the perimeter in use at the end came from, and how
+        far the measured ones lie from the bag's true perimeter."""
+        out = []
+        for f in self.faults:
+            if f.name not in ("perimeter", "unknown_perimeter"):
+                continue
+            ts = [t for t in self.trials if t.fault == f.name]
+            counts: dict[str, int] = {}
+            for t in ts:
+                counts[t.perimeter_source or "?"] = counts.get(t.perimeter_source or "?", 0) + 1
+            errs = [
+                abs(t.perimeter / t.true_perimeter - 1.0)
+                for t in ts
+                if t.perimeter_source in ("measured", "corrected") and math.isfinite(t.perimeter)
+            ]
+            text = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+            line = f"{f.name}: the perimeter at the end of the {len(ts)} runs: {text}"
+            if errs:
+                line += (
+                    f"; the measured ones {statistics.median(errs):.1%} (median; largest "
+                    f"{max(errs):.1%}) from the bag's true perimeter"
+                )
+            out.append(line)
+        return out
 
     @staticmethod
     def _line(t: RobustnessTrial) -> str:
