@@ -532,7 +532,9 @@ class BaggingController:
         ------
         ControlFault
             Bad data anywhere (lost track, NaN, a wrong shape from the controller or the
-            Jacobian), no Jacobian estimate yet, or a failed (re-)plan.  No command is
+            Jacobian), no Jacobian estimate yet, a failed (re-)plan, or a task whose
+            perimeter is None and no frame measured yet (a caller's own ``estimated``
+            rims measure nothing: :meth:`observe` a first cloud).  No command is
             returned: stop the arms.
         """
         t0 = time.perf_counter()
