@@ -282,9 +282,11 @@ def probe_jacobian(
     ``limits`` alone do) would bring a gripper or its held rim too near the object or an
     obstacle, and is not sent.  Both clear: the central difference above.  One clear:
     a one-sided difference in that direction, against an observation at the start pose
-    (``(x⁺ − x_0)/(r⁺_k − r_{0,k})``; the same two observations).  Neither: a
-    :class:`~soibag.errors.RobotError` naming the entry, before it moves.  A grasp beside
-    an obstacle is so never probed into it.
+    (``(x⁺ − x_0)/(r⁺_k − r_{0,k})``; the same two observations).  Neither (a gripper
+    within the clearance of a wall cannot turn either way about it without swinging some
+    of the rim it holds nearer): entry ``k`` is not probed, its column is 0 (logged; the
+    guard would cut such commands too, and the Broyden updates learn it once the entry
+    moves).  A grasp beside an obstacle is so never probed into it.
 
     The slope of a rotation entry uses the difference of the measured rotation vectors,
     which is the applied increment for small probes away from ``|φ| = π`` (where the
@@ -299,8 +301,7 @@ def probe_jacobian(
     RobotError
         A probe motion that was not executed, the limits leaving less than
         ``min_motion · s_k`` of motion along entry ``k`` in both directions together,
-        the guard refusing both directions of an entry, or an arm that does not return
-        to its start.  On any error the arm is stopped
+        or an arm that does not return to its start.  On any error the arm is stopped
         (``arm.stop()``) before it propagates.
     """
     if not isinstance(arm, DualArm):
@@ -345,11 +346,15 @@ def probe_jacobian(
             e = np.zeros(12)
             e[k] = s[k]
             signs = [sign for sign in (1.0, -1.0) if clear(sign * e)]
-            if not signs:
-                raise RobotError(
-                    f"probe of pose entry {k}: both directions would bring a gripper or "
-                    "the rim it holds too near the object or an obstacle"
+            if not signs:  # not probed: the guard would cut its commands as well
+                logger.warning(
+                    "probe of pose entry %d skipped: both directions would bring a gripper "
+                    "or the rim it holds too near the object or an obstacle (its column of "
+                    "the estimate is 0 until the Broyden updates learn it)",
+                    k,
                 )
+                J[:, k] = 0.0
+                continue
             if len(signs) == 1:
                 logger.info("probe of pose entry %d: one-sided (%+g), the other side is "
                             "blocked", k, signs[0])  # fmt: skip
