@@ -265,12 +265,10 @@ def probe_jacobian(
         one-sided difference (the slope uses the measured poses); default None sends
         the motions as they are (an arm that saturates itself).
     guard : callable, optional
-        ``guard(u (12,), r (12,)) -> (12,)``: every probe, undo and return motion passes
-        through it after ``limits`` — the loop's own command guard
-        (:meth:`soibag.loop.guards.CommandGuard.apply`), which takes out the motion that
-        would bring a gripper or a held point too close to the object or an obstacle.
-        A probe towards an obstacle is then cut on that side and measured one-sided, as
-        with ``limits``; the probe directions stay clear of anything near a grasp.
+        ``guard(u, r) -> u``: the loop's command guard (for example
+        :meth:`soibag.loop.guards.CommandGuard.apply`, which keeps the grippers and the
+        rim they hold clear of the object and the obstacles).  It chooses each entry's
+        probe directions (see Notes); default None probes both directions.
 
     Returns
     -------
@@ -279,6 +277,17 @@ def probe_jacobian(
 
     Notes
     -----
+    *Directions.*  With a ``guard``, before probing entry ``k`` each direction ``±s_k e_k``
+    is offered to it at the current pose: a direction the guard changes (beyond what
+    ``limits`` alone do) would bring a gripper or its held rim too near the object or an
+    obstacle, and is not sent.  Both clear: the central difference above.  One clear:
+    a one-sided difference in that direction, against an observation at the start pose
+    (``(x⁺ − x_0)/(r⁺_k − r_{0,k})``; the same two observations).  Neither (a gripper
+    within the clearance of a wall cannot turn either way about it without swinging some
+    of the rim it holds nearer): entry ``k`` is not probed, its column is 0 (logged; the
+    guard would cut such commands too, and the Broyden updates learn it once the entry
+    moves).  A grasp beside an obstacle is so never probed into it.
+
     The slope of a rotation entry uses the difference of the measured rotation vectors,
     which is the applied increment for small probes away from ``|φ| = π`` (where the
     rotation vector wraps).  Each motion is undone right after its observation, so a
@@ -311,19 +320,23 @@ def probe_jacobian(
     max_return_steps = check_int(max_return_steps, "max_return_steps", minimum=0)
     if limits is not None and not isinstance(limits, SafetyLimits):
         raise TypeError(f"limits must be a SafetyLimits or None, got {type(limits).__name__}")
-
     if guard is not None and not callable(guard):
-        raise TypeError(f"guard must be callable or None, got {type(guard).__name__}")
+        raise TypeError(f"guard must be a callable guard(u, r) -> u, got {type(guard).__name__}")
 
     def send(u: FloatArray) -> FloatArray:
-        if limits is not None or guard is not None:
-            r = check_array(arm.poses(), "arm.poses()", shape=(12,))
-            if limits is not None:
-                u = saturate(u, limits, r)
-            if guard is not None:
-                u = check_array(guard(u, r), "guard(u, r)", shape=(12,))
+        if limits is not None:
+            u = saturate(u, limits, check_array(arm.poses(), "arm.poses()", shape=(12,)))
         arm.step(u)
         return u
+
+    def clear(u: FloatArray) -> bool:
+        """The guard leaves the (limited) probe motion ``u`` as it is."""
+        if guard is None:
+            return True
+        r = check_array(arm.poses(), "arm.poses()", shape=(12,))
+        want = u if limits is None else saturate(u, limits, r)
+        got = np.asarray(guard(u, r), dtype=np.float64)
+        return got.shape == (12,) and bool(np.allclose(got, want, rtol=1e-9, atol=1e-12))
 
     try:
         r0 = check_array(arm.poses(), "arm.poses()", shape=(12,)).copy()
@@ -332,21 +345,39 @@ def probe_jacobian(
         for k in range(12):
             e = np.zeros(12)
             e[k] = s[k]
+            signs = [sign for sign in (1.0, -1.0) if clear(sign * e)]
+            if not signs:  # not probed: the guard would cut its commands as well
+                logger.warning(
+                    "probe of pose entry %d skipped: both directions would bring a gripper "
+                    "or the rim it holds too near the object or an obstacle (its column of "
+                    "the estimate is 0 until the Broyden updates learn it)",
+                    k,
+                )
+                J[:, k] = 0.0
+                continue
+            if len(signs) == 1:
+                logger.info("probe of pose entry %d: one-sided (%+g), the other side is "
+                            "blocked", k, signs[0])  # fmt: skip
             samples: list[tuple[FloatArray, float]] = []
             allowed = 0.0  # the motion along k the limits let through, both sides
-            for sign in (1.0, -1.0):
+            if len(signs) == 1:  # the start pose as the other side
+                r = check_array(arm.poses(), "arm.poses()", shape=(12,))
+                samples.append((_observe(observe, n_x, settle), float(r[k])))
+            for sign in signs:
                 u = send(sign * e)
                 allowed += sign * float(u[k])
                 r = check_array(arm.poses(), "arm.poses()", shape=(12,))
                 samples.append((_observe(observe, n_x, settle), float(r[k])))
                 send(-u)
-            (xp, rp), (xm, rm) = samples
+            if signs == [1.0]:  # [start, +]
+                (xm, rm), (xp, rp) = samples
+            else:  # [+, −] or [−, start]
+                (xp, rp), (xm, rm) = samples
             moved = rp - rm
             if not allowed >= min_motion * s[k]:
                 raise RobotError(
-                    f"probe of pose entry {k}: the safety limits and the guard allow only "
-                    f"{allowed:.3g} of motion (the probe asks {2.0 * s[k]:.3g}; near an "
-                    "obstacle or a limit on both sides)"
+                    f"probe of pose entry {k}: the safety limits allow only {allowed:.3g} "
+                    f"of motion (the probe asks {2.0 * s[k]:.3g})"
                 )
             if not moved >= min_motion * allowed:
                 raise RobotError(

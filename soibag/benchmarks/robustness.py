@@ -12,6 +12,9 @@ each under a set of *faults* the trial injects:
   reports a ``T_world_camera`` off by up to 2 cm and 2° (:class:`PoseErrorCamera`);
 * :class:`PerimeterError` (``"perimeter"``): the task is told a perimeter 5 % too long
   or too short, the simulated bag unchanged;
+* :class:`UnknownPerimeter` (``"unknown_perimeter"``): the task is told no perimeter
+  (``perimeter=None``): the loop measures it at the first frame
+  (:mod:`soibag.loop.perimeter`);
 * :class:`GraspSlipFault` (``"slip"``): one grasp slips 1 cm down at a given simulator
   step (:class:`soibag.sim.rim.GraspSlip`);
 * :class:`SideCamera` (``"side_camera"``): a second camera beside the scene
@@ -47,6 +50,7 @@ import json
 import math
 import statistics
 import time
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from types import MappingProxyType
@@ -63,7 +67,7 @@ from soibag.benchmarks.closed_loop import ground_truth_verdict
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
-from soibag.errors import InfeasibleError
+from soibag.errors import InfeasibleError, PerimeterWarning
 from soibag.hardware.protocols import DepthCamera, RGBDFrame
 from soibag.loop import BaggingTask, GuardConfig, LoopConfig, judge_bagging, run_bagging
 from soibag.objects import CATALOGUE_BOTTOM, BaggableObject
@@ -90,6 +94,7 @@ __all__ = [
     "RobustnessStart",
     "RobustnessTrial",
     "SideCamera",
+    "UnknownPerimeter",
     "generate_object_specs",
     "generate_objects",
     "make_fault",
@@ -662,8 +667,8 @@ class FaultSetup:
     start : dict
         Keyword arguments of :class:`~soibag.sim.BagRimSim`
         (:func:`~soibag.scenarios.bagging_start`'s, perhaps with ``faults``).
-    perimeter : float
-        The perimeter the task is told, m.
+    perimeter : float or None
+        The perimeter the task is told, m (None: not told).
     camera : callable
         ``camera(sim, seed)``: the camera the loop reads (seed: its noise), or a tuple of
         cameras (:func:`~soibag.loop.run_bagging` fuses their clouds).
@@ -675,7 +680,7 @@ class FaultSetup:
     """
 
     start: dict[str, Any]
-    perimeter: float
+    perimeter: float | None
     camera: Callable[[BagRimSim, int], DepthCamera | tuple[DepthCamera, ...]] = _default_camera
     detail: str = ""
     loop_options: dict[str, Any] = field(default_factory=dict)
@@ -832,8 +837,39 @@ class PerimeterError(Fault):
         """
         sign = 1.0 if rng.uniform() < 0.5 else -1.0
         factor = 1.0 + sign * self.relative
-        detail = f"task perimeter {base.perimeter * factor:.3f} m ({100 * (factor - 1):+.0f} %)"
-        return replace(base, perimeter=base.perimeter * factor, detail=detail)
+        omega = PERIMETER if base.perimeter is None else base.perimeter
+        detail = f"task perimeter {omega * factor:.3f} m ({100 * (factor - 1):+.0f} %)"
+        return replace(base, perimeter=omega * factor, detail=detail)
+
+
+@dataclass(frozen=True)
+class UnknownPerimeter(Fault):
+    """The task is told no perimeter (``BaggingTask(perimeter=None)``).
+
+    Notes
+    -----
+    The loop measures the perimeter at the first frame from the visible arcs and refines
+    it on well-seen tracked rims while running (:mod:`soibag.loop.perimeter`); a first
+    frame too poor to measure it is refused (``poor_view``), naming the view.
+    """
+
+    name: ClassVar[str] = "unknown_perimeter"
+
+    def setup(self, base: FaultSetup, rng: np.random.Generator) -> FaultSetup:
+        """The set-up with the task's perimeter None.
+
+        Parameters
+        ----------
+        base : FaultSetup
+            The faultless set-up.
+        rng : numpy.random.Generator
+            The trial's fault generator (unused).
+
+        Returns
+        -------
+        FaultSetup
+        """
+        return replace(base, perimeter=None, detail="task perimeter unknown (None)")
 
 
 @dataclass(frozen=True)
@@ -972,7 +1008,14 @@ class SideCamera(Fault):
 FAULTS: Mapping[str, type[Fault]] = MappingProxyType(
     {
         cls.name: cls
-        for cls in (NoFault, CameraPoseError, PerimeterError, GraspSlipFault, SideCamera)
+        for cls in (
+            NoFault,
+            CameraPoseError,
+            PerimeterError,
+            UnknownPerimeter,
+            GraspSlipFault,
+            SideCamera,
+        )
     }
 )
 
@@ -983,8 +1026,8 @@ def make_fault(fault: str | Fault) -> Fault:
     Parameters
     ----------
     fault : str or Fault
-        A key of :data:`FAULTS` (``"none"``, ``"camera"``, ``"perimeter"``, ``"slip"``,
-        ``"side_camera"``) or a :class:`Fault`.
+        A key of :data:`FAULTS` (``"none"``, ``"camera"``, ``"perimeter"``,
+        ``"unknown_perimeter"``, ``"slip"``, ``"side_camera"``) or a :class:`Fault`.
 
     Returns
     -------
@@ -1073,6 +1116,13 @@ class RobustnessTrial:
     truth_reason : str
         The reason of :func:`~soibag.loop.judge_bagging` on the simulator's true rim (why
         the ground truth disagrees, for a false success).
+    perimeter : float
+        The perimeter the run ended with, m (``nan``: never known;
+        :attr:`~soibag.loop.BaggingReport.perimeter`).
+    perimeter_source : str
+        Where it came from (:attr:`~soibag.loop.BaggingReport.perimeter_source`).
+    true_perimeter : float
+        The simulated bag's perimeter, m.
     """
 
     obj: ObjectSpec
@@ -1089,6 +1139,9 @@ class RobustnessTrial:
     outcome: str
     reason: str
     truth_reason: str = ""
+    perimeter: float = math.nan
+    perimeter_source: str = ""
+    true_perimeter: float = math.nan
 
     __repr__ = summary_repr
 
@@ -1150,15 +1203,18 @@ def run_robustness_trial(
     camera = setup.camera(sim, start.seed)
     config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
     config = config.with_options(setup.loop_options)
-    rep = run_bagging(
-        sim,
-        camera,
-        BaggingTask(obj, setup.perimeter, gamma=GAMMA),
-        controller=controller,
-        config=config,
-        rng=start.seed,
-        controller_options=dict(options or {}),
-    )
+    with warnings.catch_warnings():
+        # a wrong perimeter is the fault under test: the trial records what the loop did
+        warnings.simplefilter("ignore", PerimeterWarning)
+        rep = run_bagging(
+            sim,
+            camera,
+            BaggingTask(obj, setup.perimeter, gamma=GAMMA),
+            controller=controller,
+            config=config,
+            rng=start.seed,
+            controller_options=dict(options or {}),
+        )
     truth = judge_bagging(sim.rim(), obj.bottom_vertices(), gamma=GAMMA)
     return RobustnessTrial(
         obj=start.obj,
@@ -1175,6 +1231,9 @@ def run_robustness_trial(
         outcome=rep.outcome.value,
         reason=str(rep.reason),
         truth_reason=str(truth.reason),
+        perimeter=float(rep.perimeter),
+        perimeter_source=str(rep.perimeter_source),
+        true_perimeter=float(sim.perimeter),
     )
 
 
@@ -1379,7 +1438,7 @@ class Robustness:
         table = format_table(
             ["object", "fault", "bagged", "95 % interval", "false", "median steps"], rows
         )
-        lines = [head, table]
+        lines = [head, table, *self._perimeter_lines()]
         false = self.false_successes
         lines.append(f"false successes: {len(false)}")
         lines += [f"- {self._line(t)}; the ground truth: {t.truth_reason}" for t in false]
@@ -1388,6 +1447,32 @@ class Robustness:
         lines += [f"- {self._line(t)}" for t in failed]
         lines.append(f"wall time {self.wall_s:.0f} s")
         return "\n".join(lines) + "\n"
+
+    def _perimeter_lines(self) -> list[str]:
+        """Per perimeter class: where the perimeter in use at the end came from, and how
+        far the measured ones lie from the bag's true perimeter."""
+        out = []
+        for f in self.faults:
+            if f.name not in ("perimeter", "unknown_perimeter"):
+                continue
+            ts = [t for t in self.trials if t.fault == f.name]
+            counts: dict[str, int] = {}
+            for t in ts:
+                counts[t.perimeter_source or "?"] = counts.get(t.perimeter_source or "?", 0) + 1
+            errs = [
+                abs(t.perimeter / t.true_perimeter - 1.0)
+                for t in ts
+                if t.perimeter_source in ("measured", "corrected") and math.isfinite(t.perimeter)
+            ]
+            text = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+            line = f"{f.name}: the perimeter at the end of the {len(ts)} runs: {text}"
+            if errs:
+                line += (
+                    f"; the measured ones {statistics.median(errs):.1%} (median; largest "
+                    f"{max(errs):.1%}) from the bag's true perimeter"
+                )
+            out.append(line)
+        return out
 
     @staticmethod
     def _line(t: RobustnessTrial) -> str:

@@ -24,6 +24,7 @@ from soibag.loop.grasps import GraspConfig
 from soibag.loop.guards import GuardConfig
 from soibag.loop.judge import JudgeConfig
 from soibag.loop.model_check import JacobianConfig, ModelCheckConfig
+from soibag.loop.perimeter import PerimeterConfig
 from soibag.perception import DEFAULT_TUBE_RADIUS
 from soibag.planning import PlannerConfig
 from soibag.spr_gmm import SPRConfig
@@ -40,6 +41,7 @@ __all__ = [
     "ModelCheckConfig",
     "PathConfig",
     "PerceptionConfig",
+    "PerimeterConfig",
     "ServoConfig",
 ]
 
@@ -256,6 +258,7 @@ _SECTIONS: dict[str, type] = {
     "judge": JudgeConfig,
     "perception": PerceptionConfig,
     "calibration": CalibrationConfig,
+    "perimeter": PerimeterConfig,
 }
 
 
@@ -288,6 +291,8 @@ class LoopConfig:
     calibration : CalibrationConfig, optional
         The camera-pose check during the Jacobian probe (with ``guards.held_points``
         configured).
+    perimeter : PerimeterConfig, optional
+        Measuring and checking the bag's perimeter (:mod:`soibag.loop.perimeter`).
     supervisor : {"auto", "path", "servo"}, optional
         ``"path"``: ours — follow ``G`` through the gate, placement, lift and
         re-centring; ``"servo"``: the servo baselines' static ``x†`` then ``x*``;
@@ -313,6 +318,7 @@ class LoopConfig:
     judge: JudgeConfig = field(default_factory=JudgeConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    perimeter: PerimeterConfig = field(default_factory=PerimeterConfig)
     supervisor: str = "auto"
     planner: str = "cbirrt"
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)

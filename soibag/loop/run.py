@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -24,6 +25,7 @@ from soibag._validate import check_int
 from soibag.broyden import probe_jacobian
 from soibag.control import ShapeController
 from soibag.errors import ControlFault
+from soibag.geometry import ring_length
 from soibag.hardware.protocols import DepthCamera, DualArm
 from soibag.loop.calibration import CameraCalibrator, check_correction
 from soibag.loop.cameras import (
@@ -33,7 +35,7 @@ from soibag.loop.cameras import (
 )
 from soibag.loop.config import LoopConfig
 from soibag.loop.controller import BaggingController
-from soibag.loop.judge import Outcome, rim_penetration, rim_stretch
+from soibag.loop.judge import Outcome, rim_penetration
 from soibag.loop.record import (
     BaggingReport,
     RunRecorder,
@@ -75,7 +77,10 @@ def run_bagging(
     """Bag ``task.obj`` with two arms and depth camera(s): the closed loop of Sec. IV-D.
 
     First frame: track the rim, compute the bagging SOI, probe the Jacobian (each of the
-    12 DoF in turn, the arms returned to their start), plan ``G`` (for our supervisor).
+    12 DoF in turn, the arms returned to their start; each probe motion offered to the
+    loop's command guard first, so a direction that would bring a gripper too near the
+    object or an obstacle is left out: :func:`~soibag.broyden.probe_jacobian`), plan
+    ``G`` (for our supervisor).
     Then each period: capture, ``rim_cloud``, track, Broyden update, supervisor,
     controller, guards, ``arm.step`` — until the supervisor is done or gives up,
     ``max_steps`` is reached, or a fault.  The arms are stopped at the end whatever
@@ -162,7 +167,9 @@ def run_bagging(
     header: dict[str, Any] = {
         "type": "start",
         "object": task.obj.name,
-        "perimeter": task.perimeter,
+        "perimeter": task.perimeter,  # the one in use after the first frame (below)
+        "perimeter_given": task.perimeter,
+        "perimeter_source": bc.perimeter_source,
         "n_x": task.n_x,
         "gamma": task.gamma,
         "controller": bc.controller_name,
@@ -237,8 +244,10 @@ def run_bagging(
         return J
 
     def measures(x: FloatArray) -> dict[str, float]:
-        return {"penetration": rim_penetration(x, task.obj),
-                "stretch": rim_stretch(x, task.perimeter)}  # fmt: skip
+        omega = bc.perimeter
+        length = ring_length(x, check=False)
+        return {"penetration": rim_penetration(x, task.obj), "length": length,
+                "stretch": math.nan if omega is None else length / omega - 1.0}  # fmt: skip
 
     try:
         t0 = time.perf_counter()
@@ -252,15 +261,17 @@ def run_bagging(
         setup["first_frame"] = time.perf_counter() - t0
         m0 = measures(x0)
         header.update(x0=x0, x0_penetration=m0["penetration"], x0_stretch=m0["stretch"],
-                      camera_poses=rig.poses)  # fmt: skip
+                      x0_length=m0["length"], camera_poses=rig.poses,
+                      perimeter=bc.perimeter, perimeter_source=bc.perimeter_source,
+                      perimeter_events=[e.to_dict() for e in bc.perimeter_events])  # fmt: skip
         header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
         emit(header)
         t0 = time.perf_counter()
         jc = cfg.jacobian
         probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
-        # the probe's motions pass through the loop's own guard: none drives a gripper
-        # or a held point towards the object or an obstacle (that side is cut)
-        guard = bc.guard.apply
+        # the probe's motions are offered to the loop's own guard first: none drives a
+        # gripper or a held point towards the object or an obstacle
+        guard = None if bc.guard is None else bc.guard.apply
         J0 = probe_jacobian(arm, observe_now, step=probe, limits=bc.limits, guard=guard)
         if calibrators:
             J0 = check_cameras(J0)
@@ -290,9 +301,9 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(
-                    probe_jacobian(arm, observe_now, step=probe, limits=bc.limits, guard=guard)
-                )
+                guard = None if bc.guard is None else bc.guard.apply
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe,
+                                                 limits=bc.limits, guard=guard))  # fmt: skip
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue
@@ -340,6 +351,8 @@ def run_bagging(
         "type": "end", "outcome": outcome, "fault": None if fault is None else fault.reason,
         "setup_s": setup, "n_replans": bc.n_replans, "time_s": time.perf_counter() - t_run,
         "calibration": calibration,
+        "perimeter": bc.perimeter, "perimeter_source": bc.perimeter_source,
+        "perimeter_events": [e.to_dict() for e in bc.perimeter_events],
     })  # fmt: skip
     emit(end)
     if plan is not None:
