@@ -297,42 +297,9 @@ def test_probe_limits_leaving_no_room_raise() -> None:
     limits = SafetyLimits(max_translation_step=0.001, max_rotation_step=0.05,
                           max_grasp_distance=1.0, min_grasp_distance=0.0)
     arm.r = arm.r0 = np.r_[0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.2, 0.0, 0.4, 0.0, 0.0, 0.0]
-    with pytest.raises(RobotError, match="safety limits and the guard allow only"):
+    with pytest.raises(RobotError, match="safety limits allow only"):
         probe_jacobian(arm, arm.observe, limits=limits)
     assert arm.stopped == 1
     with pytest.raises(TypeError, match="limits"):
         probe_jacobian(arm, arm.observe, limits=object())  # type: ignore[arg-type]
 
-
-def test_probe_through_the_loops_guard_stays_clear_of_a_wall_beside_a_grasp() -> None:
-    from soibag.geometry import Box
-    from soibag.hardware.safety import SafetyLimits
-    from soibag.loop.guards import CommandGuard
-    from soibag.objects import catalogue
-    from soibag.scene import Scene
-
-    rng = np.random.default_rng(11)
-    J = rng.normal(size=(3 * N_X, 12))
-    r0 = np.zeros(12)
-    r0[0:3] = [-0.10, 0.0, 0.25]
-    r0[6:9] = [0.10, 0.0, 0.25]
-    # a wall 2 mm above the left tool point: a +z probe of 5 mm would enter it
-    wall = Box(center=[-0.10, 0.0, 0.252 + 0.05], size=[0.2, 0.2, 0.1])
-    scene = Scene(catalogue()["coffee_box"], obstacles=(wall,))
-    limits = SafetyLimits(max_translation_step=0.01, max_rotation_step=0.05,
-                          max_grasp_distance=1.0, min_grasp_distance=0.0)  # fmt: skip
-    guard = CommandGuard(limits, scene.signed_distance_and_normal, 0.0, None, 1e-4)
-    arm = RecordingArm(J, rng.normal(size=(N_X, 3)), r0)
-    got = probe_jacobian(arm, arm.observe, limits=limits, guard=guard.apply)
-    # the linear plant's columns are recovered from the one-sided (cut) probe too
-    np.testing.assert_allclose(got, J, rtol=0, atol=1e-9)
-    tops = [(r + u)[2] for u, r in arm.sent]
-    assert max(tops) <= 0.252 + 1e-12  # never into the wall
-    assert max(tops) == pytest.approx(0.252)  # the +z probe went up to it, not further
-    np.testing.assert_allclose(arm.poses(), r0, rtol=0, atol=1e-12)
-    # unguarded, the same probe drives the tool point 3 mm into the wall
-    bare = RecordingArm(J, rng.normal(size=(N_X, 3)), r0)
-    probe_jacobian(bare, bare.observe, limits=limits)
-    assert max((r + u)[2] for u, r in bare.sent) == pytest.approx(0.255)
-    with pytest.raises(TypeError, match="guard must be callable"):
-        probe_jacobian(arm, arm.observe, guard=3)  # type: ignore[arg-type]

@@ -84,8 +84,7 @@ class PerimeterConfig:
     tolerance : float, optional
         A perimeter in use that differs from a measurement by more than this share of
         itself (and by more than three of the measurement's uncertainties) is
-        inconsistent,
-        ratio (a "few percent").
+        inconsistent with it, ratio (a "few per cent": 0.03).
     min_visible : float, optional
         Least visible fraction of a frame whose tracked rim counts, ratio.
     min_frames : int, optional
@@ -95,7 +94,7 @@ class PerimeterConfig:
     replan : bool, optional
         Re-plan ``G`` after a switch while the rim does not yet encircle the object.
     max_switches : int, optional
-        Switches of the perimeter in use a run, switches.
+        Most switches of the perimeter in use in one run, switches.
     """
 
     check_first_frame: bool = config_field(True, "flag", "flag")
