@@ -185,7 +185,10 @@ def test_demo_runs_the_closed_loop(tmp_path: Path) -> None:
     expanded = [Phase(name) for name, n in runs for _ in range(n)]
     assert tuple(expanded) == report.phases
     assert all(a != b for (a, _), (b, _) in itertools.pairwise(runs))  # maximal runs
-    assert runs[0][0] == "follow_path" and runs[-1][0] == "at_goal"  # the MPC: our supervisor
+    # the MPC: our supervisor's phases only (the goal may be judged bagged on the step
+    # that reaches it, which then records no at_goal step)
+    assert runs[0][0] == "follow_path"
+    assert {name for name, _ in runs} <= {"follow_path", "hold_gate", "place", "at_goal"}
     m = re.search(r"SUCCESS: bagged after (\d+) steps", out.stdout)
     assert m is not None
     assert sum(n for _, n in runs) == int(m.group(1)) == report.steps
