@@ -9,7 +9,10 @@ keypoints):
   :attr:`Scene.bag_depth` (a ruled band of ``2 n_x`` triangles), must not cut them either;
 * once any keypoint has risen past the object's bottom plane, the object's bottom outline
   (its footprint, ``BaggableObject.bottom_vertices``) must lie inside the rim's opening
-  seen along ``up``: the object may only enter the bag through its mouth.
+  seen along ``up``: the object may only enter the bag through its mouth;
+* with :class:`RimTool` s (the grippers that hold the rim), each tool — the segment from
+  its keypoint to the tool point it carries rigidly — must keep its clearance from every
+  obstacle box (the rim plan then says something of the tools, too).
 
 The tests are exact for the polyline and the triangulated band: segment–box by the slab
 method, segment–triangle by Möller–Trumbore, and every edge of the object's mesh and of each
@@ -34,14 +37,22 @@ from numpy.typing import ArrayLike, NDArray
 from soibag._validate import (
     check_array,
     check_direction,
+    check_int,
     check_points,
     check_positive,
     check_ring,
+    check_vector,
 )
-from soibag.geometry import Box, cross_rows, dot_rows, points_in_polygon
+from soibag.geometry import (
+    Box,
+    box_signed_distance_and_normal,
+    cross_rows,
+    dot_rows,
+    points_in_polygon,
+)
 from soibag.objects import BaggableObject
 
-__all__ = ["Box", "Scene", "segments_hit_triangles"]
+__all__ = ["Box", "RimTool", "Scene", "segments_hit_triangles"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +67,55 @@ _PARALLEL_RTOL = 1e-12
 _PLANE_TOL = 1e-9
 # Samples per segment of the signed-distance prefilter.
 _PREFILTER_SAMPLES = 5
+# Points sampled along a tool's segment (its keypoint end included) for its clearance test.
+_TOOL_SAMPLES = 5
+
+
+@dataclass(frozen=True, repr=False)
+class RimTool:
+    """A rigid tool (a gripper) that holds the rim at one keypoint.
+
+    The tool is the segment from keypoint ``node`` of the rim to ``x[node] + offset`` (the
+    arm's tool point, carried rigidly with the grasp: its orientation is taken as it is
+    now).  :meth:`Scene.collision` wants it ``clearance`` clear of every obstacle box,
+    tested at :data:`_TOOL_SAMPLES` equally spaced points (so it may come up to
+    ``|offset| / 8`` closer between them; give that as margin in ``clearance``).
+
+    Parameters
+    ----------
+    node : int
+        The grasped keypoint's index in the rim, ``>= 0`` (negative indices are refused;
+        an index past the rim's ``n_x`` is refused by :meth:`Scene.collision`).
+    offset : array_like, shape (3,)
+        From the grasped keypoint to the tool point, metres (world frame).
+    clearance : float
+        Least distance from the obstacles, metres, ``>= 0``.
+    name : str, optional
+        How a collision names it (``"gripper 0"``, say).
+
+    Raises
+    ------
+    ValueError
+        A negative node or clearance, or an offset that is not 3 finite numbers.
+    """
+
+    node: int
+    offset: FloatArray
+    clearance: float
+    name: str = "tool"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "node", check_int(self.node, "node", minimum=0))
+        off = check_vector(self.offset, "offset", 3).copy()
+        off.setflags(write=False)
+        object.__setattr__(self, "offset", off)
+        object.__setattr__(
+            self, "clearance", check_positive(self.clearance, "clearance", allow_zero=True)
+        )
+
+    def __repr__(self) -> str:
+        return (f"RimTool(node={self.node}, offset={np.round(self.offset, 4).tolist()}, "
+                f"clearance={self.clearance:g}, name={self.name!r})")  # fmt: skip
 
 
 def segments_hit_triangles(
@@ -206,6 +266,9 @@ class Scene:
     footprint_rule : bool, optional
         Apply the footprint rule (the object may enter the bag only through its opening).
         Turning it off leaves the pure cutting tests.
+    tools : sequence of RimTool, optional
+        Grippers holding the rim, each kept its clearance from every obstacle box (not
+        from the object: near it the loop's command guard keeps the tools clear).
 
     Notes
     -----
@@ -223,6 +286,7 @@ class Scene:
     bag_depth: float = 0.08
     up: FloatArray | None = None
     footprint_rule: bool = True
+    tools: Sequence[RimTool] = ()
     _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -238,6 +302,16 @@ class Scene:
             if not isinstance(box, Box):
                 raise TypeError(f"obstacles[{k}] must be a Box, got {type(box).__name__}")
         object.__setattr__(self, "obstacles", obstacles)
+        rawt: object = self.tools
+        if isinstance(rawt, RimTool):
+            rawt = (rawt,)
+        elif isinstance(rawt, (str, bytes)) or not isinstance(rawt, Iterable):
+            raise TypeError(f"tools must be a sequence of RimTool, got {type(rawt).__name__}")
+        tools = tuple(rawt)
+        for k, tool in enumerate(tools):
+            if not isinstance(tool, RimTool):
+                raise TypeError(f"tools[{k}] must be a RimTool, got {type(tool).__name__}")
+        object.__setattr__(self, "tools", tools)
         depth = check_positive(self.bag_depth, "bag_depth", allow_zero=True)
         object.__setattr__(self, "bag_depth", depth)
         if self.up is None:
@@ -407,7 +481,13 @@ class Scene:
         -------
         str or None
             ``"object"``, ``"footprint"`` (the rim rose past the object's bottom without
-            encircling its footprint), ``"obstacle k"``, or ``None``.
+            encircling its footprint), ``"obstacle k"``, ``"<tool name> near obstacle
+            k"`` (a :class:`RimTool` within its clearance of box ``k``), or ``None``.
+
+        Raises
+        ------
+        ValueError
+            A tool's node past the rim's last keypoint (or, with ``check``, a bad rim).
         """
         r: FloatArray = check_ring(x, "x") if check else np.asarray(x)
         c = self._cache
@@ -436,6 +516,29 @@ class Scene:
                     seg, tri = self._band(r)
                 for k in self._hit_boxes(seg, tri, cand):
                     return f"obstacle {k}"
+            if self.tools:
+                return self._tool_collision(r)
+        return None
+
+    def _tool_collision(self, r: FloatArray) -> str | None:
+        """The first tool within its clearance of an obstacle box, named, or ``None``."""
+        aabb: FloatArray = self._cache["box_aabb"]
+        s = np.linspace(0.0, 1.0, _TOOL_SAMPLES)[:, None]
+        for tool in self.tools:
+            if tool.node >= r.shape[0]:
+                raise ValueError(f"{tool.name}'s node {tool.node} is past the rim's last "
+                                 f"keypoint ({r.shape[0] - 1})")  # fmt: skip
+            a = r[tool.node]
+            pts = a + s * tool.offset
+            lo = pts.min(axis=0) - tool.clearance
+            hi = pts.max(axis=0) + tool.clearance
+            near = np.all(aabb[:, 0] <= hi, axis=1) & np.all(aabb[:, 1] >= lo, axis=1)
+            cand = np.flatnonzero(near)
+            for k in cand:
+                box = self.obstacles[int(k)]
+                d, _ = box_signed_distance_and_normal(pts, box.center, box.size, box.rotation)
+                if float(d.min()) < tool.clearance:
+                    return f"{tool.name} near obstacle {int(k)}"
         return None
 
     def _footprint_violated(self, r: FloatArray) -> bool:

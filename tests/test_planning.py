@@ -169,8 +169,14 @@ def test_infeasible_start_or_goal_raises_planning_failed() -> None:
     scene, xd, xs = grapefruit_soi()
     x0 = align_ring(initial_rim([0.0, 0.0, 0.40], OMEGA, N_X), xd)
     blocker = Box(center=x0[3], size=np.full(3, 0.03))
-    with pytest.raises(PlanningFailed, match="start x0 is in collision"):
-        plan_soi_path(x0, xd, xs, perimeter=OMEGA, scene=Scene(scene.obj, [blocker]))
+    strict = PlannerConfig(start_tolerance=0.0)
+    with pytest.raises(PlanningFailed, match=r"start x0 is in collision \(obstacle 0\)$"):
+        plan_soi_path(x0, xd, xs, perimeter=OMEGA, scene=Scene(scene.obj, [blocker]),
+                      config=strict)  # fmt: skip
+    # deeper than start_tolerance: refused, saying how far a translation was tried
+    wall = Box(center=x0[3], size=np.full(3, 0.12))
+    with pytest.raises(PlanningFailed, match="no translation of up to 20 mm frees it"):
+        plan_soi_path(x0, xd, xs, perimeter=OMEGA, scene=Scene(scene.obj, [wall]))
     at_goal = Box(center=xd[5], size=np.full(3, 0.03))
     with pytest.raises(PlanningFailed, match="x_dagger is in collision"):
         plan_soi_path(x0, xd, xs, perimeter=OMEGA, scene=Scene(scene.obj, [at_goal]))
@@ -185,6 +191,43 @@ def test_infeasible_start_or_goal_raises_planning_failed() -> None:
     line[half + 1:, 0] = np.linspace(OMEGA / 2, 0.0, half + 1)[1:-1]
     with pytest.raises(PlanningFailed, match="start x0 cannot be projected"):
         plan_soi_path(line, xd, xs, perimeter=OMEGA)
+
+
+def test_a_start_in_shallow_collision_is_moved_clear() -> None:
+    """A start whose projection cuts an obstacle by a few mm starts from its smallest
+    clear translation: the plan succeeds, says how far, and every waypoint is clear."""
+    scene, xd, xs = grapefruit_soi()
+    x0 = align_ring(initial_rim([0.0, 0.0, 0.40], OMEGA, N_X), xd)
+    space = RimSpace(OMEGA, scene, FAST)
+    q = space.project(RimNode(x0, None))
+    assert q is not None
+    # a post 4 mm into the projected start's outermost keypoint (and its bag), from +x
+    out = q.x[np.argmax(q.x[:, 0])]
+    plate = Box(center=out + np.array([0.016, 0.0, -0.05]), size=np.array([0.04, 0.04, 0.2]))
+    blocked = Scene(scene.obj, [plate])
+    assert blocked.collision(q.x) == "obstacle 0"
+    esc = RimSpace(OMEGA, blocked, FAST).escape(q, 0.02)
+    assert esc is not None and esc.hit == "obstacle 0"
+    assert 0.0 < esc.distance <= 0.02 and esc.distance == pytest.approx(
+        float(np.linalg.norm(esc.translation)))
+    assert blocked.collision(esc.node.x) is None
+    assert esc.node.ellipse is not None and q.ellipse is not None
+    np.testing.assert_allclose(esc.node.ellipse.center, q.ellipse.center + esc.translation)
+    plan = plan_soi_path(x0, xd, xs, perimeter=OMEGA, scene=blocked, config=FAST, rng=0)
+    assert plan.success, plan.message
+    assert 0.0 < plan.start_escape <= FAST.start_tolerance
+    assert all(blocked.collision(w) is None for w in plan.waypoints)
+    # a clear start is not moved
+    assert RimSpace(OMEGA, scene, FAST).escape(q, 0.02) is None
+    assert RimSpace(OMEGA, None, FAST).escape(q, 0.02) is None
+    # no translation is tried at all with limit 0
+    assert RimSpace(OMEGA, blocked, FAST).escape(q, 0.0) is None
+    for bad in ({"limit": -0.01}, {"limit": 0.02, "resolution": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad)) if "resolution" not in bad
+                           else "resolution"):  # fmt: skip
+            RimSpace(OMEGA, blocked, FAST).escape(q, **bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="start_tolerance"):
+        PlannerConfig(start_tolerance=-0.001)
 
 
 def test_planner_config_is_frozen_and_validated() -> None:

@@ -26,8 +26,10 @@ offsets), lowered until both grasps (the handles and the rim points they clamp) 
 :data:`START_CLEARANCE` clear of every obstacle, the settled rim 1 cm clear and the rim
 with the bag below it clear for the planner: a lab would not start a run with a gripper
 touching a wall.  The cameras
-(:func:`obstacle_cameras`) are where a lab would put them: the top-down one of the paper,
-and one beside the scene, below the obstacles' undersides, that sees the rim under them.
+(:func:`obstacle_cameras`) are where a lab would put them: the top-down one of the paper
+and one beside the scene, below the obstacles' undersides, that sees the rim under them;
+in the shelf, whose board hides everything from above, two at its open front, above and
+below the front rail.
 """
 
 from __future__ import annotations
@@ -213,12 +215,20 @@ def _clear(scene: Scene, sim: BagRimSim) -> bool:
 
 
 def obstacle_cameras(sim: BagRimSim, name: str, seed: int) -> list[DepthCamera]:
-    """The cameras of a scene: the paper's top-down one and one beside the scene.
+    """The cameras of a scene, where a lab would put them.
 
-    The side camera looks at the rim's working volume (15 cm below the object's bottom)
-    from below the obstacles' undersides: diagonally from below in the narrow passage and
-    under the plate (``elevation`` −0.15 rad), from the open front (``−y``) in the shelf,
-    whose board hides everything from above.
+    * Narrow passage and overhang: the paper's top-down camera, and one beside the
+      scene looking at the rim's working volume (15 cm below the object's bottom)
+      diagonally from below the obstacles' undersides (``elevation`` −0.15 rad).
+    * Cluttered shelf: the board hides everything from above (a top-down camera sees
+      the board only), so both cameras stand at the shelf's open front (``−y``), one
+      above the front rail looking down into the compartment at the object's bottom
+      (``azimuth`` −0.45π, ``elevation`` 0.3 rad, under the board's front edge) and one
+      below the rail looking up at a point 10 cm below the object's bottom (−0.55π,
+      −0.3 rad).  Together they see the rim from its start under the rail to the goal
+      around the object: along the closed-loop path of the shelf's starts at least about
+      88 % of the rim's nodes are in view, where the former pair (top-down and a level
+      front camera) saw 39–47 % as the rim rose behind the rail, and lost it.
 
     Parameters
     ----------
@@ -232,16 +242,27 @@ def obstacle_cameras(sim: BagRimSim, name: str, seed: int) -> list[DepthCamera]:
     Returns
     -------
     list of DepthCamera
-        Top-down, then the side camera.
+        Two cameras: top-down then the side one; in the shelf, the upper then the lower
+        front one.
+
+    Raises
+    ------
+    ValueError
+        ``sim`` has no object.
     """
     obj = sim.obj
     if obj is None:
         raise ValueError("sim has no object")
-    target = np.r_[obj.centroid[:2], obj.bottom_height - 0.15]
+    xy = np.asarray(obj.centroid[:2], dtype=np.float64)
     if name == "cluttered_shelf":
-        pose = side_camera_pose(target, azimuth=-0.4 * math.pi, elevation=0.0)
-    else:
-        pose = side_camera_pose(target, azimuth=0.25 * math.pi, elevation=-0.15)
+        upper = side_camera_pose(np.r_[xy, obj.bottom_height], azimuth=-0.45 * math.pi,
+                                 elevation=0.3)  # fmt: skip
+        lower = side_camera_pose(np.r_[xy, obj.bottom_height - 0.10], azimuth=-0.55 * math.pi,
+                                 elevation=-0.3)  # fmt: skip
+        return [SimDepthCamera(sim, rng=seed, T_world_camera=upper),
+                SimDepthCamera(sim, rng=seed + 1, T_world_camera=lower)]  # fmt: skip
+    pose = side_camera_pose(np.r_[xy, obj.bottom_height - 0.15], azimuth=0.25 * math.pi,
+                            elevation=-0.15)  # fmt: skip
     return [SimDepthCamera(sim, rng=seed),
             SimDepthCamera(sim, rng=seed + 1, T_world_camera=pose)]  # fmt: skip
 
@@ -334,8 +355,9 @@ class ObstacleBenchmark:
     def to_markdown(self) -> str:
         """A table per scene: bagged, Wilson 95 % interval, false successes, outcomes."""
         lines = [
-            "closed loop among obstacles (MPC following the plan; a top-down and a side "
-            f"camera; seed {self.seed}); success by the simulator's ground truth, Wilson "
+            "closed loop among obstacles (MPC following the plan; two cameras: top-down "
+            "and side, in the shelf above and below its front rail; "
+            f"seed {self.seed}); success by the simulator's ground truth, Wilson "
             "95 % interval; false: the loop said bagged, the ground truth not",
             "| scene | bagged | 95 % interval | false | median steps | other outcomes |",
             "|---|---|---|---|---|---|",

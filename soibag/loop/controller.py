@@ -39,9 +39,9 @@ from soibag.loop.model_check import ModelCheck
 from soibag.loop.phases import Phase
 from soibag.loop.state import LoopState
 from soibag.loop.supervisor import PathSupervisor, ServoSupervisor
-from soibag.loop.task import BaggingTask, plan_task, task_soi
+from soibag.loop.task import BaggingTask, gripper_tools, plan_task, task_soi
 from soibag.planning import SOIPlan
-from soibag.scene import Scene
+from soibag.scene import RimTool, Scene
 from soibag.spr_gmm import SPRTracker
 
 __all__ = ["BaggingController"]
@@ -136,6 +136,7 @@ class BaggingController:
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
+        self._poses: FloatArray | None = None
 
     # -- what the loop is doing ----------------------------------------------------------
     @property
@@ -260,8 +261,19 @@ class BaggingController:
             self.soi = task_soi(self.task)
         return self.soi
 
-    def plan(self, x0: ArrayLike) -> SOIPlan:
+    def plan(self, x0: ArrayLike, poses: ArrayLike | None = None) -> SOIPlan:
         """Plan ``G`` from the tracked rim ``x0`` (n_x, 3), m (:func:`~soibag.loop.task.plan_task`).
+
+        With the guards' ``held_points`` and ``plan_tools`` set and the arms' pose known
+        (``poses``, or the last one :meth:`step` was given), the grippers are planned
+        with the rim (:func:`~soibag.loop.task.gripper_tools`).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x, 3)
+            The tracked rim, m.
+        poses : array_like, shape (12,), optional
+            The arms' pose now, m and rad.
 
         Raises
         ------
@@ -269,17 +281,27 @@ class BaggingController:
             No bagging SOI, or the planner failed.
         """
         cfg = self.config
-        self.plan_result = plan_task(self.task, self.bagging_soi(), self._checked(x0, "x0"),
-                                     planner=cfg.planner, config=cfg.planner_config,
-                                     rng=self._rng)  # fmt: skip
+        x = self._checked(x0, "x0")
+        r = self._poses if poses is None else self._checked(poses, "poses", (12,))
+        g = cfg.guards
+        tools: tuple[RimTool, ...] = ()
+        if g.plan_tools and g.held_points is not None and r is not None:
+            try:
+                tools = gripper_tools(x, r, g.held_points, g.tool_clearance + g.plan_margin)
+            except ValueError as exc:
+                logger.warning("planning the rim alone: %s", exc)
+        self.plan_result = plan_task(self.task, self.bagging_soi(), x, planner=cfg.planner,
+                                     config=cfg.planner_config, rng=self._rng,
+                                     tools=tools)  # fmt: skip
         self.controller.reset()  # a warm start from the old path would be wrong for the new one
         return self.plan_result
 
-    def start(self, x0: ArrayLike) -> LoopState:
+    def start(self, x0: ArrayLike, poses: ArrayLike | None = None) -> LoopState:
         """Set the loop up on the first tracked rim: the bagging SOI, ``G`` if the supervisor
         follows one, the supervisor's first phase (:meth:`step` calls it if needed).
 
-        Returns the loop's :class:`~soibag.loop.state.LoopState`.
+        Returns the loop's :class:`~soibag.loop.state.LoopState`.  ``poses`` (12,), m and
+        rad, is the arms' pose now (see :meth:`plan`).
 
         Raises
         ------
@@ -287,6 +309,8 @@ class BaggingController:
             No bagging SOI, or the planner failed.
         """
         x = self._checked(x0, "x0")
+        if poses is not None:
+            self._poses = self._checked(poses, "poses", (12,))
         state = LoopState.start(self.config, self.task.obj.bottom_vertices(), self.task.gamma,
                                 self.horizon, self.bagging_soi())  # fmt: skip
         if isinstance(self.supervisor, PathSupervisor):
@@ -325,6 +349,7 @@ class BaggingController:
         """
         t0 = time.perf_counter()
         r = self._checked(poses, "poses", (12,))
+        self._poses = r
         est = estimated
         x = self._checked(cloud_or_rim, "the rim estimate") if est else self.observe(cloud_or_rim)
         if self.grasps is not None:  # raises ControlFault on a slip

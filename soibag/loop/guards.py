@@ -73,6 +73,14 @@ class GuardConfig:
         many steps, control periods.
     idle_command : float, optional
         The command entry size below which the arms count as idle, m and rad.
+    plan_tools : bool, optional
+        Plan the rim with the grippers in it (with ``held_points``): each gripper, from
+        the keypoint it holds to its tool point, kept ``tool_clearance + plan_margin``
+        clear of the scene's obstacle boxes (:func:`~soibag.loop.task.gripper_tools`),
+        so the path the plan asks for is one the guard lets the grippers take.
+    plan_margin : float, optional
+        What the plan keeps beyond ``tool_clearance``, m: room for the controller's
+        tracking error, so the guard need not cut the path the plan asks for.
     """
 
     limits: SafetyLimits | None = None
@@ -81,6 +89,8 @@ class GuardConfig:
     grasp_margin: float = config_field(1e-4, "m", "positive")
     idle_steps: int = config_field(15, "control periods", "count")
     idle_command: float = config_field(1e-6, "m and rad", "positive")
+    plan_tools: bool = config_field(True, "flag", "flag")
+    plan_margin: float = config_field(0.01, "m", "nonneg")
 
     __repr__ = summary_repr
 

@@ -88,6 +88,8 @@ def plan_from_dict(data: Mapping[str, Any]) -> SOIPlan:
     """
     kwargs: dict[str, Any] = {}
     for f in dataclasses.fields(SOIPlan):
+        if f.name not in data and f.default is not dataclasses.MISSING:
+            continue  # a field added since the recording: its default
         v = data[f.name]
         if f.name in ("pre_bagging", "bagging", "waypoints"):
             v = np.asarray(v, dtype=np.float64)

@@ -275,7 +275,7 @@ def run_bagging(
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = observe_now()
-        bc.start(x)
+        bc.start(x, np.asarray(arm.poses(), dtype=np.float64))
         setup["plan"] = time.perf_counter() - t0
         t_start = time.perf_counter()
         for k in range(max_steps + 1):

@@ -4,7 +4,8 @@
   (:mod:`soibag.planning.plan`);
 * :class:`PlannerConfig` with :class:`ProjectionConfig` and :class:`SamplingConfig`
   nested — its settings by concern (:mod:`soibag.planning.config`);
-* :class:`RimSpace`, :class:`RimNode` — the rim configuration space, a
+* :class:`RimSpace`, :class:`RimNode` (and :class:`Escape`, a start freed from a
+  shallow collision) — the rim configuration space, a
   :class:`soibag.cbirrt.ConstrainedSpace` (:mod:`soibag.planning.space`);
 * :func:`manifold_interpolate`, :func:`resample_path` — the on-manifold geodesic and the
   eq47 resampling (:mod:`soibag.planning.geodesic`);
@@ -26,12 +27,13 @@ from soibag.planning.config import PlannerConfig, ProjectionConfig, SamplingConf
 from soibag.planning.geodesic import manifold_interpolate, resample_path
 from soibag.planning.plan import SOIPlan, plan_soi_path
 from soibag.planning.registry import PLANNERS, get_planner, planner_names, register_planner
-from soibag.planning.space import RimNode, RimSpace
+from soibag.planning.space import Escape, RimNode, RimSpace
 from soibag.planning.stage import StagePlanner, cbirrt_stage
 from soibag.planning.tangent import tangent_basis, tangent_step
 
 __all__ = [
     "PLANNERS",
+    "Escape",
     "PlannerConfig",
     "ProjectionConfig",
     "RimNode",

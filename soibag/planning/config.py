@@ -113,6 +113,16 @@ class PlannerConfig:
         The projection onto the stable manifold (C4, C5, its budgets).
     sampling : SamplingConfig
         The task-biased sampler.
+    start_tolerance : float
+        How deep a start may be in collision, metres: when the projection of ``x0`` onto
+        the stable manifold collides, the plan starts from its smallest rigid translation
+        (:meth:`~soibag.planning.RimSpace.escape`, 2.5 mm steps) that frees it, if one of
+        at most this length does; 0 refuses every start in collision.  Default 2 cm: the
+        planner's start is not the rim the grippers hold but its projection, an ellipse
+        of the full perimeter that, for a slack held rim, lies 3–7 cm from it (its
+        ``start_offset``; the controller's first move covers that gap anyway); a
+        projection that a shift of less than half that gap frees is an artefact of the
+        idealisation (and of the tracker's 1–4 mm error), not a rim among obstacles.
     """
 
     step: float = 0.03
@@ -124,12 +134,14 @@ class PlannerConfig:
     perimeter_rtol: float = 0.2
     projection: ProjectionConfig = field(default_factory=ProjectionConfig)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    start_tolerance: float = 0.02
 
     __repr__ = summary_repr
 
     def __post_init__(self) -> None:
         for name in ("step", "max_keypoint_step", "time_limit", "perimeter_rtol"):
             check_positive(getattr(self, name), name)
+        check_positive(self.start_tolerance, "start_tolerance", allow_zero=True)
         check_int(self.max_iters, "max_iters", minimum=0)
         check_int(self.shortcut_iters, "shortcut_iters", minimum=0)
         _check_unit(self.stage1_share, "stage1_share", open_low=True, open_high=True)

@@ -96,6 +96,10 @@ class SOIPlan:
         ``np.roll(x[::-1] if reversed else x, -shift, axis=0)``.
     reversed : bool
         Whether ``x_dagger`` and ``x_star`` ran the other way round from ``x0``.
+    start_escape : float
+        How far the projected start was translated to free it from a collision
+        (:attr:`PlannerConfig.start_tolerance`), metres; 0 when it was clear.  The first
+        waypoint is the translated projection (``start_offset`` includes the shift).
     """
 
     pre_bagging: FloatArray
@@ -115,6 +119,7 @@ class SOIPlan:
     start_offset: float = 0.0
     shift: int = 0
     reversed: bool = False
+    start_escape: float = 0.0
 
     __repr__ = summary_repr
 
@@ -206,7 +211,16 @@ def plan_soi_path(
         ``scene`` or ``config`` of the wrong type.
     PlanningFailed
         The start or a goal cannot be projected onto the stable manifold, or is itself in
-        collision (the message names which).
+        collision (the message names which and, for the start, how far a translation
+        was tried).
+
+    Notes
+    -----
+    *A start in shallow collision.*  The planner starts from the projection of ``x0``
+    onto the stable manifold; when that collides, it starts instead from the smallest
+    translation of it that is clear (:meth:`RimSpace.escape`), if one of at most
+    ``config.start_tolerance`` exists (the shift is :attr:`SOIPlan.start_escape`, logged
+    at INFO).  The goals get no such allowance: a goal in collision is refused.
     """
     t0 = time.perf_counter()
     xa = check_ring(x0, "x0")
@@ -238,11 +252,22 @@ def plan_soi_path(
 
     space = RimSpace(omega, scene, config)
     ends: list[RimNode] = []
+    escape = 0.0
     for name, arr in (("start x0", xa), ("goal x_dagger", xd), ("goal x_star", xs)):
         q = space.project(RimNode(arr, None))
         if q is None:
             raise PlanningFailed(f"the {name} cannot be projected onto the stable manifold")
         hit = space.collision(q)
+        if hit is not None and name == "start x0" and config.start_tolerance > 0.0:
+            esc = space.escape(q, config.start_tolerance)
+            if esc is None:
+                raise PlanningFailed(
+                    f"the start x0 is in collision ({hit}) and no translation of up to "
+                    f"{1e3 * config.start_tolerance:.0f} mm frees it (start_tolerance)"
+                )
+            logger.info("the start x0 is in collision (%s): moved %.1f mm clear, by %s m",
+                        hit, 1e3 * esc.distance, np.round(esc.translation, 4))  # fmt: skip
+            q, hit, escape = esc.node, None, esc.distance
         if hit is not None:
             raise PlanningFailed(f"the {name} is in collision ({hit})")
         ends.append(q)
@@ -320,6 +345,7 @@ def plan_soi_path(
         start_offset=start_offset,
         shift=shift,
         reversed=rev,
+        start_escape=escape,
     )
     logger.debug("plan_soi_path(%s): %s in %.3f s", planner, message, plan.time_s)
     return plan

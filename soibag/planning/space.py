@@ -22,7 +22,7 @@ they need about it:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +35,7 @@ from soibag.scene import Scene
 from soibag.stable_projection import project_stable
 
 __all__ = [
+    "Escape",
     "RimNode",
     "RimSpace",
     "max_displacement",
@@ -47,6 +48,45 @@ FloatArray = NDArray[np.float64]
 
 # Rounding allowance of the C4 check of a projection (relative perimeter error).
 _C4_ROUNDING = 1e-12
+
+
+def _escape_directions() -> FloatArray:
+    """The 26 unit directions of the 3 × 3 × 3 grid's neighbours (faces, edges, corners)."""
+    g = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], float)
+    g = g[np.any(g != 0.0, axis=1)]
+    # faces first, then edges, then corners: a tie in clearance goes to the simplest motion
+    g = g[np.argsort(np.count_nonzero(g, axis=1), kind="stable")]
+    out: FloatArray = g / np.linalg.norm(g, axis=1, keepdims=True)
+    out.setflags(write=False)
+    return out
+
+
+_ESCAPE_DIRECTIONS = _escape_directions()
+
+
+@dataclass(frozen=True, repr=False)
+class Escape:
+    """The smallest translation that frees a rim in collision (:meth:`RimSpace.escape`).
+
+    Attributes
+    ----------
+    node : RimNode
+        The translated rim (on the manifold if the rim was: a translated ellipse keeps its
+        perimeter and its equal spacing).
+    translation : ndarray, shape (3,)
+        The translation applied, metres.
+    distance : float
+        Its length, metres.
+    hit : str
+        What the rim collided with before (:meth:`soibag.scene.Scene.collision`).
+    """
+
+    node: RimNode
+    translation: FloatArray
+    distance: float
+    hit: str
+
+    __repr__ = summary_repr
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -335,6 +375,65 @@ class RimSpace:
         str or None
         """
         return None if self.scene is None else self.scene.collision(q.x, check=False)
+
+    def escape(self, q: RimNode, limit: float, *, resolution: float = 0.0025) -> Escape | None:
+        """The smallest rigid translation, at most ``limit``, that frees a rim in collision.
+
+        Translations of ``resolution``, ``2·resolution``, ... up to ``limit`` are tried
+        along the 26 directions of the cube's faces, edges and corners; at the first length
+        that frees the rim along some direction, the direction whose translated rim keeps
+        the keypoints and the bag's lower edge farthest from the object and the obstacles
+        (:meth:`~soibag.scene.Scene.signed_distance_and_normal`) is taken.  A translated
+        ellipse is an ellipse of the same perimeter with the same equal spacing, so a
+        projected rim stays on the stable manifold.
+
+        Parameters
+        ----------
+        q : RimNode
+            The rim, metres.
+        limit : float
+            Longest translation tried, metres (0: none).
+        resolution : float, optional
+            Step of the translation's length, metres, positive.
+
+        Returns
+        -------
+        Escape or None
+            ``None`` when the rim is clear already (nothing to escape) or no translation
+            of at most ``limit`` frees it.
+
+        Raises
+        ------
+        ValueError
+            A negative ``limit`` or a non-positive ``resolution``.
+        """
+        limit = check_positive(limit, "limit", allow_zero=True)
+        resolution = check_positive(resolution, "resolution")
+        scene = self.scene
+        if scene is None:
+            return None
+        hit = scene.collision(q.x, check=False)
+        if hit is None:
+            return None
+        drop = scene.bag_depth * np.asarray(scene.up)
+        for k in range(1, math.floor(limit / resolution + 1e-9) + 1):
+            m = k * resolution
+            free = [d for d in _ESCAPE_DIRECTIONS
+                    if scene.collision(q.x + m * d, check=False) is None]  # fmt: skip
+            if not free:
+                continue
+            best, clearance = free[0], -math.inf
+            for d in free:
+                x = q.x + m * d
+                c = float(scene.signed_distance_and_normal(np.vstack([x, x - drop]))[0].min())
+                if c > clearance:
+                    best, clearance = d, c
+            t = m * best
+            ellipse = q.ellipse
+            if ellipse is not None:
+                ellipse = replace(ellipse, center=ellipse.center + t)
+            return Escape(RimNode(q.x + t, ellipse), t, m, hit)
+        return None
 
     # -- metrics and steering ------------------------------------------------------------------
 
