@@ -227,6 +227,7 @@ def probe_jacobian(
     max_return_steps: int = 10,
     limits: SafetyLimits | None = None,
     guard: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
+    fallback: ArrayLike | None = None,
 ) -> FloatArray:
     """The initial Jacobian ``Ĵ_0`` from small ± motions of each degree of freedom.
 
@@ -271,6 +272,11 @@ def probe_jacobian(
         would bring a gripper or a held point too close to the object or an obstacle.
         A probe towards an obstacle is then cut on that side and measured one-sided, as
         with ``limits``; the probe directions stay clear of anything near a grasp.
+    fallback : array_like, shape (3 n_x, 12), optional
+        An estimate to keep for the entries that ``limits`` and ``guard`` leave too little
+        motion to probe on either side (a re-probe with a gripper wedged between
+        obstacles, say): those columns are copied from it (logged) instead of raising.
+        Default None raises, as for a first probe, which has no estimate to keep.
 
     Returns
     -------
@@ -291,9 +297,9 @@ def probe_jacobian(
         changes size).
     RobotError
         A probe motion that was not executed, the limits leaving less than
-        ``min_motion · s_k`` of motion along entry ``k`` in both directions together,
-        or an arm that does not return to its start.  On any error the arm is stopped
-        (``arm.stop()``) before it propagates.
+        ``min_motion · s_k`` of motion along entry ``k`` in both directions together
+        (without ``fallback``), or an arm that does not return to its start.  On any
+        error the arm is stopped (``arm.stop()``) before it propagates.
     """
     if not isinstance(arm, DualArm):
         raise TypeError(f"arm must implement DualArm, got {type(arm).__name__}")
@@ -328,6 +334,8 @@ def probe_jacobian(
     try:
         r0 = check_array(arm.poses(), "arm.poses()", shape=(12,)).copy()
         n_x = _observe(observe, None, settle).size // 3
+        keep = None if fallback is None else check_array(fallback, "fallback",
+                                                         shape=(3 * n_x, 12))  # fmt: skip
         J = np.empty((3 * n_x, 12))
         for k in range(12):
             e = np.zeros(12)
@@ -342,6 +350,11 @@ def probe_jacobian(
                 send(-u)
             (xp, rp), (xm, rm) = samples
             moved = rp - rm
+            if not allowed >= min_motion * s[k] and keep is not None:
+                logger.info("probe of pose entry %d: the limits and the guard allow only "
+                            "%.3g of motion; the estimate's column kept", k, allowed)  # fmt: skip
+                J[:, k] = keep[:, k]
+                continue
             if not allowed >= min_motion * s[k]:
                 raise RobotError(
                     f"probe of pose entry {k}: the safety limits and the guard allow only "

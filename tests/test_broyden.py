@@ -302,6 +302,17 @@ def test_probe_limits_leaving_no_room_raise() -> None:
     assert arm.stopped == 1
     with pytest.raises(TypeError, match="limits"):
         probe_jacobian(arm, arm.observe, limits=object())  # type: ignore[arg-type]
+    # a re-probe with an estimate to keep: the translations (1 mm of 5 mm) keep its
+    # columns, the rotations (within the limit) are probed
+    keep = rng.normal(size=(3 * N_X, 12))
+    arm.r = arm.r0.copy()
+    got = probe_jacobian(arm, arm.observe, limits=limits, fallback=keep)
+    for k in (0, 1, 2, 6, 7, 8):
+        np.testing.assert_array_equal(got[:, k], keep[:, k])
+    for k in (3, 4, 5, 9, 10, 11):
+        np.testing.assert_allclose(got[:, k], arm.J[:, k], rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="fallback"):
+        probe_jacobian(arm, arm.observe, limits=limits, fallback=keep[:, :6])
 
 
 def test_probe_through_the_loops_guard_stays_clear_of_a_wall_beside_a_grasp() -> None:

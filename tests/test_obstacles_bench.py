@@ -45,6 +45,25 @@ def test_the_cameras_see_the_rim_under_the_obstacles() -> None:
     assert seen[1] > 2 * seen[0]  # the walls hide the rim from above, not from the side
 
 
+def test_the_shelf_cameras_stand_at_its_open_front() -> None:
+    """The board hides the rim from a top-down camera; the two front cameras, above and
+    below the rail, both see it (the lower one the more at the start, under the rail)."""
+    from soibag.perception import rim_cloud
+    from soibag.sim import SimDepthCamera
+
+    kw = obstacle_start("cluttered_shelf", 0)
+    sim = BagRimSim(**kw)
+    upper, lower = obstacle_cameras(sim, "cluttered_shelf", 0)
+    assert rim_cloud(SimDepthCamera(sim, rng=0).capture()).shape[0] == 0  # the board
+    seen = [rim_cloud(c.capture()).shape[0] for c in (upper, lower)]
+    assert min(seen) > 500, seen
+    poses = [c.T_world_camera for c in (upper, lower)]  # in front of the shelf (y < -0.3)
+    assert all(p[1, 3] < -0.3 for p in poses)
+    assert poses[0][2, 3] > 0.31 > poses[1][2, 3]  # above and below the front rail
+    with pytest.raises(ValueError, match="no object"):
+        obstacle_cameras(BagRimSim(), "cluttered_shelf", 0)
+
+
 def test_bad_input() -> None:
     with pytest.raises(ValueError, match="unknown obstacle scene 'shelf'; known: narrow"):
         obstacle_scene("shelf")

@@ -266,3 +266,46 @@ def test_signed_distance_and_normal_is_the_nearest_of_object_and_boxes() -> None
         scene.signed_distance_and_normal(np.full((2, 3), np.nan))
     with pytest.raises(ValueError, match="points"):
         scene.signed_distance_and_normal(np.zeros((2, 2)))
+
+
+# -- tools: grippers held at rim keypoints --------------------------------------------------
+
+
+def test_a_tool_near_an_obstacle_is_a_collision() -> None:
+    from soibag.scene import RimTool
+
+    x = ring((0.0, 0.0, 0.0), 0.08)  # the box (0.1 cube at the origin) inside, clear of it
+    # a plate 4 cm above the rim's keypoint 0, beside the box
+    plate = Box(center=x[0] + np.array([0.05, 0.0, 0.045]), size=np.array([0.2, 0.2, 0.01]))
+    up = RimTool(0, np.array([0.0, 0.0, 0.029]), 0.01, "gripper 0")
+    assert Scene(obstacles=[BOX, plate], bag_depth=0.0).collision(x) is None
+    # the tool reaches 2.9 cm up, 1.1 cm below the plate: clear
+    assert Scene(obstacles=[BOX, plate], bag_depth=0.0, tools=[up]).collision(x) is None
+    near = RimTool(0, np.array([0.0, 0.0, 0.032]), 0.01, "gripper 0")
+    scene = Scene(obstacles=[BOX, plate], bag_depth=0.0, tools=near)  # one tool alone
+    assert scene.collision(x) == "gripper 0 near obstacle 1"
+    assert not scene.rim_clear(x)
+    # a tool whose node is past the rim is refused when tested
+    far = RimTool(40, np.zeros(3), 0.01)
+    with pytest.raises(ValueError, match="tool's node 40 is past the rim's last keypoint"):
+        Scene(obstacles=[plate], bag_depth=0.0, tools=[far]).collision(x)
+    # without obstacles, tools never collide
+    assert Scene(bag_depth=0.0, tools=[near]).collision(x) is None
+
+
+def test_rim_tool_bad_input() -> None:
+    from soibag.scene import RimTool
+
+    with pytest.raises(ValueError, match="node"):
+        RimTool(-1, np.zeros(3), 0.01)
+    with pytest.raises(ValueError, match="offset"):
+        RimTool(0, np.zeros(2), 0.01)
+    with pytest.raises(ValueError, match="offset"):
+        RimTool(0, np.array([0.0, np.nan, 0.0]), 0.01)
+    with pytest.raises(ValueError, match="clearance"):
+        RimTool(0, np.zeros(3), -0.01)
+    with pytest.raises(TypeError, match="tools must be a sequence of RimTool"):
+        Scene(tools="gripper")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"tools\[1\] must be a RimTool, got Box"):
+        Scene(tools=[RimTool(0, np.zeros(3), 0.0), BOX])  # type: ignore[list-item]
+    assert "gripper 0" in repr(RimTool(3, np.array([0.0, 0.0, 0.03]), 0.02, "gripper 0"))

@@ -270,3 +270,103 @@ def test_held_bad_input() -> None:
         keep_tools_clear(np.zeros(12), r, sphere, 0.01, held=np.zeros((3, 3)))
     with pytest.raises(ValueError, match="held"):
         keep_tools_clear(np.zeros(12), r, sphere, 0.01, held=np.full((2, 3), np.nan))
+
+
+# -- the grippers in the plan ------------------------------------------------------------------
+
+
+def _held_rim() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 32-keypoint circle of 0.68 m at z 0.25 m, held at keypoints 0 and 16 from 3 cm
+    above (unrotated grippers): the rim, the pose and the held offsets."""
+    from soibag.scenarios import initial_rim
+
+    x = initial_rim([0.0, 0.0, 0.25], 0.68, 32)
+    x = np.roll(x, -int(np.argmin(x[:, 0])), axis=0)  # keypoint 0 at the -x extreme
+    j = int(np.argmax(x[:, 0]))
+    poses = np.zeros(12)
+    poses[0:3] = x[0] + [0.0, 0.0, 0.03]
+    poses[6:9] = x[j] + [0.0, 0.0, 0.03]
+    held = np.array([[[0.0, 0.0, -0.03]], [[0.0, 0.0, -0.03]]])
+    return x, poses, held
+
+
+def test_gripper_tools_sit_at_the_held_keypoints() -> None:
+    from soibag.loop.task import gripper_tools
+
+    x, poses, held = _held_rim()
+    j = int(np.argmax(x[:, 0]))
+    left, right = gripper_tools(x, poses, held, 0.02)
+    assert (left.node, right.node) == (0, j)
+    np.testing.assert_allclose(left.offset, [0.0, 0.0, 0.03], atol=1e-12)
+    np.testing.assert_allclose(right.offset, [0.0, 0.0, 0.03], atol=1e-12)
+    assert left.clearance == right.clearance == 0.02
+    assert (left.name, right.name) == ("gripper 0", "gripper 1")
+    # a gripper turned a quarter about y holds its point 3 cm to its side: the offset turns
+    turned = poses.copy()
+    turned[3:6] = [0.0, np.pi / 2, 0.0]  # R_y(90°)·(0, 0, −0.03) = (−0.03, 0, 0)
+    turned[0:3] = x[0] + [0.03, 0.0, 0.0]
+    left, _ = gripper_tools(x, turned, held, 0.02)
+    assert left.node == 0
+    np.testing.assert_allclose(left.offset, [0.03, 0.0, 0.0], atol=1e-9)
+
+
+def test_gripper_tools_bad_input() -> None:
+    from soibag.loop.task import gripper_tools
+
+    x, poses, held = _held_rim()
+    with pytest.raises(ValueError, match="held_offsets"):
+        gripper_tools(x, poses, held[0], 0.02)
+    with pytest.raises(ValueError, match="held_offsets"):
+        gripper_tools(x, poses, np.full((2, 1, 3), np.nan), 0.02)
+    with pytest.raises(ValueError, match="poses"):
+        gripper_tools(x, poses[:6], held, 0.02)
+    with pytest.raises(ValueError, match="x"):
+        gripper_tools(x[:, :2], poses, held, 0.02)
+    with pytest.raises(ValueError, match="clearance"):
+        gripper_tools(x, poses, held, -0.01)
+    same = poses.copy()
+    same[6:9] = same[0:3] + np.array([0.001, 0.0, 0.0])
+    with pytest.raises(ValueError, match="both grippers hold the rim nearest keypoint 0"):
+        gripper_tools(x, same, held, 0.02)
+
+
+def test_the_plan_keeps_the_grippers_clear_or_falls_back_to_the_rim(caplog) -> None:  # type: ignore[no-untyped-def]
+    """A plate 5 cm above the rim, over one gripper: the rim alone is clear, the gripper
+    (3 cm tall, kept 2 cm clear) is not: the plan moves the start clear of it; with a
+    clearance no escape can meet, the rim is planned alone (and a warning says so)."""
+    import logging
+
+    from soibag.loop.task import gripper_tools, plan_task, task_soi
+    from soibag.planning import PlannerConfig
+
+    obj = catalogue()["grapefruit"]
+    x, poses, held = _held_rim()
+    x = x + np.array([0.0, 0.0, obj.bottom_height - 0.15 - 0.25])
+    poses[[2, 8]] += obj.bottom_height - 0.15 - 0.25
+    plate = Box(center=x[0] + np.array([-0.05, 0.0, 0.045]), size=np.array([0.1, 0.1, 0.01]))
+    task = BaggingTask(obj, 0.68, scene=Scene(obj, [plate]))
+    soi = task_soi(task)
+    cfg = PlannerConfig(time_limit=5.0)
+    tools = gripper_tools(x, poses, held, 0.02)
+    with_tools = Scene(obj, [plate], tools=tools)
+    assert task.planning_scene.collision(x) is None
+    assert with_tools.collision(x) is not None and "gripper 0" in with_tools.collision(x)
+    plan = plan_task(task, soi, x, planner="cbirrt", config=cfg, rng=np.random.default_rng(0),
+                     tools=tools)  # fmt: skip
+    assert plan.success and plan.start_escape > 0.0
+    assert with_tools.collision(plan.waypoints[0]) is None
+    wide = gripper_tools(x, poses, held, 0.5)  # no start 2 cm from x is 0.5 m clear
+    with caplog.at_level(logging.WARNING, logger="soibag.loop.task"):
+        plan = plan_task(task, soi, x, planner="cbirrt", config=cfg,
+                         rng=np.random.default_rng(0), tools=wide)  # fmt: skip
+    assert plan.success and plan.start_escape == 0.0
+    assert "planning with the grippers failed" in caplog.text and "rim alone" in caplog.text
+
+
+def test_guard_config_plan_fields() -> None:
+    g = GuardConfig()
+    assert g.plan_tools is True and g.plan_margin == 0.01
+    with pytest.raises(ValueError, match="plan_margin"):
+        GuardConfig(plan_margin=-0.01)
+    with pytest.raises(TypeError, match="plan_tools"):
+        GuardConfig(plan_tools="yes")  # type: ignore[arg-type]

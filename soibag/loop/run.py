@@ -297,9 +297,10 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
-                bc.offer_jacobian(
-                    probe_jacobian(arm, observe_now, step=probe, limits=bc.limits, guard=guard)
-                )
+                # an entry the guard leaves no room to probe keeps the current column
+                now = bc.jacobian.J if bc.jacobian is not None else None
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits,
+                                                 guard=guard, fallback=now))  # fmt: skip
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue
