@@ -370,3 +370,26 @@ def test_guard_config_plan_fields() -> None:
         GuardConfig(plan_margin=-0.01)
     with pytest.raises(TypeError, match="plan_tools"):
         GuardConfig(plan_tools="yes")  # type: ignore[arg-type]
+
+
+def test_the_controller_plans_the_grippers_it_holds_with() -> None:
+    """BaggingController.plan with the arms' pose and the held points: the start is moved
+    clear of a plate over a gripper; without the pose (or with plan_tools off) the rim
+    alone is planned."""
+    obj = catalogue()["grapefruit"]
+    x, poses, held = _held_rim()
+    lift = np.array([0.0, 0.0, obj.bottom_height - 0.15 - 0.25])
+    x = x + lift
+    poses[0:3] += lift
+    poses[6:9] += lift
+    plate = Box(center=x[0] + np.array([-0.05, 0.0, 0.045]), size=np.array([0.1, 0.1, 0.01]))
+    task = BaggingTask(obj, 0.68, scene=Scene(obj, [plate]))
+    bc = BaggingController(task, config=LoopConfig(guards=GuardConfig(held_points=held)),
+                           rng=0)  # fmt: skip
+    assert bc.plan(x, poses).start_escape > 0.0
+    assert bc.plan(x).start_escape > 0.0  # the pose given last is remembered
+    fresh = BaggingController(task, config=LoopConfig(guards=GuardConfig(held_points=held)),
+                              rng=0)  # fmt: skip
+    assert fresh.plan(x).start_escape == 0.0  # no pose known yet: the rim alone
+    off = LoopConfig(guards=GuardConfig(held_points=held, plan_tools=False))
+    assert BaggingController(task, config=off, rng=0).plan(x, poses).start_escape == 0.0

@@ -265,8 +265,9 @@ class BaggingController:
         """Plan ``G`` from the tracked rim ``x0`` (n_x, 3), m (:func:`~soibag.loop.task.plan_task`).
 
         With the guards' ``held_points`` and ``plan_tools`` set and the arms' pose known
-        (``poses``, or the last one :meth:`step` was given), the grippers are planned
-        with the rim (:func:`~soibag.loop.task.gripper_tools`).
+        (``poses``, or the last one :meth:`plan`, :meth:`start` or :meth:`step` was
+        given), the grippers are planned with the rim
+        (:func:`~soibag.loop.task.gripper_tools`).
 
         Parameters
         ----------
@@ -282,7 +283,9 @@ class BaggingController:
         """
         cfg = self.config
         x = self._checked(x0, "x0")
-        r = self._poses if poses is None else self._checked(poses, "poses", (12,))
+        if poses is not None:
+            self._poses = self._checked(poses, "poses", (12,))
+        r = self._poses
         g = cfg.guards
         tools: tuple[RimTool, ...] = ()
         if g.plan_tools and g.held_points is not None and r is not None:
