@@ -227,6 +227,7 @@ def probe_jacobian(
     max_return_steps: int = 10,
     limits: SafetyLimits | None = None,
     guard: Callable[[FloatArray, FloatArray], FloatArray] | None = None,
+    fallback: ArrayLike | None = None,
 ) -> FloatArray:
     """The initial Jacobian ``Ĵ_0`` from small ± motions of each degree of freedom.
 
@@ -269,6 +270,12 @@ def probe_jacobian(
         :meth:`soibag.loop.guards.CommandGuard.apply`, which keeps the grippers and the
         rim they hold clear of the object and the obstacles).  It chooses each entry's
         probe directions (see Notes); default None probes both directions.
+    fallback : array_like, shape (3 n_x, 12), optional
+        An estimate to keep for the entries that cannot be probed — both directions
+        blocked by ``guard``, or ``limits`` leaving too little motion (a re-probe with a
+        gripper wedged between obstacles, say): those columns are copied from it (logged)
+        instead of being set to 0 or raising.  Default None: a blocked entry's column is
+        0 and too little motion raises, as for a first probe, which has no estimate.
 
     Returns
     -------
@@ -341,6 +348,8 @@ def probe_jacobian(
     try:
         r0 = check_array(arm.poses(), "arm.poses()", shape=(12,)).copy()
         n_x = _observe(observe, None, settle).size // 3
+        keep = None if fallback is None else check_array(fallback, "fallback",
+                                                         shape=(3 * n_x, 12))  # fmt: skip
         J = np.empty((3 * n_x, 12))
         for k in range(12):
             e = np.zeros(12)
@@ -349,11 +358,11 @@ def probe_jacobian(
             if not signs:  # not probed: the guard would cut its commands as well
                 logger.warning(
                     "probe of pose entry %d skipped: both directions would bring a gripper "
-                    "or the rim it holds too near the object or an obstacle (its column of "
-                    "the estimate is 0 until the Broyden updates learn it)",
-                    k,
-                )
-                J[:, k] = 0.0
+                    "or the rim it holds too near the object or an obstacle (its column is "
+                    "%s until the Broyden updates learn it)",
+                    k, "0" if keep is None else "the previous estimate's",
+                )  # fmt: skip
+                J[:, k] = 0.0 if keep is None else keep[:, k]
                 continue
             if len(signs) == 1:
                 logger.info("probe of pose entry %d: one-sided (%+g), the other side is "
@@ -374,6 +383,11 @@ def probe_jacobian(
             else:  # [+, −] or [−, start]
                 (xp, rp), (xm, rm) = samples
             moved = rp - rm
+            if not allowed >= min_motion * s[k] and keep is not None:
+                logger.info("probe of pose entry %d: the limits allow only %.3g of motion; "
+                            "the estimate's column kept", k, allowed)  # fmt: skip
+                J[:, k] = keep[:, k]
+                continue
             if not allowed >= min_motion * s[k]:
                 raise RobotError(
                     f"probe of pose entry {k}: the safety limits allow only {allowed:.3g} "

@@ -57,10 +57,10 @@ from soibag.loop.perimeter import (
 from soibag.loop.phases import Phase
 from soibag.loop.state import LoopState
 from soibag.loop.supervisor import PathSupervisor, ServoSupervisor
-from soibag.loop.task import BaggingTask, plan_task, task_soi
+from soibag.loop.task import BaggingTask, gripper_tools, plan_task, task_soi
 from soibag.perimeter import PerimeterMeasurement, measure_perimeter
 from soibag.planning import SOIPlan
-from soibag.scene import Scene
+from soibag.scene import RimTool, Scene
 from soibag.spr_gmm import SPRResult, SPRTracker
 
 __all__ = ["BaggingController"]
@@ -167,6 +167,7 @@ class BaggingController:
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
+        self._poses: FloatArray | None = None
 
     def _build_guard(self, perimeter: float) -> None:
         guards = self.config.guards
@@ -510,8 +511,20 @@ class BaggingController:
                 ) from exc
         return self.soi
 
-    def plan(self, x0: ArrayLike) -> SOIPlan:
+    def plan(self, x0: ArrayLike, poses: ArrayLike | None = None) -> SOIPlan:
         """Plan ``G`` from the tracked rim ``x0`` (n_x, 3), m (:func:`~soibag.loop.task.plan_task`).
+
+        With the guards' ``held_points`` and ``plan_tools`` set and the arms' pose known
+        (``poses``, or the last one :meth:`plan`, :meth:`start` or :meth:`step` was
+        given), the grippers are planned with the rim
+        (:func:`~soibag.loop.task.gripper_tools`).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x, 3)
+            The tracked rim, m.
+        poses : array_like, shape (12,), optional
+            The arms' pose now, m and rad.
 
         Raises
         ------
@@ -519,17 +532,29 @@ class BaggingController:
             No bagging SOI, or the planner failed.
         """
         cfg = self.config
-        self.plan_result = plan_task(self.task, self.bagging_soi(), self._checked(x0, "x0"),
-                                     planner=cfg.planner, config=cfg.planner_config,
-                                     rng=self._rng)  # fmt: skip
+        x = self._checked(x0, "x0")
+        if poses is not None:
+            self._poses = self._checked(poses, "poses", (12,))
+        r = self._poses
+        g = cfg.guards
+        tools: tuple[RimTool, ...] = ()
+        if g.plan_tools and g.held_points is not None and r is not None:
+            try:
+                tools = gripper_tools(x, r, g.held_points, g.tool_clearance + g.plan_margin)
+            except ValueError as exc:
+                logger.warning("planning the rim alone: %s", exc)
+        self.plan_result = plan_task(self.task, self.bagging_soi(), x, planner=cfg.planner,
+                                     config=cfg.planner_config, rng=self._rng,
+                                     tools=tools)  # fmt: skip
         self.controller.reset()  # a warm start from the old path would be wrong for the new one
         return self.plan_result
 
-    def start(self, x0: ArrayLike) -> LoopState:
+    def start(self, x0: ArrayLike, poses: ArrayLike | None = None) -> LoopState:
         """Set the loop up on the first tracked rim: the bagging SOI, ``G`` if the supervisor
         follows one, the supervisor's first phase (:meth:`step` calls it if needed).
 
-        Returns the loop's :class:`~soibag.loop.state.LoopState`.
+        Returns the loop's :class:`~soibag.loop.state.LoopState`.  ``poses`` (12,), m and
+        rad, is the arms' pose now (see :meth:`plan`).
 
         Raises
         ------
@@ -537,6 +562,8 @@ class BaggingController:
             No bagging SOI, or the planner failed.
         """
         x = self._checked(x0, "x0")
+        if poses is not None:
+            self._poses = self._checked(poses, "poses", (12,))
         state = LoopState.start(self.config, self.task.obj.bottom_vertices(), self.task.gamma,
                                 self.horizon, self.bagging_soi())  # fmt: skip
         if isinstance(self.supervisor, PathSupervisor):
@@ -577,6 +604,7 @@ class BaggingController:
         """
         t0 = time.perf_counter()
         r = self._checked(poses, "poses", (12,))
+        self._poses = r
         est = estimated
         self._steps += 1
         if est:

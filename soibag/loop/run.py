@@ -279,7 +279,7 @@ def run_bagging(
         setup["probe"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = observe_now()
-        bc.start(x)
+        bc.start(x, np.asarray(arm.poses(), dtype=np.float64))
         setup["plan"] = time.perf_counter() - t0
         t_start = time.perf_counter()
         for k in range(max_steps + 1):
@@ -301,9 +301,11 @@ def run_bagging(
             if bc.wants_probe and not (bc.finished or k == max_steps):
                 # this command came from the stale estimate: probe instead of sending it
                 t0 = time.perf_counter()
+                # an entry the guard leaves no room to probe keeps the current column
                 guard = None if bc.guard is None else bc.guard.apply
-                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe,
-                                                 limits=bc.limits, guard=guard))  # fmt: skip
+                now = bc.jacobian.J if bc.jacobian is not None else None
+                bc.offer_jacobian(probe_jacobian(arm, observe_now, step=probe, limits=bc.limits,
+                                                 guard=guard, fallback=now))  # fmt: skip
                 setup["reprobe"] = setup.get("reprobe", 0.0) + time.perf_counter() - t0
                 logger.info("re-probed the Jacobian at step %d", k)
                 continue
