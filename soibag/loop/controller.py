@@ -133,6 +133,9 @@ class BaggingController:
         self.plan_result: SOIPlan | None = None
         self.state: LoopState | None = None
         self.estimate: FloatArray | None = None
+        #: Which keypoints of the last tracked rim had data (the tracker's ``~hidden``),
+        #: shape (n_x,); None for a rim the caller tracked (``step(..., estimated=True)``).
+        self.observed: NDArray[np.bool_] | None = None
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
@@ -211,7 +214,9 @@ class BaggingController:
         if res.lost or res.nodes.shape != (self.task.n_x, 3):
             why = res.reason or f"{res.n_points} points in the frame"
             raise ControlFault(f"lost track of the rim: {why}", kind="lost_track")
-        return self._checked(res.nodes, "the tracked rim")
+        x = self._checked(res.nodes, "the tracked rim")
+        self.observed = ~np.asarray(res.hidden, dtype=bool)
+        return x
 
     def _checked(
         self, value: ArrayLike, what: str, shape: tuple[int, ...] | None = None
@@ -288,7 +293,9 @@ class BaggingController:
         """
         x = self._checked(x0, "x0")
         state = LoopState.start(self.config, self.task.obj.bottom_vertices(), self.task.gamma,
-                                self.horizon, self.bagging_soi())  # fmt: skip
+                                self.horizon, self.bagging_soi(),
+                                perimeter=self.task.perimeter,
+                                surface=self.task.obj.signed_distance)  # fmt: skip
         if isinstance(self.supervisor, PathSupervisor):
             state.new_plan(self.plan_result if self.plan_result is not None else self.plan(x))
         self.state = state
@@ -326,13 +333,18 @@ class BaggingController:
         t0 = time.perf_counter()
         r = self._checked(poses, "poses", (12,))
         est = estimated
-        x = self._checked(cloud_or_rim, "the rim estimate") if est else self.observe(cloud_or_rim)
+        if est:
+            x = self._checked(cloud_or_rim, "the rim estimate")
+            self.observed = None  # the caller's estimate: every keypoint taken as seen
+        else:
+            x = self.observe(cloud_or_rim)
         if self.grasps is not None:  # raises ControlFault on a slip
             self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()
         state = self.state if self.state is not None else self.start(x)
+        state.observed = self.observed
         state.max_penetration = max(state.max_penetration, rim_penetration(x, self.task.obj))
         state.max_stretch = max(state.max_stretch, rim_stretch(x, self.task.perimeter))
         targets = self.supervisor.update(state, x)

@@ -21,8 +21,9 @@ from numpy.typing import NDArray
 
 from soibag._format import summary_repr
 from soibag.frames import align_ring
-from soibag.loop.judge import BaggingVerdict, Outcome, judge_bagging
+from soibag.loop.judge import BaggingVerdict, Outcome, UnseenEvidence, judge_bagging
 from soibag.loop.phases import Phase
+from soibag.objects import BaggableObject
 from soibag.planning import SOIPlan
 
 __all__ = ["CYCLE_STAGES", "STAGES", "BaggingReport", "RunRecorder", "build_report", "jsonable",
@@ -162,14 +163,22 @@ class BaggingReport:
 
 
 def _verdict(header: Mapping[str, Any], observed: Sequence[Mapping[str, Any]],
-             last: FloatArray) -> BaggingVerdict:  # fmt: skip
+             last: FloatArray, obj: BaggableObject | None) -> BaggingVerdict:  # fmt: skip
     pen = max([float(header.get("x0_penetration", 0.0))] + [s["penetration"] for s in observed])
     st = max([float(header.get("x0_stretch", -1.0))] + [s["stretch"] for s in observed])
+    seen = observed[-1].get("observed") if observed else None  # older records: all seen
+    ev = observed[-1].get("unseen") if observed else None
+    unseen = None if ev is None else UnseenEvidence(
+        float(ev["lowest"]), str(ev["message"]), bool(ev["admissible"]), int(ev["n_hidden"])
+    )  # fmt: skip
     return judge_bagging(
         last, np.asarray(header["bottom_vertices"], dtype=np.float64), gamma=float(header["gamma"]),
         penetration=pen, stretch=st, penetration_tol=float(header["penetration_tol"]),
         max_stretch=float(header["max_stretch"]),
         enclose_margin=float(header.get("enclose_margin", 0.0)),
+        observed=None if seen is None else np.asarray(seen, dtype=bool),
+        perimeter=float(header["perimeter"]), length_tol=float(header.get("length_tol", 0.03)),
+        surface=None if obj is None else obj.signed_distance, unseen=unseen,
     )  # fmt: skip
 
 
@@ -179,6 +188,7 @@ def build_report(
     steps: Sequence[Mapping[str, Any]],
     final: Mapping[str, Any] | None,
     end: Mapping[str, Any] | None,
+    obj: BaggableObject | None = None,
 ) -> BaggingReport:
     """The report of a run from its records (the same code for a live run and a replay).
 
@@ -189,6 +199,10 @@ def build_report(
         records (None when missing).
     plan : SOIPlan or None
         The last ``plan`` record's plan.
+    obj : BaggableObject, optional
+        The object, to cut the last rim's unseen arcs by
+        (:func:`~soibag.loop.judge.judge_bagging`'s ``surface``) when the final record
+        does not hold their evidence (``"unseen"``, which a live run writes).
 
     Returns
     -------
@@ -204,7 +218,7 @@ def build_report(
         vals = np.asarray([sum(s["timings"][k] for k in keys) for s in steps])
         timings[name] = float(np.median(vals))
         timings_p95[name] = float(np.percentile(vals, 95))
-    verdict = _verdict(header, observed, estimates[-1]) if estimates.shape[0] else None
+    verdict = _verdict(header, observed, estimates[-1], obj) if estimates.shape[0] else None
     final_error = math.inf
     goal = header.get("x_star", plan.waypoints[-1] if plan is not None else None)
     if verdict is not None and goal is not None:

@@ -11,6 +11,7 @@ computed from bad data is ever sent.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -32,7 +33,7 @@ from soibag.loop.cameras import (
 )
 from soibag.loop.config import LoopConfig
 from soibag.loop.controller import BaggingController
-from soibag.loop.judge import Outcome, rim_penetration, rim_stretch
+from soibag.loop.judge import Outcome, rim_penetration, rim_stretch, unseen_evidence
 from soibag.loop.record import (
     BaggingReport,
     RunRecorder,
@@ -170,6 +171,7 @@ def run_bagging(
         "penetration_tol": cfg.judge.penetration_tol,
         "max_stretch": cfg.judge.max_stretch,
         "enclose_margin": cfg.judge.enclose_margin,
+        "length_tol": cfg.judge.length_tol,
         "max_steps": max_steps,
         "n_cameras": len(cameras),
     }
@@ -186,9 +188,21 @@ def run_bagging(
     def observe_now() -> FloatArray:
         return bc.observe(rig.cloud(rig.capture()))
 
-    def measures(x: FloatArray) -> dict[str, float]:
+    def measures(x: FloatArray) -> dict[str, Any]:
+        seen = bc.observed
         return {"penetration": rim_penetration(x, task.obj),
-                "stretch": rim_stretch(x, task.perimeter)}  # fmt: skip
+                "stretch": rim_stretch(x, task.perimeter),
+                "observed": None if seen is None else seen.tolist()}  # fmt: skip
+
+    def unseen(x: FloatArray) -> dict[str, Any] | None:
+        # what the unseen arcs allow, cut by the object: the record's verdict is the live one
+        seen = bc.observed
+        if seen is None:
+            return None
+        ev = unseen_evidence(x, seen, header["bottom_vertices"], gamma=task.gamma,
+                             perimeter=task.perimeter, length_tol=cfg.judge.length_tol,
+                             surface=task.obj.signed_distance)  # fmt: skip
+        return dataclasses.asdict(ev)
 
     try:
         t0 = time.perf_counter()
@@ -240,7 +254,8 @@ def run_bagging(
                 continue
             if bc.finished or k == max_steps:
                 # judged on this fresh frame; its command is not sent
-                final = _round_trip({"type": "final", "estimate": x, **measures(x)})
+                final = _round_trip({"type": "final", "estimate": x, **measures(x),
+                                     "unseen": unseen(x)})  # fmt: skip
                 emit(final)
                 break
             ta = time.perf_counter()
@@ -285,4 +300,4 @@ def run_bagging(
     emit(end)
     if plan is not None:
         plan = plan_from_dict(_round_trip(plan_to_dict(plan)))
-    return build_report(_round_trip(header), plan, steps, final, end)
+    return build_report(_round_trip(header), plan, steps, final, end, obj=task.obj)

@@ -85,6 +85,14 @@ class LoopState:
     planned_clearance : float
         How far the outline lies inside the plan's ``x†``, m: the gate opens at
         ``gate.fraction`` of it (set by :meth:`new_plan`).
+    perimeter : float or None
+        The rim's length ``ω``, m: the success test bounds the arcs the camera did not
+        see with it (:func:`~soibag.loop.judge.hidden_arcs`).
+    observed : ndarray of bool, shape (n_x,), or None
+        Which keypoints of the last rim had data (None: all, as for a caller's estimate).
+    surface : callable or None
+        The object's signed distance (N, 3) -> (N,), m: a rim cannot pass through the
+        object, which bounds where an unseen arc can be.
     """
 
     config: LoopConfig
@@ -114,13 +122,26 @@ class LoopState:
     n_replans: int = 0
     outcome: Outcome | None = None  # set by a terminal phase
     planned_clearance: float = field(default=math.inf, init=False)
+    perimeter: float | None = None
+    observed: NDArray[np.bool_] | None = None
+    surface: Callable[[FloatArray], FloatArray] | None = None
 
     @classmethod
     def start(
-        cls, config: LoopConfig, bottom: FloatArray, gamma: float, horizon: int, soi: BaggingSOI
+        cls,
+        config: LoopConfig,
+        bottom: FloatArray,
+        gamma: float,
+        horizon: int,
+        soi: BaggingSOI,
+        *,
+        perimeter: float | None = None,
+        surface: Callable[[FloatArray], FloatArray] | None = None,
     ) -> LoopState:
-        """A state before the first rim, with no plan."""
-        return cls(config, np.asarray(bottom, dtype=np.float64), float(gamma), int(horizon), soi)
+        """A state before the first rim, with no plan (``perimeter``: the rim's ``ω``, m;
+        ``surface``: the object's signed distance)."""
+        return cls(config, np.asarray(bottom, dtype=np.float64), float(gamma), int(horizon), soi,
+                   perimeter=perimeter, surface=surface)  # fmt: skip
 
     def new_plan(self, plan: SOIPlan) -> None:
         """Take a (new) plan: the rim's place on it, the placement and the goal start afresh."""
@@ -141,12 +162,17 @@ class LoopState:
         return 0 if self.plan is None else int(self.plan.pre_bagging.shape[0])
 
     def judge(self, x: FloatArray) -> BaggingVerdict:
-        """The success test on ``x`` with the run's worst penetration and stretch."""
+        """The success test on ``x`` with the run's worst penetration and stretch, its
+        unseen keypoints (:attr:`observed`) judged by where their arcs could be."""
         j = self.config.judge
+        seen = self.observed
+        if seen is not None and (self.perimeter is None or seen.shape != (x.shape[0],)):
+            seen = None
         self.verdict = judge_bagging(
             x, self.bottom, gamma=self.gamma, penetration=self.max_penetration,
             stretch=self.max_stretch, penetration_tol=j.penetration_tol,
-            max_stretch=j.max_stretch, enclose_margin=j.enclose_margin,
+            max_stretch=j.max_stretch, enclose_margin=j.enclose_margin, observed=seen,
+            perimeter=self.perimeter, length_tol=j.length_tol, surface=self.surface,
         )  # fmt: skip
         return self.verdict
 
