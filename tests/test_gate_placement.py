@@ -321,7 +321,8 @@ def test_the_held_target_is_x_dagger_lowered_under_the_ceiling() -> None:
     pre = xd[None] + (s - 1.0) * np.array([0.0, 0.0, 0.12])  # 2.4 cm apart up to x†
     up = np.array([0.0, 0.0, 0.025])
     plan = _plan(pre, np.stack([xd, xd + up, xd + 2 * up]))
-    cfg = LoopConfig(path=PathConfig(realign_targets=False))
+    # the flat targets (gate.plan_view off); with it on, see the end of the test
+    cfg = LoopConfig(path=PathConfig(realign_targets=False), gate=GateConfig(plan_view=False))
     state = state_on(plan, config=cfg)
     t = 2 * np.pi * np.arange(32) / 32
     x = ellipse(0.11, 0.072, z=ZB - 0.048)
@@ -352,6 +353,27 @@ def test_the_held_target_is_x_dagger_lowered_under_the_ceiling() -> None:
     np.testing.assert_allclose(step.targets, np.repeat(lowered[None], HORIZON, axis=0))
     np.testing.assert_allclose(state.low_goal, lowered)
     assert state.index == state.cap
+    # gate.plan_view (the default): the same horizontal shapes and mean heights, each
+    # keypoint keeping the rim's own height offset (its tilt or sag), pre-bagging and held
+    pv = state_on(plan, config=LoopConfig(path=PathConfig(realign_targets=False)))
+    pv.observe(x, never_replan)
+    follow = FollowPath()
+    follow.enter(pv)
+    flat = paced_targets(pre[2:5], x, cfg.path.step, HORIZON)
+    got = follow.update(pv, x).targets
+    assert got is not None
+    np.testing.assert_allclose(got[:, :, :2], flat[:, :, :2], atol=1e-12)
+    np.testing.assert_allclose(got[:, :, 2].mean(axis=1), flat[:, :, 2].mean(axis=1))
+    offsets = x[:, 2] - x[:, 2].mean()
+    np.testing.assert_allclose(got[:, :, 2] - got[:, :, 2].mean(axis=1)[:, None],
+                               np.broadcast_to(offsets, (HORIZON, 32)), atol=1e-12)  # fmt: skip
+    pv.observe(x_cap, never_replan)
+    hold = HoldGate()
+    hold.enter(pv)
+    held = hold.update(pv, x_cap).targets
+    assert held is not None
+    np.testing.assert_allclose(held[0, :, :2], lowered[:, :2])
+    np.testing.assert_allclose(held[0, :, 2], lowered[0, 2] + offsets, atol=1e-12)
 
 
 def test_arriving_at_an_encircling_shape_opens_the_gate() -> None:
@@ -464,8 +486,9 @@ def test_the_rim_released_by_the_gate_rises_vertically_into_x_dagger() -> None:
     # mm of clearance the gate opened with, and the gate shut again, over and over.
     # Reference by hand: every pre-bagging waypoint whose mean height lies above the
     # ceiling zb − (max z − mean z of the rim) − gate.clearance is x† lowered to that
-    # height; the others, and the bagging stage, are the planned waypoints.
-    cfg = LoopConfig(path=PathConfig(realign_targets=False))
+    # height; the others, and the bagging stage, are the planned waypoints.  (The targets
+    # as planned: gate.plan_view, which keeps the rim's own sag, is tested above.)
+    cfg = LoopConfig(path=PathConfig(realign_targets=False), gate=GateConfig(plan_view=False))
     bv = BOX.bottom_vertices()
     zb = float(bv[:, 2].min())
     centre = bv[:, :2].mean(axis=0)

@@ -125,6 +125,10 @@ class GateConfig:
         (:func:`~soibag.geometry.encircle_placement`), m.
     placement_step : float, optional
         The placement search's first step, m.
+    plan_view : bool, optional
+        The held and placed targets ask for ``x†``'s horizontal shape at its mean
+        height and keep the rim's own sag (:func:`~soibag.loop.targets.plan_view_goal`);
+        ``False``: the flat ``x†`` itself.
     """
 
     enabled: bool = config_field(True, "flag", "flag")
@@ -135,6 +139,7 @@ class GateConfig:
     give_up_steps: int = config_field(30, "control periods", "count")
     placement_shift: float = config_field(0.05, "m", "positive")
     placement_step: float = config_field(0.02, "m", "positive")
+    plan_view: bool = config_field(True, "flag", "flag")
 
     __repr__ = summary_repr
 

@@ -55,7 +55,7 @@ from soibag.geometry import encircle_placement, signed_clearance
 from soibag.loop.judge import Outcome
 from soibag.loop.stall import StallDetector
 from soibag.loop.state import LoopState
-from soibag.loop.targets import mean_distance, paced_targets
+from soibag.loop.targets import mean_distance, paced_targets, plan_view_goal
 
 __all__ = [
     "TRANSITIONS",
@@ -174,7 +174,12 @@ class FollowPath:
         end = state.goal() if cap == K - 1 else G[cap]
         ahead = np.concatenate([G[start:cap], end[None]])
         step = state.config.path.step
-        return PhaseStep(self.phase, paced_targets(ahead, x, step, state.horizon, check=False))
+        targets = paced_targets(ahead, x, step, state.horizon, check=False)
+        if state.config.gate.plan_view and state.config.gate.enabled and state.index < state.n_pre:
+            # pre-bagging: the rim's plan view decides whether it will pass around the
+            # outline; it keeps its own sag (plan_view_goal) on the way to x†
+            targets = np.stack([plan_view_goal(t, x, check=False) for t in targets])
+        return PhaseStep(self.phase, targets)
 
 
 class HoldGate:
@@ -198,6 +203,8 @@ class HoldGate:
         state.index = state.cap
         goal = state.low_goal
         assert goal is not None  # held_by_gate
+        if state.config.gate.plan_view:
+            goal = plan_view_goal(goal, x, check=False)
         state.error = float(mean_distance(x, goal[None], check=False)[0])
         self.stall.update(state.error)
         return PhaseStep(self.phase, state.hold(goal))
@@ -235,6 +242,8 @@ class Place:
             goal[:, :2] += x[:, :2].mean(axis=0) + shift - low[:, :2].mean(axis=0)
         # the rest of G rises from where the rim was placed, not from x†
         state.offset = np.r_[goal[:, :2].mean(axis=0) - xd_c, 0.0]
+        if g.plan_view:
+            goal = plan_view_goal(goal, x, check=False)
         state.error = float(mean_distance(x, goal[None], check=False)[0])
         if self.stall.update(state.error):
             state.outcome = Outcome.NEVER_ENCIRCLED
@@ -276,13 +285,15 @@ class AtGoal:
         return PhaseStep(self.phase, targets)
 
     def _lift(self, state: LoopState, stalled: bool) -> bool:
-        # only the sag below γ/2 fails the test: raise the goal a step
-        g, v = state.config.goal, state.verdict
+        # only the sag below γ/2 fails the test (on the best estimate: a lift is safe to
+        # try while an unseen arc keeps the verdict from being sure): raise the goal a step
+        g, v, sure = state.config.goal, state.estimate_verdict, state.verdict
+        low = min(v.clearance, sure.clearance) if v is not None and sure is not None else 0.0
         if (
             v is not None
             and v.enclosed
             and v.penetration <= state.config.judge.penetration_tol
-            and v.clearance < state.clearance_goal
+            and low < state.clearance_goal
             and (stalled or state.goal_error < g.tol)
             and state.lift + g.lift_step <= g.max_extra_lift + 1e-12
         ):
@@ -294,7 +305,7 @@ class AtGoal:
     def _centre(self, state: LoopState, x: FloatArray, stalled: bool) -> bool:
         # every vertex inside but one by less than the margin: re-centre the goal on the
         # rim's own shape, moved to where it clears the outline most
-        g, v = state.config.goal, state.verdict
+        g, v = state.config.goal, state.estimate_verdict
         if (
             v is None
             or v.enclosed

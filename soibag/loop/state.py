@@ -74,6 +74,11 @@ class LoopState:
         Mean keypoint distance to the goal, m.
     verdict : BaggingVerdict or None
         The success test's last judgement at the goal.
+    estimate_verdict : BaggingVerdict or None
+        The same test on the tracked rim taken whole (its unseen keypoints where the
+        tracker put them): the best estimate, which decides the goal's lift and
+        re-centring — motions that are safe to try — while only :attr:`verdict` can end
+        the run bagged.
     max_penetration : float
         Deepest a rim was inside the object so far, m.
     max_stretch : float
@@ -115,6 +120,7 @@ class LoopState:
     error: float = math.inf  # to the current target, m
     goal_error: float = math.inf  # to the goal, m
     verdict: BaggingVerdict | None = None
+    estimate_verdict: BaggingVerdict | None = None
     max_penetration: float = 0.0
     max_stretch: float = -math.inf
     n_skips: int = 0
@@ -174,6 +180,13 @@ class LoopState:
             max_stretch=j.max_stretch, enclose_margin=j.enclose_margin, observed=seen,
             perimeter=self.perimeter, length_tol=j.length_tol, surface=self.surface,
         )  # fmt: skip
+        self.estimate_verdict = self.verdict
+        if seen is not None and not bool(np.all(seen)):
+            self.estimate_verdict = judge_bagging(
+                x, self.bottom, gamma=self.gamma, penetration=self.max_penetration,
+                stretch=self.max_stretch, penetration_tol=j.penetration_tol,
+                max_stretch=j.max_stretch, enclose_margin=j.enclose_margin,
+            )  # fmt: skip
         return self.verdict
 
     @property

@@ -237,3 +237,46 @@ def vertical_rise(path: ArrayLike, n_pre: int, ceiling: float, *, check: bool = 
         + np.array([0.0, 0.0, 1.0]) * (heights[rise] - float(xd[:, 2].mean()))[:, None, None]
     )
     return out
+
+
+def plan_view_goal(goal: ArrayLike, x: ArrayLike, *, check: bool = True) -> FloatArray:
+    """``goal``'s horizontal shape at its mean height, with the rim's own sag: a held target.
+
+    Below the object only the rim's horizontal projection decides whether it will pass
+    around the outline; its height there matters only on average (under the gate's
+    ceiling).  A rim held at two grasps cannot be flat — it sags between them, the more so
+    the further apart they are — and a flat target ``x†`` asks for flatness as much as for
+    width: a controller that trades the two holds the grasps at ``x†``'s diameter, where
+    the sagging arcs are narrowest in plan view, short of a wide outline.  This target
+    keeps each keypoint's height offset from the rim's mean (its sag) and asks only for
+    ``goal``'s horizontal shape and mean height.
+
+    Parameters
+    ----------
+    goal : array_like, shape (n_x, 3)
+        The held target (``x†`` lowered to the ceiling, or placed), m.
+    x : array_like, shape (n_x, 3)
+        The tracked rim, in the same keypoint order, m.
+    check : bool, optional
+        Validate the arguments.
+
+    Returns
+    -------
+    ndarray, shape (n_x, 3)
+        ``goal``'s ``x``, ``y``; ``z = x_z − mean(x_z) + mean(goal_z)``, m.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, or the two of different sizes.
+    """
+    if check:
+        g = check_points(goal, "goal")
+        xr = check_points(x, "x")
+        if g.shape != xr.shape:
+            raise ValueError(f"goal and x must have the same shape, got {g.shape} and {xr.shape}")
+    else:
+        g, xr = np.asarray(goal), np.asarray(x)
+    out: FloatArray = g.copy()
+    out[:, 2] = xr[:, 2] - float(xr[:, 2].mean()) + float(g[:, 2].mean())
+    return out
