@@ -40,7 +40,7 @@ from soibag.loop import (
 )
 from soibag.loop.phases import AtGoal, Failed, FollowPath, HoldGate, PhaseStep, Place
 from soibag.loop.state import LoopState
-from soibag.loop.targets import gate_ceiling, vertical_rise
+from soibag.loop.targets import gate_ceiling, plan_view_goal, vertical_rise
 from soibag.loop.task import task_soi
 from soibag.objects import BaggableObject, catalogue
 from soibag.planning import SOIPlan
@@ -590,3 +590,19 @@ def test_vertical_rise_and_gate_ceiling_by_hand() -> None:
 def test_gate_functions_bad_input(call) -> None:
     with pytest.raises(ValueError):
         call()
+
+
+def test_plan_view_goal_keeps_the_shape_and_mean_and_takes_the_sag() -> None:
+    # by hand: a flat goal, a rim sagging 4 cm between grasps along x
+    t = 2 * np.pi * np.arange(32) / 32
+    goal = ellipse(0.12, 0.12, z=ZB - 0.02)
+    x = ellipse(0.1, 0.07, z=ZB - 0.08)
+    x[:, 2] -= 0.04 * np.sin(t) ** 2
+    out = plan_view_goal(goal, x)
+    np.testing.assert_allclose(out[:, :2], goal[:, :2])
+    assert float(out[:, 2].mean()) == pytest.approx(ZB - 0.02, abs=1e-12)
+    np.testing.assert_allclose(out[:, 2] - (ZB - 0.02), x[:, 2] - x[:, 2].mean(), atol=1e-12)
+    with pytest.raises(ValueError, match="same shape"):
+        plan_view_goal(goal, x[:16])
+    with pytest.raises(ValueError, match="goal"):
+        plan_view_goal(np.full((32, 3), np.nan), x)

@@ -318,3 +318,26 @@ def test_a_supervisor_refuses_a_phase_it_does_not_have() -> None:
     state = LoopState.start(LoopConfig(), OBJ.bottom_vertices(), TASK.gamma, 1, SOI)
     with pytest.raises(ValueError, match="no phase 'hold_gate'"):
         ServoSupervisor().enter(state, Phase.HOLD_GATE)
+
+
+def test_at_goal_lifts_when_only_an_unseen_arc_could_hang_below_gamma_half() -> None:
+    # at x*, three keypoints at each end unseen (under the grippers): the success test
+    # cannot be sure of their height (their arcs' bound hangs below γ/2 + margin), the
+    # tracked rim taken whole is bagged; the goal is raised, the run does not end
+    state = LoopState.start(LoopConfig(), OBJ.bottom_vertices(), TASK.gamma, 10, SOI,
+                            perimeter=0.68, surface=OBJ.signed_distance)  # fmt: skip
+    state.new_plan(hand_plan())
+    state.observe(XS, no_replan)
+    state.index = state.path.shape[0] - 1  # type: ignore[union-attr]
+    seen = np.ones(32, dtype=bool)
+    seen[[31, 0, 1, 15, 16, 17]] = False
+    state.observed = seen
+    goal = AtGoal()
+    goal.enter(state)
+    step = goal.update(state, XS)
+    assert state.verdict is not None and state.estimate_verdict is not None
+    assert state.estimate_verdict.success
+    assert not state.bagged_with_margin()
+    assert state.verdict.clearance < state.clearance_goal
+    assert state.lift == pytest.approx(state.config.goal.lift_step)
+    assert step.next is Phase.AT_GOAL and state.outcome is None
