@@ -237,6 +237,13 @@ class HiddenArc:
         )
         return pts
 
+    def grid_step(self, spacing: float, max_points: int) -> float:
+        """``spacing``, or coarser so that :meth:`sample` gives about ``max_points``, m."""
+        ha = 0.5 * self.length
+        hb2 = max(ha * ha - 0.25 * float(np.sum((self.b - self.a) ** 2)), 0.0)
+        volume = 4.0 / 3.0 * math.pi * ha * hb2
+        return max(spacing, (volume / max_points) ** (1.0 / 3.0))
+
     def clearance(self, points: ArrayLike) -> float:
         """A lower bound of the horizontal distance from ``points`` to the arc, m.
 
@@ -512,8 +519,11 @@ def judge_bagging(
     )
 
 
-#: Grid step of an unseen arc's ellipsoid when it is cut by the object, m.
+#: Finest grid step of an unseen arc's ellipsoid when it is cut by the object, m.
 ARC_GRID = 0.004
+#: Points of that grid at the most (a larger ellipsoid gets a coarser grid): the test
+#: runs at each step at the goal, inside the control period.
+ARC_SAMPLES = 800
 
 
 @dataclass(frozen=True, repr=False)
@@ -633,18 +643,43 @@ def unseen_evidence(
         if reach > 0.0 and low >= low_needed:
             lowest = min(lowest, low)
             continue  # clear of the outline in plan, high enough: nothing to cut
-        pts = a.sample(ARC_GRID)
-        free = np.ones(pts.shape[0], dtype=bool) if surface is None else surface(pts) > 0.0
-        if free.any():
-            lowest = min(lowest, max(float(np.min(pts[free, 2])) - ARC_GRID, low))
+        step = a.grid_step(ARC_GRID, ARC_SAMPLES)
+        pts = a.sample(step)
+        pts = pts[np.argsort(pts[:, 2], kind="stable")]  # lowest first
+        # the object's surface is asked only where it can change the answer (below the
+        # lowest point so far; over the outline), lowest first, until a free point is met
+        hit = _first_free(pts, np.nonzero(pts[:, 2] < lowest)[0], surface)
+        if hit >= 0:
+            lowest = min(lowest, max(float(pts[hit, 2]) - step, low))
         if reach <= 0.0 and not message:
-            over = points_in_polygon(pts[:, :2], outline, check=False) & free
-            if bool(np.any(over)):
+            lo, hi = outline.min(axis=0), outline.max(axis=0)
+            box = np.nonzero(np.all((pts[:, :2] >= lo) & (pts[:, :2] <= hi), axis=1))[0]
+            over = box[points_in_polygon(pts[box, :2], outline, check=False)]
+            if _first_free(pts, over, surface) >= 0:
                 message = (
                     f"an arc of the rim the camera did not see ({hidden_idx.size} keypoints) "
                     "could pass inside the object's bottom outline (under the object)"
                 )
     return UnseenEvidence(lowest, message, admissible, n - k)
+
+
+def _first_free(
+    pts: FloatArray,
+    candidates: NDArray[np.intp],
+    surface: Callable[[FloatArray], FloatArray] | None,
+    chunk: int = 64,
+) -> int:
+    """The first of ``candidates`` (indices into ``pts``) outside the object, or −1."""
+    if candidates.size == 0:
+        return -1
+    if surface is None:
+        return int(candidates[0])
+    for i in range(0, candidates.size, chunk):
+        part = candidates[i : i + chunk]
+        free = np.nonzero(surface(pts[part]) > 0.0)[0]
+        if free.size:
+            return int(part[free[0]])
+    return -1
 
 
 def _seen_clearance(v: FloatArray, x: FloatArray, seen: NDArray[np.bool_]) -> float:
@@ -665,10 +700,10 @@ def _seen_clearance(v: FloatArray, x: FloatArray, seen: NDArray[np.bool_]) -> fl
 
 def _densified(polygon: FloatArray, spacing: float) -> FloatArray:
     """The closed polygon's vertices and points along its edges at most ``spacing`` apart."""
-    nxt = np.roll(polygon, -1, axis=0)
-    parts = []
-    for p, q in zip(polygon, nxt, strict=True):
-        k = max(math.ceil(float(np.linalg.norm(q - p)) / spacing), 1)
-        t = np.arange(k)[:, None] / k
-        parts.append(p + t * (q - p))
-    return np.concatenate(parts)
+    e = np.roll(polygon, -1, axis=0) - polygon
+    k = np.maximum(np.ceil(np.sqrt(np.einsum("ij,ij->i", e, e)) / spacing), 1).astype(np.intp)
+    edge = np.repeat(np.arange(polygon.shape[0]), k)
+    start = np.cumsum(k) - k
+    t = (np.arange(edge.size) - start[edge]) / k[edge]
+    out: FloatArray = polygon[edge] + t[:, None] * e[edge]
+    return out
