@@ -164,6 +164,9 @@ class BaggingController:
         self.plan_result: SOIPlan | None = None
         self.state: LoopState | None = None
         self.estimate: FloatArray | None = None
+        #: Which keypoints of the last tracked rim had data (the tracker's ``~hidden``),
+        #: shape (n_x,); None for a rim the caller tracked (``step(..., estimated=True)``).
+        self.observed: NDArray[np.bool_] | None = None
         self.last_status = ""
         self.last_timings: dict[str, float] = {}
         self._idle = 0
@@ -326,6 +329,7 @@ class BaggingController:
         if state is None:
             return
         state.soi = self.bagging_soi()
+        state.perimeter = m.perimeter  # the unseen arcs' length bound (judge)
         state.max_stretch = self._max_length / m.perimeter - 1.0
         if (cfg.replan and isinstance(self.supervisor, PathSupervisor)
                 and not state.encircles and not self.phase.terminal):  # fmt: skip
@@ -415,7 +419,9 @@ class BaggingController:
         if res.lost or res.nodes.shape != (self.task.n_x, 3):
             why = res.reason or f"{res.n_points} points in the frame"
             raise ControlFault(f"lost track of the rim: {why}", kind="lost_track")
-        return self._checked(res.nodes, "the tracked rim")
+        x = self._checked(res.nodes, "the tracked rim")
+        self.observed = ~np.asarray(res.hidden, dtype=bool)
+        return x
 
     def _checked(
         self, value: ArrayLike, what: str, shape: tuple[int, ...] | None = None
@@ -565,7 +571,9 @@ class BaggingController:
         if poses is not None:
             self._poses = self._checked(poses, "poses", (12,))
         state = LoopState.start(self.config, self.task.obj.bottom_vertices(), self.task.gamma,
-                                self.horizon, self.bagging_soi())  # fmt: skip
+                                self.horizon, self.bagging_soi(),
+                                perimeter=self.task.perimeter,
+                                surface=self.task.obj.signed_distance)  # fmt: skip
         if isinstance(self.supervisor, PathSupervisor):
             state.new_plan(self.plan_result if self.plan_result is not None else self.plan(x))
         self.state = state
@@ -609,7 +617,10 @@ class BaggingController:
         self._steps += 1
         if est:
             self.last_track = None  # the caller's estimate: no visible fraction to judge by
-        x = self._checked(cloud_or_rim, "the rim estimate") if est else self.observe(cloud_or_rim)
+            x = self._checked(cloud_or_rim, "the rim estimate")
+            self.observed = None  # the caller's estimate: every keypoint taken as seen
+        else:
+            x = self.observe(cloud_or_rim)
         if self.guard is None or self.perimeter is None:
             raise ControlFault("the perimeter is unknown: observe a first frame before step()")
         if self.grasps is not None:  # raises ControlFault on a slip
@@ -619,6 +630,7 @@ class BaggingController:
         t2 = time.perf_counter()
         state = self.state if self.state is not None else self.start(x)
         self._monitor_perimeter(x)
+        state.observed = self.observed
         state.max_penetration = max(state.max_penetration, rim_penetration(x, self.task.obj))
         self._max_length = max(self._max_length, ring_length(x, check=False))
         state.max_stretch = self._max_length / self.perimeter - 1.0
