@@ -25,6 +25,7 @@ The closed loop's policy (what it does with the measurements) is in
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -186,13 +187,37 @@ def tracked_rim_length(nodes: ArrayLike) -> float:
     """
     x = check_ring(nodes, "nodes")
     closed = np.vstack([x, x[:1]])
-    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    step = np.diff(closed, axis=0)
+    seg = np.sqrt(np.einsum("ij,ij->i", step, step))
     if not bool(np.all(seg > 0.0)):
         raise ValueError("nodes has coincident consecutive points")
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    spline = CubicSpline(s, closed, bc_type="periodic")
-    t = np.linspace(0.0, float(s[-1]), 16 * x.shape[0] + 1)
-    return float(np.linalg.norm(np.diff(spline(t), axis=0), axis=1).sum())
+    if float(seg.std()) <= _EVEN * float(seg.mean()):
+        # evenly spaced (a tracked rim): chord-length knots are uniform ones, whose
+        # spline samples are one fixed linear map of the nodes (cached per size)
+        dense = _uniform_spline_samples(x.shape[0]) @ x
+    else:
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        spline = CubicSpline(s, closed, bc_type="periodic")
+        dense = spline(np.linspace(0.0, float(s[-1]), _SAMPLES * x.shape[0] + 1))
+    d = np.diff(dense, axis=0)
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d)).sum())
+
+
+#: Samples per segment of :func:`tracked_rim_length`'s spline.
+_SAMPLES = 16
+#: Chord lengths whose standard deviation is below this share of their mean count as even.
+_EVEN = 0.02
+
+
+@functools.lru_cache(maxsize=16)
+def _uniform_spline_samples(n: int) -> FloatArray:
+    """The map from ``n`` ring nodes to ``16 n + 1`` samples (closing) of their periodic
+    cubic spline with uniform knots, shape (16 n + 1, n), read-only."""
+    eye = np.eye(n)
+    spline = CubicSpline(np.arange(n + 1.0), np.vstack([eye, eye[:1]]), bc_type="periodic")
+    op: FloatArray = spline(np.linspace(0.0, float(n), _SAMPLES * n + 1))
+    op.setflags(write=False)
+    return op
 
 
 def _plane_area(nodes: FloatArray) -> float:

@@ -606,3 +606,12 @@ def test_plan_view_goal_keeps_the_shape_and_mean_and_takes_the_sag() -> None:
         plan_view_goal(goal, x[:16])
     with pytest.raises(ValueError, match="goal"):
         plan_view_goal(np.full((32, 3), np.nan), x)
+    # a horizon of targets is each target's own plan-view goal
+    horizon = np.stack([goal, goal + np.array([0.01, 0.0, 0.03]), goal * np.array([1.1, 0.9, 1.0])])
+    np.testing.assert_allclose(
+        plan_view_goal(horizon, x), [plan_view_goal(g, x) for g in horizon], atol=1e-15
+    )
+    with pytest.raises(ValueError, match="goal"):
+        plan_view_goal(np.full((2, 32, 3), np.nan), x)
+    with pytest.raises(ValueError, match="same shape"):
+        plan_view_goal(horizon[:, :16], x)

@@ -178,7 +178,7 @@ class FollowPath:
         if state.config.gate.plan_view and state.config.gate.enabled and state.index < state.n_pre:
             # pre-bagging: the rim's plan view decides whether it will pass around the
             # outline; it keeps its own sag (plan_view_goal) on the way to x†
-            targets = np.stack([plan_view_goal(t, x, check=False) for t in targets])
+            targets = plan_view_goal(targets, x, check=False)
         return PhaseStep(self.phase, targets)
 
 

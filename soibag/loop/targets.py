@@ -253,8 +253,9 @@ def plan_view_goal(goal: ArrayLike, x: ArrayLike, *, check: bool = True) -> Floa
 
     Parameters
     ----------
-    goal : array_like, shape (n_x, 3)
-        The held target (``x†`` lowered to the ceiling, or placed), m.
+    goal : array_like, shape (n_x, 3) or (h, n_x, 3)
+        The held target (``x†`` lowered to the ceiling, or placed), or ``h`` of them (a
+        horizon of targets, each treated alone), m.
     x : array_like, shape (n_x, 3)
         The tracked rim, in the same keypoint order, m.
     check : bool, optional
@@ -262,7 +263,7 @@ def plan_view_goal(goal: ArrayLike, x: ArrayLike, *, check: bool = True) -> Floa
 
     Returns
     -------
-    ndarray, shape (n_x, 3)
+    ndarray, shape of ``goal``
         ``goal``'s ``x``, ``y``; ``z = x_z − mean(x_z) + mean(goal_z)``, m.
 
     Raises
@@ -271,12 +272,20 @@ def plan_view_goal(goal: ArrayLike, x: ArrayLike, *, check: bool = True) -> Floa
         Bad shapes, or the two of different sizes.
     """
     if check:
-        g = check_points(goal, "goal")
         xr = check_points(x, "x")
-        if g.shape != xr.shape:
-            raise ValueError(f"goal and x must have the same shape, got {g.shape} and {xr.shape}")
+        g = np.asarray(goal, dtype=np.float64)
+        if g.ndim == 3:
+            check_points(g.reshape(-1, 3), "goal")
+        else:
+            g = check_points(goal, "goal")
+        if g.shape[-2:] != xr.shape:
+            raise ValueError(
+                f"goal and x must have the same shape (goal may add a leading horizon), got "
+                f"{g.shape} and {xr.shape}"
+            )
     else:
         g, xr = np.asarray(goal), np.asarray(x)
     out: FloatArray = g.copy()
-    out[:, 2] = xr[:, 2] - float(xr[:, 2].mean()) + float(g[:, 2].mean())
+    sag = xr[:, 2] - float(xr[:, 2].mean())
+    out[..., 2] = sag + g[..., 2].mean(axis=-1, keepdims=True)
     return out
