@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -202,13 +203,44 @@ def test_check_correction_bound_and_margin() -> None:
 
 # -- the loop ------------------------------------------------------------------------------
 def _run(t_err: list[float], r_err: list[float], name: str = "coffee_box",
-         seed: int = 2) -> tuple[object, BagRimSim]:  # fmt: skip
+         seed: int = 2, recorder: object = None,
+         options: dict[str, object] | None = None) -> tuple[object, BagRimSim]:  # fmt: skip
     obj = catalogue()[name]
     sim = BagRimSim(**bagging_start(obj, seed))
     cam = PoseErrorCamera(SimDepthCamera(sim, rng=seed), t_err, r_err)
     config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
-    rep = run_bagging(sim, cam, BaggingTask(obj, 0.68, gamma=0.05), config=config, rng=seed)
+    config = config.with_options(options or {})
+    rep = run_bagging(sim, cam, BaggingTask(obj, 0.68, gamma=0.05), config=config, rng=seed,
+                      recorder=recorder)  # type: ignore[arg-type]  # fmt: skip
     return rep, sim
+
+
+# 40 sightings needed: more than the probe's 25 frames give, so the check comes while running
+_LATE = {"calibration.min_frames": 40}
+
+
+def test_a_camera_the_probe_cannot_check_is_checked_while_running(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from soibag.loop import RunRecorder
+
+    path = tmp_path / "run.jsonl"
+    with RunRecorder(path) as rec:
+        rep, _ = _run([0.012, 0.0, 0.0], [0.0, 0.0, 0.0], recorder=rec, options=_LATE)
+    calib = [r for r in map(json.loads, path.read_text().splitlines()) if r["type"] == "end"][0][
+        "calibration"
+    ]
+    assert calib["checked"] and not calib["unchecked"]
+    (cam,) = calib["cameras"]
+    assert cam["corrected"] is False and cam["step"] >= 1  # measured while running
+    assert abs(cam["translation"] - 0.012) < 0.004
+    # not corrected: the whole measured offset widens the verdict's margin
+    assert calib["margin"] >= cam["translation"]
+    assert rep.verdict is not None  # type: ignore[attr-defined]
+    replayed = RunRecorder.replay(path)
+    assert replayed.success == rep.success  # type: ignore[attr-defined]
+    # a large offset the probe could not see stops the run once it is measured
+    big, _ = _run([0.06, 0.0, 0.0], [0.0, 0.0, 0.0], options=_LATE)
+    assert big.outcome is Outcome.CAMERA_POSE, big.reason  # type: ignore[attr-defined]
+    assert big.steps >= 1  # type: ignore[attr-defined]
 
 
 def test_loop_corrects_a_small_offset_and_bags() -> None:

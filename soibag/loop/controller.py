@@ -471,6 +471,25 @@ class BaggingController:
             judge = replace(judge, enclose_margin=judge.enclose_margin + margin)
             self.config = replace(self.config, judge=judge)
 
+    def widen_margin(self, margin: float) -> None:
+        """Add ``margin`` (m, >= 0) to the success test's enclosure margin, now and for
+        the rest of the run: a camera offset measured while running and not corrected
+        (:mod:`soibag.loop.calibration`) may shift the tracked rim that far.
+
+        Raises
+        ------
+        ValueError
+            A negative or non-finite margin.
+        """
+        margin = check_positive(margin, "margin", allow_zero=True)
+        def wider(cfg: LoopConfig) -> LoopConfig:
+            j = cfg.judge
+            return replace(cfg, judge=replace(j, enclose_margin=j.enclose_margin + margin))
+
+        self.config = wider(self.config)
+        if self.state is not None:
+            self.state.config = wider(self.state.config)
+
     def set_jacobian(self, J0: ArrayLike) -> None:
         """Start the Broyden estimate (:meth:`~soibag.loop.model_check.ModelCheck.set`).
 

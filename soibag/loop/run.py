@@ -51,6 +51,9 @@ from soibag.planning import SOIPlan
 
 __all__ = ["run_bagging"]
 
+#: Control periods between attempts to check a camera the probe could not check.
+_RECHECK_PERIOD = 5
+
 FloatArray = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
@@ -200,6 +203,7 @@ def run_bagging(
     elif cfg.calibration.enabled:
         logger.info("camera check skipped: guards.held_points is not configured")
     collecting = [bool(calibrators)]
+    pending: list[int] = []  # cameras the probe could not check: checked while running
     calibration: dict[str, Any] = {"checked": False}
 
     def observe_now() -> FloatArray:
@@ -219,9 +223,10 @@ def run_bagging(
             name = rig.readers[i].name
             est = cal.estimate()
             if est is None:
-                logger.warning("%s: pose not checked (the held rim was seen in too few "
-                               "frames)", name)  # fmt: skip
+                logger.warning("%s: pose not checked during the probe (the held rim was "
+                               "seen in too few frames); checking while running", name)  # fmt: skip
                 calibration.setdefault("unchecked", []).append(i)
+                pending.append(i)
                 continue
             calibration.setdefault("cameras", []).append({
                 "camera": i, "translation": est.translation, "rotation": est.rotation,
@@ -244,6 +249,37 @@ def run_bagging(
         calibration["margin"] = extra
         bc.correct_frame(np.eye(4), margin=extra)
         return J
+
+    def check_running(frames: Sequence[Any], clouds: Sequence[FloatArray], k: int) -> None:
+        """A camera the probe could not check, checked on the frames since: beyond the
+        bound the run stops; within it, the offset (not corrected mid-run) and its
+        uncertainty widen the success test's margin."""
+        r_now = np.asarray(arm.poses(), dtype=np.float64)
+        for i in list(pending):
+            cal = calibrators[i]
+            cal.add(clouds[i], r_now, frames[i].T_world_camera)
+            if cal.n_frames < cfg.calibration.min_frames or k % _RECHECK_PERIOD:
+                continue
+            est = cal.estimate()
+            if est is None:
+                continue
+            pending.remove(i)
+            name = rig.readers[i].name
+            margin = check_correction(est, cfg.calibration, name=name)  # raises beyond
+            extra = margin + est.translation + cfg.calibration.residual_radius * est.rotation
+            calibration.setdefault("cameras", []).append({
+                "camera": i, "translation": est.translation, "rotation": est.rotation,
+                "rms": est.rms, "translation_std": est.translation_std,
+                "rotation_std": est.rotation_std, "n_points": est.n_points,
+                "correction": est.correction, "step": k, "corrected": False,
+            })  # fmt: skip
+            calibration["unchecked"] = [j for j in calibration["unchecked"] if j != i]
+            calibration["checked"] = not calibration["unchecked"]
+            calibration["margin"] = float(calibration.get("margin", 0.0)) + extra
+            bc.widen_margin(extra)
+            logger.info("%s: pose off by %.1f mm and %.2f deg, measured at step %d; not "
+                        "corrected while running (margin +%.1f mm)", name, 1e3 * est.translation,
+                        np.degrees(est.rotation), k, 1e3 * extra)  # fmt: skip
 
     def measures(x: FloatArray) -> dict[str, Any]:
         omega = bc.perimeter
@@ -303,7 +339,12 @@ def run_bagging(
             tc = time.perf_counter()
             frames = rig.capture()
             tp = time.perf_counter()
-            cloud = rig.cloud(frames)
+            if pending:
+                clouds = rig.clouds(frames)
+                check_running(frames, clouds, k)
+                cloud = rig.fuse(clouds)
+            else:
+                cloud = rig.cloud(frames)
             tt = time.perf_counter()
             r = np.asarray(arm.poses(), dtype=np.float64)
             u = bc.step(cloud, r)
