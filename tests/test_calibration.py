@@ -285,3 +285,11 @@ def test_correct_frame_moves_the_estimate_and_widens_the_margin() -> None:
     bc.start(bc.tracker.nodes)
     with pytest.raises(ValueError, match="the run has started"):
         bc.correct_frame(np.eye(4))
+    # while running only the margin can grow, in the controller's and the run's config
+    assert bc.state is not None
+    bc.widen_margin(0.002)
+    assert bc.config.judge.enclose_margin == pytest.approx(before + 0.006)
+    assert bc.state.config.judge.enclose_margin == pytest.approx(before + 0.006)
+    for bad in (-1e-3, float("nan")):
+        with pytest.raises(ValueError, match="margin"):
+            bc.widen_margin(bad)
