@@ -225,9 +225,8 @@ def test_a_camera_the_probe_cannot_check_is_checked_while_running(tmp_path) -> N
     path = tmp_path / "run.jsonl"
     with RunRecorder(path) as rec:
         rep, _ = _run([0.012, 0.0, 0.0], [0.0, 0.0, 0.0], recorder=rec, options=_LATE)
-    calib = [r for r in map(json.loads, path.read_text().splitlines()) if r["type"] == "end"][0][
-        "calibration"
-    ]
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    calib = next(r for r in records if r["type"] == "end")["calibration"]
     assert calib["checked"] and not calib["unchecked"]
     (cam,) = calib["cameras"]
     assert cam["corrected"] is False and cam["step"] >= 1  # measured while running
