@@ -472,9 +472,14 @@ class BaggingController:
             self.config = replace(self.config, judge=judge)
 
     def widen_margin(self, margin: float) -> None:
-        """Add ``margin`` (m, >= 0) to the success test's enclosure margin, now and for
-        the rest of the run: a camera offset measured while running and not corrected
+        """Add ``margin`` to the success test's enclosure margin, now and for the rest of
+        the run: a camera offset measured while running and not corrected
         (:mod:`soibag.loop.calibration`) may shift the tracked rim that far.
+
+        Parameters
+        ----------
+        margin : float
+            Added to ``judge.enclose_margin``, m (>= 0).
 
         Raises
         ------
