@@ -292,3 +292,21 @@ def test_correct_frame_moves_the_estimate_and_widens_the_margin() -> None:
     for bad in (-1e-3, float("nan")):
         with pytest.raises(ValueError, match="margin"):
             bc.widen_margin(bad)
+
+
+def test_determined_by_the_statistical_margin() -> None:
+    import dataclasses
+
+    from soibag.loop.calibration import CalibrationConfig, determined
+
+    rng = np.random.default_rng(4)
+    world = rng.normal(scale=0.1, size=(40, 3))
+    est = estimate_camera_correction(world, world + 1e-4 * rng.normal(size=(40, 3)), np.eye(4))
+    cfg = CalibrationConfig()
+    stat = cfg.margin_sigmas * est.translation_std + cfg.residual_radius * est.rotation_std
+    assert stat < cfg.max_uncertainty and determined(est, cfg)
+    # 3 sigma of 4 mm is 12 mm of margin: more than the 1 cm allowed
+    loose = dataclasses.replace(est, translation_std=0.004, rotation_std=0.0)
+    assert not determined(loose, cfg)
+    assert determined(loose, dataclasses.replace(cfg, max_uncertainty=0.013))
+    assert not determined(dataclasses.replace(est, rotation_std=float("nan")), cfg)

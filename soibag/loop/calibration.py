@@ -50,6 +50,7 @@ __all__ = [
     "HeldRimSighting",
     "calibrate_camera",
     "check_correction",
+    "determined",
     "held_tangents",
     "locate_held_rim",
 ]
@@ -102,6 +103,11 @@ class CalibrationConfig:
         counts in the margin, m.
     min_margin : float, optional
         The margin added at least once a correction is applied, m.
+    max_uncertainty : float, optional
+        While running, an estimate whose statistical margin (``margin_sigmas ·
+        translation_std + residual_radius · rotation_std``) exceeds this does not count
+        as a check of a camera the probe could not check (the held rim seen from a poor
+        angle): more sightings are awaited (:func:`determined`), m.
     occluder_height : float, optional
         Height above the held points of the middle of what hides them from the camera
         (the gripper's body), for the parallax of the gap's middle
@@ -129,6 +135,7 @@ class CalibrationConfig:
     margin_sigmas: float = config_field(3.0, "sigmas", "nonneg")
     residual_radius: float = config_field(0.12, "m", "nonneg")
     min_margin: float = config_field(0.0, "m", "nonneg")
+    max_uncertainty: float = config_field(0.01, "m", "positive")
     occluder_height: float = config_field(0.07, "m", "nonneg")
     max_gap: float = config_field(0.075, "m", "positive")
     min_gap: float = config_field(0.03, "m", "nonneg")
@@ -574,6 +581,26 @@ def calibrate_camera(
     logger.info("calibrate_camera: the pose is off by %.1f mm and %.2f deg (rms %.1f mm)",
                 1e3 * est.translation, math.degrees(est.rotation), 1e3 * est.rms)  # fmt: skip
     return est.T_world_camera, est
+
+
+def determined(est: PoseCorrection, config: CalibrationConfig) -> bool:
+    """Whether an estimate is precise enough to count as a check of the camera's pose.
+
+    Parameters
+    ----------
+    est : PoseCorrection
+        :meth:`CameraCalibrator.estimate`.
+    config : CalibrationConfig
+        Its ``max_uncertainty``, ``margin_sigmas`` and ``residual_radius``.
+
+    Returns
+    -------
+    bool
+        ``margin_sigmas · translation_std + residual_radius · rotation_std`` is at most
+        ``max_uncertainty`` (and finite).
+    """
+    stat = config.margin_sigmas * est.translation_std + config.residual_radius * est.rotation_std
+    return bool(math.isfinite(stat) and stat <= config.max_uncertainty)
 
 
 def check_correction(est: PoseCorrection, config: CalibrationConfig, *, name: str = "the camera"

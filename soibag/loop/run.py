@@ -28,7 +28,7 @@ from soibag.control import ShapeController
 from soibag.errors import ControlFault
 from soibag.geometry import ring_length
 from soibag.hardware.protocols import DepthCamera, DualArm
-from soibag.loop.calibration import CameraCalibrator, check_correction
+from soibag.loop.calibration import CameraCalibrator, check_correction, determined
 from soibag.loop.cameras import (
     CameraRig,
     SamePoseError,
@@ -261,8 +261,8 @@ def run_bagging(
             if cal.n_frames < cfg.calibration.min_frames or k % _RECHECK_PERIOD:
                 continue
             est = cal.estimate()
-            if est is None:
-                continue
+            if est is None or not determined(est, cfg.calibration):
+                continue  # more sightings may settle it
             pending.remove(i)
             name = rig.readers[i].name
             margin = check_correction(est, cfg.calibration, name=name)  # raises beyond
