@@ -28,6 +28,7 @@ __all__ = [
     "check_rotation",
     "check_unit_interval",
     "check_vector",
+    "check_weights",
     "warn_length_scale",
 ]
 
@@ -295,6 +296,43 @@ def as_rng(rng: object) -> np.random.Generator:
     if isinstance(rng, numbers.Integral):
         return np.random.default_rng(int(rng))
     raise TypeError(f"rng must be a numpy Generator, an int seed or None, got {type(rng).__name__}")
+
+
+def check_weights(
+    weights: ArrayLike | None, n: int, *, name: str = "weights", nonzero: bool = False
+) -> FloatArray | None:
+    """Point weights as a float64 array of shape ``(n,)``, or None when not given.
+
+    Parameters
+    ----------
+    weights : array_like of shape (n,), or None
+        Non-negative weights, one per point (for example voxel counts).
+    n : int
+        The number of points.
+    name : str, optional
+        The argument name used in the message.
+    nonzero : bool, optional
+        Also refuse weights that sum to zero.
+
+    Returns
+    -------
+    ndarray of shape (n,), or None
+        A float64 copy (None for None).
+
+    Raises
+    ------
+    ValueError
+        A wrong shape, NaN/inf, a negative weight, or (with ``nonzero``) all zero.
+    """
+    if weights is None:
+        return None
+    w = check_array(weights, name, shape=(n,))
+    if nonzero:
+        if np.any(w < 0.0) or not float(w.sum()) > 0.0:
+            raise ValueError(f"{name} must be non-negative and not all zero")
+    elif np.any(w < 0.0):
+        raise ValueError(f"{name} must be non-negative")
+    return w
 
 
 def warn_length_scale(

@@ -31,6 +31,7 @@ from soibag._validate import (
     check_finite_scalar,
     check_points,
     check_positive,
+    check_weights,
     warn_length_scale,
 )
 from soibag.hardware.protocols import RGBDFrame
@@ -462,10 +463,7 @@ def voxel_downsample(
     if check:
         p = check_points(points, "points", min_points=1)
         voxel = check_positive(voxel, "voxel")
-        if weights is not None:
-            wts = check_array(weights, "weights", shape=(p.shape[0],))
-            if np.any(wts < 0.0):
-                raise ValueError("weights must be non-negative")
+        wts = check_weights(weights, p.shape[0])
     else:
         p = np.asarray(points)
         wts = None if weights is None else np.asarray(weights)

@@ -37,11 +37,11 @@ from scipy.optimize import minimize_scalar
 
 from soibag._format import summary_repr
 from soibag._validate import (
-    check_array,
     check_points,
     check_positive,
     check_ring,
     check_unit_interval,
+    check_weights,
 )
 from soibag.frames import plane_frame
 from soibag.perception import voxel_downsample
@@ -345,11 +345,7 @@ def measure_perimeter(
     """
     t0 = time.perf_counter()
     x = check_points(cloud, "cloud", min_points=5)
-    wts = None
-    if weights is not None:
-        wts = check_array(weights, "weights", shape=(x.shape[0],))
-        if np.any(wts < 0.0) or not float(wts.sum()) > 0.0:
-            raise ValueError("weights must be non-negative and not all zero")
+    wts = check_weights(weights, x.shape[0], nonzero=True)
     if model not in ("saddle", "ellipse"):
         raise ValueError(f"model must be 'saddle' or 'ellipse', got {model!r}")
     min_visible = check_unit_interval(min_visible, "min_visible")

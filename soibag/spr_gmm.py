@@ -77,6 +77,7 @@ from soibag._validate import (
     check_positive,
     check_ring,
     check_unit_interval,
+    check_weights,
     warn_length_scale,
 )
 from soibag.frames import align_ring, plane_frame, resample_ring, rotvec_rows
@@ -717,13 +718,7 @@ def spr_register(
     y0 = check_ring(nodes, "nodes").copy()
     m = y0.shape[0]
     x = _check_cloud(cloud, m)
-    wts: FloatArray | None = None
-    if weights is not None:
-        wts = check_array(weights, "weights", shape=(x.shape[0],))
-        if np.any(wts < 0.0):
-            raise ValueError("weights must be non-negative")
-        if float(wts.sum()) <= 0.0:
-            raise ValueError("weights must not all be zero")
+    wts = check_weights(weights, x.shape[0], nonzero=True)
     prior_vis = _check_visibility(visibility, m)
     warn_length_scale(np.ptp(x, axis=0), "the extent of cloud")
     warn_length_scale(np.ptp(y0, axis=0), "the extent of nodes")
@@ -1098,11 +1093,7 @@ def visible_fraction(
     """
     r = check_ring(ring, "ring")
     x = check_array(cloud, "cloud", shape=(None, 3))
-    wts = None
-    if weights is not None:
-        wts = check_array(weights, "weights", shape=(x.shape[0],))
-        if np.any(wts < 0.0):
-            raise ValueError("weights must be non-negative")
+    wts = check_weights(weights, x.shape[0])
     radius = check_positive(radius, "radius")
     return _visible_fraction(r, x, wts, radius, check_positive(resolution, "resolution"))
 
@@ -1317,11 +1308,7 @@ def complete_ring(
     omega = check_positive(perimeter, "perimeter")
     warn_length_scale(omega, "perimeter")
     warn_length_scale(np.ptp(x, axis=0), "the extent of cloud")
-    wts: FloatArray | None = None
-    if weights is not None:
-        wts = check_array(weights, "weights", shape=(x.shape[0],))
-        if np.any(wts < 0.0) or not float(wts.sum()) > 0.0:
-            raise ValueError("weights must be non-negative and not all zero")
+    wts = check_weights(weights, x.shape[0], nonzero=True)
     if model not in ("auto", "ellipse", "saddle"):
         raise ValueError(f"model must be 'auto', 'ellipse' or 'saddle', got {model!r}")
     limits = (
@@ -1548,11 +1535,7 @@ class SPRTracker:
         """
         t0 = time.perf_counter()
         x = check_array(cloud, "cloud", shape=(None, 3))
-        wts = None
-        if weights is not None:
-            wts = check_array(weights, "weights", shape=(x.shape[0],))
-            if np.any(wts < 0.0):
-                raise ValueError("weights must be non-negative")
+        wts = check_weights(weights, x.shape[0])
         if x.shape[0] < self.n_nodes:
             return self._lost(
                 t0,

@@ -71,11 +71,11 @@ from scipy.special import ellipe, ellipk
 from soibag._format import summary_repr
 from soibag._validate import (
     BAG_LENGTH_RANGE,
-    check_array,
     check_int,
     check_points,
     check_positive,
     check_ring,
+    check_weights,
     warn_length_scale,
 )
 from soibag.frames import resample_ring, rotvec_rows
@@ -1624,12 +1624,8 @@ def fit_ellipse_arcs(
     tol = check_positive(tol, "tol")
     if model not in ("ellipse", "saddle", "auto"):
         raise ValueError(f"model must be 'ellipse', 'saddle' or 'auto', got {model!r}")
-    if weights is None:
-        wts = np.ones(pts.shape[0])
-    else:
-        wts = check_array(weights, "weights", shape=(pts.shape[0],))
-        if np.any(wts < 0.0) or not float(wts.sum()) > 0.0:
-            raise ValueError("weights must be non-negative and not all zero")
+    checked = check_weights(weights, pts.shape[0], nonzero=True)
+    wts = np.ones(pts.shape[0]) if checked is None else checked
     if init is not None and not isinstance(init, Ellipse3D):
         raise TypeError(f"init must be an Ellipse3D or None, got {type(init).__name__}")
     if not _LENGTH_LO <= omega <= _LENGTH_HI:

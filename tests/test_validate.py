@@ -11,7 +11,13 @@ import math
 import numpy as np
 import pytest
 
-from soibag._validate import check_array, check_finite_scalar, check_int, check_positive
+from soibag._validate import (
+    check_array,
+    check_finite_scalar,
+    check_int,
+    check_positive,
+    check_weights,
+)
 
 
 class _Real(float):
@@ -80,3 +86,19 @@ def test_array_fast_path_still_checks_shape_and_finiteness() -> None:
     with pytest.raises(ValueError, match="a contains NaN"):
         check_array(bad, "a", shape=(2, 3))
     assert check_array(bad, "a", shape=(2, 3), finite=False) is bad
+
+
+def test_check_weights() -> None:
+    assert check_weights(None, 3) is None
+    out = check_weights([1, 0, 2], 3)
+    assert out is not None and out.dtype == np.float64
+    np.testing.assert_array_equal(out, [1.0, 0.0, 2.0])
+    np.testing.assert_array_equal(check_weights(np.zeros(2), 2), [0.0, 0.0])  # zero sum allowed
+    with pytest.raises(ValueError, match="weights must be non-negative and not all zero"):
+        check_weights(np.zeros(2), 2, nonzero=True)
+    with pytest.raises(ValueError, match=r"^w must be non-negative$"):
+        check_weights([1.0, -1e-9], 2, name="w")
+    with pytest.raises(ValueError, match="weights"):
+        check_weights([1.0, 2.0], 3)
+    with pytest.raises(ValueError, match="weights"):
+        check_weights([1.0, np.nan], 2)
