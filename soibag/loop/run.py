@@ -26,6 +26,7 @@ from soibag._validate import check_int
 from soibag.broyden import probe_jacobian
 from soibag.control import ShapeController
 from soibag.errors import ControlFault
+from soibag.frames import PoseCorrection
 from soibag.geometry import ring_length
 from soibag.hardware.protocols import DepthCamera, DualArm
 from soibag.loop.calibration import CameraCalibrator, check_correction, determined
@@ -215,6 +216,17 @@ def run_bagging(
                 cal.add(c, r_now, f.T_world_camera)
         return bc.observe(rig.fuse(clouds))
 
+    def record_check(i: int, est: PoseCorrection, **extra: Any) -> None:
+        """Camera ``i``'s measured pose error in the end record's ``calibration``
+        (``checked``: every camera is)."""
+        calibration.setdefault("cameras", []).append({
+            "camera": i, "translation": est.translation, "rotation": est.rotation,
+            "rms": est.rms, "translation_std": est.translation_std,
+            "rotation_std": est.rotation_std, "n_points": est.n_points,
+            "correction": est.correction, **extra,
+        })  # fmt: skip
+        calibration["checked"] = not calibration.get("unchecked")
+
     def check_cameras(J: FloatArray) -> FloatArray:
         """Estimate each camera's pose error from the probe; correct it or stop."""
         collecting[0] = False
@@ -228,12 +240,7 @@ def run_bagging(
                 calibration.setdefault("unchecked", []).append(i)
                 pending.append(i)
                 continue
-            calibration.setdefault("cameras", []).append({
-                "camera": i, "translation": est.translation, "rotation": est.rotation,
-                "rms": est.rms, "translation_std": est.translation_std,
-                "rotation_std": est.rotation_std, "n_points": est.n_points,
-                "correction": est.correction,
-            })  # fmt: skip
+            record_check(i, est)
             margin = check_correction(est, cfg.calibration, name=name)
             logger.info("%s: pose off by %.1f mm and %.2f deg; corrected (margin +%.1f mm)",
                         name, 1e3 * est.translation, np.degrees(est.rotation),
@@ -245,7 +252,10 @@ def run_bagging(
                 bc.correct_frame(C)
                 J = np.einsum("ij,njk->nik", C[:3, :3], J.reshape(task.n_x, 3, 12)).reshape(
                     3 * task.n_x, 12)
-        calibration["checked"] = bool(calibration.get("cameras"))
+        # every camera checked (one the probe could not check may be, while running)
+        calibration["checked"] = bool(calibration.get("cameras")) and not calibration.get(
+            "unchecked"
+        )
         calibration["margin"] = extra
         bc.correct_frame(np.eye(4), margin=extra)
         return J
@@ -267,14 +277,8 @@ def run_bagging(
             name = rig.readers[i].name
             margin = check_correction(est, cfg.calibration, name=name)  # raises beyond
             extra = margin + est.translation + cfg.calibration.residual_radius * est.rotation
-            calibration.setdefault("cameras", []).append({
-                "camera": i, "translation": est.translation, "rotation": est.rotation,
-                "rms": est.rms, "translation_std": est.translation_std,
-                "rotation_std": est.rotation_std, "n_points": est.n_points,
-                "correction": est.correction, "step": k, "corrected": False,
-            })  # fmt: skip
             calibration["unchecked"] = [j for j in calibration["unchecked"] if j != i]
-            calibration["checked"] = not calibration["unchecked"]
+            record_check(i, est, step=k, corrected=False)
             calibration["margin"] = float(calibration.get("margin", 0.0)) + extra
             bc.widen_margin(extra)
             logger.info("%s: pose off by %.1f mm and %.2f deg, measured at step %d; not "
