@@ -467,9 +467,7 @@ class BaggingController:
                                       perimeter=self.task.perimeter,
                                       initial=nodes @ C[:3, :3].T + C[:3, 3])  # fmt: skip
         if margin > 0.0:
-            judge = self.config.judge
-            judge = replace(judge, enclose_margin=judge.enclose_margin + margin)
-            self.config = replace(self.config, judge=judge)
+            self.widen_margin(margin)
 
     def widen_margin(self, margin: float) -> None:
         """Add ``margin`` to the success test's enclosure margin, now and for the rest of

@@ -257,7 +257,7 @@ def run_bagging(
             "unchecked"
         )
         calibration["margin"] = extra
-        bc.correct_frame(np.eye(4), margin=extra)
+        bc.widen_margin(extra)
         return J
 
     def check_running(frames: Sequence[Any], clouds: Sequence[FloatArray], k: int) -> None:
