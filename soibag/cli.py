@@ -8,6 +8,7 @@
 ``soibag bench population``  the closed loop over many hard starts (ground-truth success)
 ``soibag bench robustness``  the closed loop on generated objects under injected faults
 ``soibag bench obstacles``   the closed loop in the obstacle scenes
+``soibag bench planners``    planners' success against a time budget (Planner Arena)
 ``soibag --version``      the installed version
 """
 
@@ -531,6 +532,61 @@ def _obstacles(args: argparse.Namespace) -> int:
     return 0
 
 
+def _planners(args: argparse.Namespace) -> int:
+    import concurrent.futures
+    from pathlib import Path
+
+    from soibag.benchmarks.planner_curves import PlannerRun, check_budgets, run_planner_curves
+
+    name = "soibag bench planners"
+    for flag, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1)):
+        if value < low:
+            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
+            return 2
+    try:
+        budgets = check_budgets([b for b in args.budgets.split(",") if b.strip()])
+    except ValueError as exc:
+        print(f"{name}: --budgets: {exc}", file=sys.stderr)
+        return 2
+    scenes = None if args.scenes is None else [s.strip() for s in args.scenes.split(",")]
+    out = None if args.out is None else Path(args.out)
+    plot = None if args.plot is None else Path(args.plot)
+    for flag, path in (("--out", out), ("--plot", plot)):
+        if path is not None and not path.parent.is_dir():
+            print(f"{name}: {flag} {path}: no such directory", file=sys.stderr)
+            return 2
+    if plot is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            print(f"{name}: --plot needs matplotlib: pip install -e \".[plot]\"", file=sys.stderr)
+            return 2
+    done = [0]
+
+    def progress(run: PlannerRun) -> None:
+        done[0] += 1
+        what = f"solved in {run.time_s:.3f} s" if run.success else f"FAILED ({run.message})"
+        print(f"[{done[0]}] {run.scene} {run.planner} seed {run.seed}: {what}",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    kwargs: dict[str, Any] = {"seeds": args.seeds, "scenes": scenes, "on_result": progress}
+    if args.workers == 1:
+        result = run_planner_curves(budgets, **kwargs)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            result = run_planner_curves(budgets, executor=pool, **kwargs)
+    print(result.to_markdown(), end="")
+    if out is not None:
+        out.write_text(result.to_json())
+        print(f"wrote {out}")
+    if plot is not None:
+        from soibag.plot import plot_planner_curves
+
+        plot_planner_curves(result).savefig(plot, dpi=110)
+        print(f"wrote {plot}")
+    return 0
+
+
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
         "robustness",
@@ -693,6 +749,22 @@ def _parser() -> argparse.ArgumentParser:
     obs.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
     obs.add_argument("--out", default=None, help="write every run as JSON")
     obs.set_defaults(func=_obstacles)
+    pl = bench_sub.add_parser(
+        "planners",
+        parents=[verbose],
+        help="planners' success against a time budget (Planner Arena curves)",
+    )
+    pl.add_argument("--budgets", default="0.01,0.03,0.1,0.3,1,3",
+                    help="comma-separated budgets, seconds (default 0.01,0.03,0.1,0.3,1,3)")
+    pl.add_argument("--seeds", type=int, default=10,
+                    help="starts per scene and planner (default 10)")
+    pl.add_argument("--scenes", default=None,
+                    help="comma-separated planning scenes (default: all seven)")
+    pl.add_argument("--workers", type=int, default=1,
+                    help="worker processes (default 1; plans are timed: one per free core)")
+    pl.add_argument("--out", default=None, help="write every run as JSON")
+    pl.add_argument("--plot", default=None, help="write the curves' figure (PNG, needs matplotlib)")
+    pl.set_defaults(func=_planners)
     return parser
 
 

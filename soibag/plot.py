@@ -35,6 +35,7 @@ from soibag.objects import BaggableObject
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from soibag.benchmarks.planner_curves import PlannerCurves
     from soibag.benchmarks.table2 import Table2
     from soibag.loop import BaggingReport
 
@@ -44,6 +45,7 @@ __all__ = [
     "plot_bagging_sois",
     "plot_estimate",
     "plot_plan",
+    "plot_planner_curves",
     "plot_scene",
     "plot_table2",
     "plot_tracking_frame",
@@ -877,4 +879,59 @@ def plot_table2(table: Table2) -> Figure:
             ax.legend(
                 loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=4, frameon=False, fontsize=8
             )
+    return fig
+
+
+def plot_planner_curves(curves: PlannerCurves) -> Figure:
+    """Planners' success against the time budget (OMPL's Planner Arena curve).
+
+    One panel per scene group (the paper's scenes, the hard scenes): for each planner the
+    share of its runs solved within each budget, as a step curve on a logarithmic budget
+    axis, with the Wilson 95 % interval of each point as a band.
+
+    Parameters
+    ----------
+    curves : PlannerCurves
+        A result of :func:`soibag.benchmarks.planner_curves.run_planner_curves`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from soibag.benchmarks.planner_curves import PlannerCurves, solved_within
+    from soibag.benchmarks.table2 import wilson_interval
+
+    if not isinstance(curves, PlannerCurves):
+        raise TypeError(f"curves must be a PlannerCurves, got {type(curves).__name__}")
+    labels = {"cbirrt": "CBiRRT (ours)", "ffg_rrt": "FFG-RRT", "ts_rrt": "TS-RRT"}
+    colours = {"cbirrt": "#0072b2", "ffg_rrt": "#8c8c8c", "ts_rrt": "#e69f00"}
+    groups = [g for g in ("paper", "hard") if any(curves.group(r.scene) == g for r in curves.runs)]
+    fig = _figure(len(groups), (5.2 * len(groups), 4.0))
+    budgets = np.asarray(curves.budgets)
+    for col, group in enumerate(groups):
+        ax = fig.add_subplot(1, len(groups), col + 1)
+        scenes = list(dict.fromkeys(r.scene for r in curves.runs if curves.group(r.scene) == group))
+        n = 0
+        for planner in curves.planners():
+            runs = curves.select(planner, group)
+            if not runs:
+                continue
+            n = len(runs)
+            counts = [sum(solved_within(r, b) for r in runs) for b in curves.budgets]
+            rate = np.array(counts) / n
+            band = np.array([wilson_interval(k, n) for k in counts])
+            colour = colours.get(planner)
+            ax.step(budgets, rate, where="post", color=colour, lw=1.8,
+                    label=labels.get(planner, planner))  # fmt: skip
+            ax.fill_between(budgets, band[:, 0], band[:, 1], step="post", color=colour,
+                            alpha=0.15, lw=0)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_ylim(0.0, 1.05)
+        ax.set_xlabel("time budget (s)")
+        ax.set_ylabel("share of runs solved (Wilson 95 % band)")
+        title = "the paper's scenes" if group == "paper" else "the hard scenes"
+        ax.set_title(f"{title}: {len(scenes)} scene{'s' if len(scenes) != 1 else ''}, "
+                     f"{n} runs per planner", fontsize=10)  # fmt: skip
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
     return fig
