@@ -9,6 +9,7 @@
 ``soibag bench robustness``  the closed loop on generated objects under injected faults
 ``soibag bench obstacles``   the closed loop in the obstacle scenes
 ``soibag bench planners``    planners' success against a time budget (Planner Arena)
+``soibag bench ablation``    what the planner, the controller and the supervisor contribute
 ``soibag --version``      the installed version
 """
 
@@ -587,6 +588,61 @@ def _planners(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablation(args: argparse.Namespace) -> int:
+    import concurrent.futures
+    from pathlib import Path
+
+    from soibag.benchmarks.ablation import VARIANTS, run_ablation
+    from soibag.benchmarks.obstacles import OBSTACLE_SCENES
+
+    name = "soibag bench ablation"
+    for flag, value, low in (("--starts", args.starts, 0), ("--scene-starts", args.scene_starts, 0),
+                             ("--workers", args.workers, 1)):  # fmt: skip
+        if value < low:
+            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
+            return 2
+    if args.starts == 0 and args.scene_starts == 0:
+        print(f"{name}: --starts and --scene-starts are both 0: nothing to run", file=sys.stderr)
+        return 2
+    known = [v.name for v in VARIANTS]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in known]
+    if not variants or unknown:
+        print(f"{name}: --variants: unknown variant(s) {', '.join(unknown) or '(none given)'}; "
+              f"known: {', '.join(known)}", file=sys.stderr)  # fmt: skip
+        return 2
+    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
+    bad = [s for s in scenes if s not in OBSTACLE_SCENES]
+    if bad:
+        print(f"{name}: --scenes: unknown scene(s) {', '.join(bad)}; "
+              f"known: {', '.join(OBSTACLE_SCENES)}", file=sys.stderr)  # fmt: skip
+        return 2
+    out = None if args.out is None else Path(args.out)
+    if out is not None and not out.parent.is_dir():
+        print(f"{name}: --out {out}: no such directory", file=sys.stderr)
+        return 2
+    per = args.starts + args.scene_starts * len(scenes)
+    total, done = per * len(variants), [0]
+
+    def progress(variant: str, trial: Any) -> None:
+        done[0] += 1
+        what = "bagged" if trial.success else f"FAILED ({trial.outcome})"
+        print(f"[{done[0]}/{total}] {variant}: {what}, {trial.steps} steps",
+              file=sys.stderr, flush=True)  # fmt: skip
+
+    kwargs: dict[str, Any] = {"variants": variants, "scenes": scenes, "on_result": progress}
+    if args.workers == 1:
+        result = run_ablation(args.starts, args.scene_starts, **kwargs)
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            result = run_ablation(args.starts, args.scene_starts, executor=pool, **kwargs)
+    print(result.to_markdown(), end="")
+    if out is not None:
+        out.write_text(result.to_json())
+        print(f"wrote {out}")
+    return 0
+
+
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
         "robustness",
@@ -765,6 +821,22 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default=None, help="write every run as JSON")
     pl.add_argument("--plot", default=None, help="write the curves' figure (PNG, needs matplotlib)")
     pl.set_defaults(func=_planners)
+    ab = bench_sub.add_parser(
+        "ablation",
+        parents=[verbose],
+        help="what the planner, the controller and the supervisor each contribute",
+    )
+    ab.add_argument("--starts", type=int, default=16,
+                    help="hard starts of the population per variant (default 16)")
+    ab.add_argument("--scene-starts", type=int, default=4,
+                    help="starts per obstacle scene per variant (default 4)")
+    ab.add_argument("--variants", default="ours,mpc_static,ibvs,ssvs,ibvs_path,ssvs_path",
+                    help="comma-separated variants (default all six)")
+    ab.add_argument("--scenes", default="narrow_passage,cluttered_shelf",
+                    help="comma-separated obstacle scenes (default narrow_passage,cluttered_shelf)")
+    ab.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    ab.add_argument("--out", default=None, help="write every run as JSON")
+    ab.set_defaults(func=_ablation)
     return parser
 
 

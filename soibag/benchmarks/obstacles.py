@@ -38,7 +38,7 @@ import concurrent.futures
 import json
 import math
 import statistics
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -305,7 +305,14 @@ class ObstacleTrial:
         return self.said_bagged and not self.success
 
 
-def run_obstacle_trial(name: str, start: int, seed: int = 0) -> ObstacleTrial:
+def run_obstacle_trial(
+    name: str,
+    start: int,
+    seed: int = 0,
+    *,
+    controller: str = "mpc",
+    loop_options: Mapping[str, Any] | None = None,
+) -> ObstacleTrial:
     """Run the closed loop once in a scene from :func:`obstacle_start`.
 
     Parameters
@@ -316,6 +323,11 @@ def run_obstacle_trial(name: str, start: int, seed: int = 0) -> ObstacleTrial:
         The start's index (its seed is drawn from ``(seed, start)``).
     seed : int, optional
         The run's seed.
+    controller : str, optional
+        A registered controller name (``"mpc"``, ``"ibvs"``, ``"ssvs"``).
+    loop_options : mapping, optional
+        Loop settings by dotted name (:meth:`~soibag.loop.LoopConfig.with_options`),
+        applied over the grippers' geometry the loop is told: ``{"supervisor": "servo"}``.
 
     Returns
     -------
@@ -326,13 +338,17 @@ def run_obstacle_trial(name: str, start: int, seed: int = 0) -> ObstacleTrial:
     sim = BagRimSim(**kw)
     task = BaggingTask(kw["obj"], _PERIMETER, gamma=_GAMMA, scene=kw["scene"])
     config = LoopConfig(guards=GuardConfig(held_points=sim.held_offsets()))
-    rep = run_bagging(sim, obstacle_cameras(sim, name, s), task, config=config, rng=s)
+    if loop_options:
+        config = config.with_options(dict(loop_options))
+    rep = run_bagging(sim, obstacle_cameras(sim, name, s), task, controller=controller,
+                      config=config, rng=s)  # fmt: skip
     return ObstacleTrial(name, start, ground_truth_verdict(sim, kw["obj"], _GAMMA),
                          rep.success, str(rep.outcome.value), rep.steps, rep.reason)  # fmt: skip
 
 
-def _trial(args: tuple[str, int, int]) -> ObstacleTrial:
-    return run_obstacle_trial(*args)
+def _trial(args: tuple[str, int, int, str, Mapping[str, Any] | None]) -> ObstacleTrial:
+    name, start, seed, controller, loop_options = args
+    return run_obstacle_trial(name, start, seed, controller=controller, loop_options=loop_options)
 
 
 @dataclass(frozen=True, repr=False)
@@ -345,17 +361,23 @@ class ObstacleBenchmark:
         Scene by scene, start by start.
     seed : int
         The run's seed.
+    controller : str
+        The controller's registry name.
+    loop_options : tuple of (str, object)
+        The loop options by dotted name, as given (none: the defaults).
     """
 
     trials: tuple[ObstacleTrial, ...]
     seed: int
+    controller: str = "mpc"
+    loop_options: tuple[tuple[str, Any], ...] = ()
 
     __repr__ = summary_repr
 
     def to_markdown(self) -> str:
         """A table per scene: bagged, Wilson 95 % interval, false successes, outcomes."""
         lines = [
-            "closed loop among obstacles (MPC following the plan; two cameras: top-down "
+            f"closed loop among obstacles ({self._setup()}; two cameras: top-down "
             "and side, in the shelf above and below its front rail; "
             f"seed {self.seed}); success by the simulator's ground truth, Wilson "
             "95 % interval; false: the loop said bagged, the ground truth not",
@@ -380,10 +402,17 @@ class ObstacleBenchmark:
                 lines.append(f"{t.scene} start {t.start}: {t.outcome}: {t.reason}")
         return "\n".join(lines) + "\n"
 
+    def _setup(self) -> str:
+        if self.controller == "mpc" and not self.loop_options:
+            return "MPC following the plan"
+        opts = ", ".join(f"{k}={v!r}" for k, v in self.loop_options)
+        return f"controller {self.controller}" + (f", loop options {opts}" if opts else "")
+
     def to_json(self) -> str:
-        """Every trial and the seed, as JSON."""
-        return json.dumps({"seed": self.seed, "trials": [asdict(t) for t in self.trials]},
-                          indent=1)  # fmt: skip
+        """Every trial, the seed, the controller and the loop options, as JSON."""
+        return json.dumps({"seed": self.seed, "controller": self.controller,
+                           "loop_options": dict(self.loop_options),
+                           "trials": [asdict(t) for t in self.trials]}, indent=1)  # fmt: skip
 
 
 def run_obstacles(
@@ -391,6 +420,8 @@ def run_obstacles(
     starts: int = 8,
     *,
     seed: int = 0,
+    controller: str = "mpc",
+    loop_options: Mapping[str, Any] | None = None,
     executor: concurrent.futures.Executor | None = None,
     on_result: Callable[[ObstacleTrial], None] | None = None,
 ) -> ObstacleBenchmark:
@@ -404,6 +435,11 @@ def run_obstacles(
         Starts per scene, at least 1.
     seed : int, optional
         The run's seed.
+    controller : str, optional
+        A registered controller name (default the MPC).
+    loop_options : mapping, optional
+        Loop settings by dotted name, as :func:`run_obstacle_trial`'s (checked before any
+        trial runs).
     executor : concurrent.futures.Executor, optional
         Runs the trials (a process pool, say); default: one after another here.
     on_result : callable, optional
@@ -425,7 +461,11 @@ def run_obstacles(
         obstacle_scene(name)  # refuses an unknown name before any run
     starts = check_int(starts, "starts", minimum=1)
     seed = check_int(seed, "seed", minimum=0)
-    jobs = [(name, k, seed) for name in names for k in range(starts)]
+    if not isinstance(controller, str):
+        raise TypeError(f"controller must be a name, got {type(controller).__name__}")
+    opts = dict(loop_options or {})
+    LoopConfig().with_options(opts)  # an unknown or bad option is refused before any run
+    jobs = [(name, k, seed, controller, opts or None) for name in names for k in range(starts)]
     trials: list[ObstacleTrial] = []
     if executor is None:
         for job in jobs:
@@ -438,4 +478,4 @@ def run_obstacles(
             if on_result is not None:
                 on_result(fut.result())
         trials = [f.result() for f in futures]
-    return ObstacleBenchmark(tuple(trials), seed)
+    return ObstacleBenchmark(tuple(trials), seed, controller, tuple(sorted(opts.items())))
