@@ -30,6 +30,7 @@ KERNELS: Mapping[str, str] = MappingProxyType(
         "cr5": "soibag.benchmarks.cr5",
         "cycle": "soibag.benchmarks.cycle",
         "closed_loop": "soibag.benchmarks.closed_loop",
+        "record": "soibag.benchmarks.record",
     }
 )
 

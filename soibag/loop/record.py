@@ -1,4 +1,4 @@
-"""A run's record and report: :class:`RunRecorder` (JSON lines) and :class:`BaggingReport`.
+"""A run's record and report: :class:`RunRecorder` (JSON lines or MCAP) and :class:`BaggingReport`.
 
 A live run and a replay build the report with the same code from the same records, so a
 replayed report equals the live one field by field.
@@ -10,6 +10,7 @@ import dataclasses
 import json
 import logging
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +18,14 @@ from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
+from soibag._validate import check_points
+from soibag.errors import SoibagWarning
 from soibag.frames import align_ring
 from soibag.loop.judge import BaggingVerdict, Outcome, UnseenEvidence, judge_bagging
+from soibag.loop.mcap_log import McapRunLog, is_mcap, read_mcap_records, require_mcap
 from soibag.loop.phases import Phase
 from soibag.objects import BaggableObject
 from soibag.planning import SOIPlan
@@ -297,41 +301,100 @@ def build_report(
     )
 
 
-class RunRecorder:
-    """Appends every step of a run to a JSON-lines file as it happens.
+def _report(records: Sequence[Mapping[str, Any]], path: str | Path) -> BaggingReport:
+    """The report of a run's records (``path`` names the file in error messages)."""
+    header = next((r for r in records if r.get("type") == "start"), None)
+    if header is None:
+        raise ValueError(f"{path}: no 'start' record: not a RunRecorder file")
+    phases, outcomes = {p.value for p in Phase}, {o.value for o in Outcome}
+    for r in records:
+        if r.get("type") == "step" and r.get("phase") not in phases:
+            raise ValueError(f"{path}:{r['line']}: unknown phase {r.get('phase')!r}")
+        if r.get("type") == "end" and r.get("outcome", "fault") not in outcomes:
+            raise ValueError(f"{path}:{r['line']}: unknown outcome {r.get('outcome')!r}")
+    plans = [r for r in records if r.get("type") == "plan"]
+    steps = [r for r in records if r.get("type") == "step"]
+    end = next((r for r in records if r.get("type") == "end"), None)
+    final = next((r for r in records if r.get("type") == "final"), None)
+    plan = plan_from_dict(plans[-1]["plan"]) if plans else None
+    return build_report(header, plan, steps, final, end)
 
-    Each line is one JSON object with a ``"type"``: ``"start"`` (the task, the controller,
-    the loop's tolerances, ``x*``), ``"plan"`` (every field of the :class:`SOIPlan`, after
-    each (re-)plan), ``"step"`` (time, phase, poses, command, estimate, errors, stage
-    timings), ``"final"`` (the rim the run was judged on) and ``"end"`` (the outcome, the
-    fault if any, the set-up times).  The file is flushed after every line, so a crash
-    loses nothing already recorded; :meth:`replay` rebuilds the :class:`BaggingReport`.
+
+def _verdict_json(report: BaggingReport) -> str:
+    """The ``/soibag/verdict`` message of an MCAP log: the report's outcome as JSON."""
+    verdict = None if report.verdict is None else dataclasses.asdict(report.verdict)
+    return json.dumps(jsonable({
+        "success": report.success, "outcome": report.outcome.value, "reason": report.reason,
+        "steps": report.steps, "final_error": report.final_error, "verdict": verdict,
+    }))  # fmt: skip
+
+
+class RunRecorder:
+    """Writes every record of a run to a file as it happens: JSON lines, or MCAP.
+
+    A record is a JSON object with a ``"type"``: ``"start"`` (the task, the controller,
+    the loop's tolerances, ``x†`` and ``x*``), ``"plan"`` (every field of the
+    :class:`SOIPlan`, after each (re-)plan), ``"step"`` (time, phase, poses, command,
+    estimate, errors, stage timings), ``"final"`` (the rim the run was judged on) and
+    ``"end"`` (the outcome, the fault if any, the set-up times); :meth:`replay` rebuilds
+    the :class:`BaggingReport` from them.
+
+    * A path ending in ``.mcap``: an MCAP file with ROS 2 messages that Foxglove and
+      ``ros2 bag`` open as they are (:mod:`soibag.loop.mcap_log`: the rim cloud as
+      ``sensor_msgs/msg/PointCloud2``, the tracked keypoints, ``x†``, ``x*``, the plan and
+      the object's bottom outline as ``geometry_msgs/msg/PoseArray``, each arm's pose and
+      command, the phase and the verdict), with every record's JSON on
+      ``/soibag/record``.  It needs the ``mcap`` extra.  Each record is one chunk,
+      flushed before :meth:`write` returns, so a file never closed (a crash, a kill)
+      reads back every record written before the cut.
+    * Any other path: JSON lines, one record per line, flushed after each, so a crash
+      loses nothing already recorded.
 
     Parameters
     ----------
     path : str or Path
         The file to write (truncated when opened).
 
+    Raises
+    ------
+    ImportError
+        A ``.mcap`` path without the ``mcap`` extra installed (checked here, before a
+        run starts).
+
     Notes
     -----
-    Use as a context manager, or call :meth:`close`; ``run_bagging`` opens it if it is
-    not open yet.
+    Use as a context manager, or call :meth:`close` (an MCAP file gets its index and
+    footer then); ``run_bagging`` opens it if it is not open yet.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        #: ``"mcap"`` for a ``.mcap`` path, else ``"jsonl"``.
+        self.format = "mcap" if self.path.suffix.lower() == ".mcap" else "jsonl"
+        if self.format == "mcap":
+            require_mcap()
         self._fh: IO[str] | None = None
+        self._log: McapRunLog | None = None
+        self._kept: list[dict[str, Any]] = []  # an MCAP log's records, for its verdict
 
     def open(self) -> None:
         """Open (truncate) the file; a no-op when already open."""
-        if self._fh is None:
+        if self._fh is not None or self._log is not None:
+            return
+        if self.format == "mcap":
+            self._log = McapRunLog(self.path)
+            self._kept = []
+        else:
             self._fh = self.path.open("w", encoding="utf-8")
 
     def close(self) -> None:
-        """Close the file."""
+        """Close the file (an MCAP file is finished: its summary and footer written)."""
         if self._fh is not None:
             self._fh.close()
             self._fh = None
+        if self._log is not None:
+            self._log.close()
+            self._log = None
 
     def __enter__(self) -> RunRecorder:
         self.open()
@@ -345,24 +408,50 @@ class RunRecorder:
     ) -> None:
         self.close()
 
-    def write(self, record: Mapping[str, Any]) -> None:
+    def write(self, record: Mapping[str, Any], *, cloud: ArrayLike | None = None) -> None:
         """Append one record (a mapping with a ``"type"``) and flush.
 
         Parameters
         ----------
         record : mapping
-            JSON-serialisable after numpy arrays are turned into lists.
+            JSON-serialisable after numpy arrays are turned into lists, with a ``"type"``
+            (str).
+        cloud : array_like, shape (N, 3), optional
+            The rim cloud the record's estimate was tracked from, world frame, m: an MCAP
+            log writes it on ``/soibag/rim_cloud``; JSON lines leave it out.
+
+        Raises
+        ------
+        TypeError
+            ``record`` is not a mapping with a str ``"type"``.
+        ValueError
+            ``cloud`` is not finite ``(N, 3)``.
         """
+        if not isinstance(record, Mapping) or not isinstance(record.get("type"), str):
+            raise TypeError(f"record must be a mapping with a str 'type', got {record!r:.80}")
+        pts = None if cloud is None else check_points(cloud, "cloud", min_points=0)
         self.open()
+        data = jsonable(record)
+        text = json.dumps(data)
+        if self._log is not None:
+            self._kept.append({**data, "line": len(self._kept) + 1})
+            verdict = None
+            if data["type"] == "end" and any(r["type"] == "start" for r in self._kept):
+                verdict = _verdict_json(_report(self._kept, self.path))
+            self._log.write(data, text, cloud=pts, verdict=verdict)
+            return
         fh = self._fh
         if fh is None:  # pragma: no cover - open() sets it
             raise RuntimeError("the recorder is not open")
-        fh.write(json.dumps(jsonable(record)) + "\n")
+        fh.write(text + "\n")
         fh.flush()
 
     @staticmethod
     def load(path: str | Path) -> list[dict[str, Any]]:
-        """Read a recorded run's records (a truncated last line is ignored).
+        """Read a recorded run's records, JSON lines or MCAP (told apart by the content).
+
+        Whatever a crash cut short is left out with a :class:`~soibag.errors.SoibagWarning`
+        saying so: a truncated last line, an MCAP file's incomplete last chunk.
 
         Parameters
         ----------
@@ -372,20 +461,49 @@ class RunRecorder:
         Returns
         -------
         list of dict
-            Each with its 1-based line number under ``"line"``.
+            Each with its 1-based line number (JSON lines) or record number (MCAP)
+            under ``"line"``.
+
+        Raises
+        ------
+        ValueError
+            The file is neither (a ``.mcap`` path without MCAP's magic bytes, or not
+            UTF-8 text), or an MCAP file without the soibag records.
+        ImportError
+            An MCAP file without the ``mcap`` extra installed.
         """
+        path = Path(path)
         out: list[dict[str, Any]] = []
-        with Path(path).open(encoding="utf-8") as fh:
-            for n, line in enumerate(fh, start=1):
+        if is_mcap(path):
+            got = read_mcap_records(path)
+            for n, text in enumerate(got.texts, start=1):
                 try:
-                    out.append({**json.loads(line), "line": n})
+                    out.append({**json.loads(text), "line": n})
                 except json.JSONDecodeError:
-                    logger.warning("RunRecorder.load: skipping unreadable line %d", n)
+                    _warn(f"{path}: skipping unreadable record {n}")
+            if not got.complete:
+                _warn(f"{path}: the MCAP file is cut short ({got.problem}): its recorder was "
+                      f"not closed (a crash or a kill?); read the {len(got.texts)} records "
+                      "before the cut")  # fmt: skip
+            return out
+        if path.suffix.lower() == ".mcap" and path.stat().st_size > 0:
+            raise ValueError(f"{path}: not an MCAP file (it does not start with MCAP's magic "
+                             "bytes)")  # fmt: skip
+        try:
+            with path.open(encoding="utf-8") as fh:
+                for n, line in enumerate(fh, start=1):
+                    try:
+                        out.append({**json.loads(line), "line": n})
+                    except json.JSONDecodeError:
+                        _warn(f"{path}: skipping unreadable line {n}")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}: not a RunRecorder file (neither MCAP nor UTF-8 JSON "
+                             f"lines: {exc.reason} at byte {exc.start})") from exc  # fmt: skip
         return out
 
     @staticmethod
     def replay(path: str | Path) -> BaggingReport:
-        """Rebuild the :class:`BaggingReport` of a recorded run.
+        """Rebuild the :class:`BaggingReport` of a recorded run (JSON lines or MCAP).
 
         Parameters
         ----------
@@ -402,21 +520,12 @@ class RunRecorder:
         ------
         ValueError
             The file has no ``"start"`` record, or a step names an unknown phase or the
-            end an unknown outcome (the message gives the line).
+            end an unknown outcome (the message gives the line or record number); or
+            :meth:`load` refuses it.
         """
-        records = RunRecorder.load(path)
-        header = next((r for r in records if r.get("type") == "start"), None)
-        if header is None:
-            raise ValueError(f"{path}: no 'start' record: not a RunRecorder file")
-        phases, outcomes = {p.value for p in Phase}, {o.value for o in Outcome}
-        for r in records:
-            if r.get("type") == "step" and r.get("phase") not in phases:
-                raise ValueError(f"{path}:{r['line']}: unknown phase {r.get('phase')!r}")
-            if r.get("type") == "end" and r.get("outcome", "fault") not in outcomes:
-                raise ValueError(f"{path}:{r['line']}: unknown outcome {r.get('outcome')!r}")
-        plans = [r for r in records if r.get("type") == "plan"]
-        steps = [r for r in records if r.get("type") == "step"]
-        end = next((r for r in records if r.get("type") == "end"), None)
-        final = next((r for r in records if r.get("type") == "final"), None)
-        plan = plan_from_dict(plans[-1]["plan"]) if plans else None
-        return build_report(header, plan, steps, final, end)
+        return _report(RunRecorder.load(path), path)
+
+
+def _warn(message: str) -> None:
+    """A record cut short or unreadable: a warning a user sees."""
+    warnings.warn(message, SoibagWarning, stacklevel=3)

@@ -193,9 +193,9 @@ def run_bagging(
     setup: dict[str, float] = {}
     fault: ControlFault | None = None
 
-    def emit(record: dict[str, Any]) -> None:
+    def emit(record: dict[str, Any], cloud: FloatArray | None = None) -> None:
         if recorder is not None:
-            recorder.write(record)
+            recorder.write(record, cloud=cloud)
 
     held = cfg.guards.held_points
     calibrators: list[CameraCalibrator] = []
@@ -318,7 +318,8 @@ def run_bagging(
                       x0_length=m0["length"], camera_poses=rig.poses,
                       perimeter=bc.perimeter, perimeter_source=bc.perimeter_source,
                       perimeter_events=[e.to_dict() for e in bc.perimeter_events])  # fmt: skip
-        header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
+        soi = bc.bagging_soi()  # no probing motion for an infeasible task
+        header.update(x_dagger=soi.x_dagger, x_star=soi.x_star)
         emit(header)
         t0 = time.perf_counter()
         jc = cfg.jacobian
@@ -372,7 +373,7 @@ def run_bagging(
                 # judged on this fresh frame; its command is not sent
                 final = _round_trip({"type": "final", "estimate": x, **measures(x),
                                      "unseen": unseen(x)})  # fmt: skip
-                emit(final)
+                emit(final, cloud)
                 break
             ta = time.perf_counter()
             arm.step(u)
@@ -386,7 +387,7 @@ def run_bagging(
                             "arm": te - ta},
             })  # fmt: skip
             steps.append(rec)
-            emit(rec)
+            emit(rec, cloud)
             if on_step is not None:
                 on_step(k, u)
     except ControlFault as exc:
