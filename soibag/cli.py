@@ -3,6 +3,7 @@
 ``soibag demo``           the closed bagging loop on the simulator (render, perceive, track,
                          plan, servo) for a catalogue object
 ``soibag soi``            bagging SOI of catalogue objects (a table)
+``soibag replay RUN``     the report of a recorded run (``--record``: JSON lines or MCAP)
 ``soibag bench kernels``  kernel benchmarks, each against a reference in the same process
 ``soibag bench table2``   the paper's Table 2 reproduced (planning and closed-loop trials)
 ``soibag bench population``  the closed loop over many hard starts (ground-truth success)
@@ -30,7 +31,7 @@ from soibag.errors import SoibagError
 from soibag.objects import catalogue, load_object
 
 if TYPE_CHECKING:
-    from soibag.loop import Phase
+    from soibag.loop import BaggingReport, Phase
 
 logger = logging.getLogger("soibag.cli")
 
@@ -116,7 +117,12 @@ def _add_demo_parser(sub: Any, verbose: argparse.ArgumentParser) -> None:
         "--controller", default="mpc", help="controller registry name (mpc, ibvs, ssvs)"
     )
     demo.add_argument("--max-steps", type=int, default=300, help="control periods allowed")
-    demo.add_argument("--record", default=None, help="write the run as JSON lines here")
+    demo.add_argument(
+        "--record",
+        default=None,
+        help="write the run here: RUN.mcap as MCAP with ROS 2 messages (Foxglove, ros2 bag; "
+        "extra: mcap), any other name as JSON lines",
+    )
     demo.add_argument("--plot", default=None, help="write a figure of the run (extra: plot)")
     demo.set_defaults(func=_demo)
 
@@ -130,7 +136,7 @@ def _phase_runs(phases: Sequence[Phase]) -> str:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from soibag.loop import STAGES, BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
+    from soibag.loop import BaggingTask, GuardConfig, LoopConfig, RunRecorder, run_bagging
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
@@ -153,7 +159,11 @@ def _demo(args: argparse.Namespace) -> int:
         f"{(obj.bottom_height - start['center'][2]) * 100:.1f} cm below the bottom "
         f"(bag seed {start.get('rng')}, controller {args.controller})"
     )
-    recorder = RunRecorder(args.record) if args.record else None
+    try:
+        recorder = RunRecorder(args.record) if args.record else None
+    except ImportError as exc:  # before anything runs
+        print(f"soibag demo: {exc}", file=sys.stderr)
+        return 2
     try:
         report = run_bagging(
             sim,
@@ -170,6 +180,19 @@ def _demo(args: argparse.Namespace) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+    _print_report(report)
+    if args.plot:
+        from soibag.plot import plot_bagging_run
+
+        plot_bagging_run(report, obj).savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+    return 0 if report.success else 1
+
+
+def _print_report(report: BaggingReport) -> None:
+    """A run's report as ``soibag demo`` and ``soibag replay`` print it."""
+    from soibag.loop import STAGES
+
     for k, dt in report.setup_s.items():
         print(f"  setup  {k:<12} {dt * 1e3:8.1f} ms")
     for k in (*STAGES, "cycle"):
@@ -190,11 +213,24 @@ def _demo(args: argparse.Namespace) -> int:
         f"{status}: {report.reason} after "
         f"{report.steps} steps ({report.time_s:.1f} s, {report.n_replans} re-plans)"
     )
-    if args.plot:
-        from soibag.plot import plot_bagging_run
 
-        plot_bagging_run(report, obj).savefig(args.plot, dpi=110)
-        print(f"wrote {args.plot}")
+
+def _replay(args: argparse.Namespace) -> int:
+    import warnings
+
+    from soibag.loop import RunRecorder
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            report = RunRecorder.replay(args.run)
+        except (ImportError, OSError, ValueError) as exc:
+            print(f"soibag replay: {exc}", file=sys.stderr)
+            return 2
+    for w in caught:  # a record cut short: said once, plainly, before the report
+        print(f"soibag replay: warning: {w.message}", file=sys.stderr)
+    print(f"replayed {args.run}: {report.controller}, {report.steps} steps")
+    _print_report(report)
     return 0 if report.success else 1
 
 
@@ -603,6 +639,13 @@ def _parser() -> argparse.ArgumentParser:
     soi.set_defaults(func=_soi)
 
     _add_demo_parser(sub, verbose)
+    replay = sub.add_parser(
+        "replay",
+        parents=[verbose],
+        help="the report of a recorded run (soibag demo --record, RunRecorder)",
+    )
+    replay.add_argument("run", help="a run's record: RUN.jsonl (JSON lines) or RUN.mcap")
+    replay.set_defaults(func=_replay)
 
     bench = sub.add_parser("bench", parents=[verbose], help="benchmarks")
     bench_sub = bench.add_subparsers(dest="suite", required=True)

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from soibag.errors import SoibagWarning
 from soibag.loop import Outcome, Phase, RunRecorder, judge_bagging
 from soibag.loop.record import build_report
 from soibag.objects import catalogue
@@ -119,5 +120,6 @@ def test_a_record_cut_short_replays_as_interrupted(tmp_path: Path) -> None:
     write(tmp_path / "r.jsonl", [header(), step(GOOD, Phase.FOLLOW_PATH)])
     with (tmp_path / "r.jsonl").open("a") as fh:
         fh.write('{"type": "step", "pha')  # the crash cut this line
-    rep = RunRecorder.replay(tmp_path / "r.jsonl")
+    with pytest.warns(SoibagWarning, match=r"r.jsonl: skipping unreadable line 3"):
+        rep = RunRecorder.replay(tmp_path / "r.jsonl")
     assert rep.outcome is Outcome.INTERRUPTED and not rep.success and rep.steps == 1

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from numpy.typing import ArrayLike
 
+from soibag.errors import SoibagWarning
 from soibag.frames import resample_ring
 from soibag.hardware.protocols import CameraIntrinsics, RGBDFrame
 from soibag.objects import catalogue
@@ -470,7 +471,8 @@ def test_recorded_run_replays_to_the_same_report(tmp_path: Path) -> None:
     text = path.read_text().splitlines()
     cut = tmp_path / "cut.jsonl"
     cut.write_text("\n".join(text[:5]) + "\n" + text[5][:40])
-    part = RunRecorder.replay(cut)
+    with pytest.warns(SoibagWarning, match="skipping unreadable line 6"):
+        part = RunRecorder.replay(cut)
     assert not part.success and "interrupted" in part.reason and part.steps == 3
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"type": "step"}\n')

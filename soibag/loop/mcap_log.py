@@ -430,6 +430,7 @@ def read_mcap_records(path: str | Path) -> McapRecords:
         ``std_msgs/msg/String`` (not a soibag run log).
     """
     require_mcap()
+    from mcap.exceptions import EndOfFile
     from mcap.records import Channel, Footer, Message, Schema
     from mcap.stream_reader import StreamReader
     from mcap_ros2.decoder import DecoderFactory
@@ -461,7 +462,9 @@ def read_mcap_records(path: str | Path) -> McapRecords:
                     texts.append(str(decode(rec.data).data))
                 elif isinstance(rec, Footer):
                     complete = True
-        except Exception as exc:  # a cut or damaged stream: what came before it stands
+        except EndOfFile:
+            problem = "it ends inside a record"
+        except Exception as exc:  # a damaged stream: what came before it stands
             problem = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     if refused:
         raise ValueError(f"{path}: {refused}: not a soibag run log")
