@@ -3,15 +3,16 @@
 One closed-loop run on the simulator (MPC, the coffee box from the hard start of bag
 1000, as ``soibag demo --seed 0``) is captured in memory: every record
 :func:`~soibag.loop.run_bagging` writes, with the rim cloud of each frame.  The same
-sequence of writes is then replayed, in the same process, into a JSON-lines
-:class:`~soibag.loop.RunRecorder` and an MCAP one (``.mcap``: the ROS 2 messages of
-:mod:`soibag.loop.mcap_log`, the cloud as a ``PointCloud2`` every frame, chunks compressed
-and the file flushed after every record), each write timed: a step record's write is what
-the loop adds to that control period.  The reference, no recorder, adds nothing; the
-cycle (perception + tracking + Jacobian + controller) of the same run is printed beside
-it, and the ratio MCAP / JSON lines.  The target is at most 2 ms added per cycle.  (Whole
-runs with and without a recorder differ by less than the noise of a shared machine's
-loop period, so the writes are timed on their own.)
+sequence of writes is then replayed, in the same process and record by record in turn,
+into a JSON-lines :class:`~soibag.loop.RunRecorder` and an MCAP one (``.mcap``: the ROS 2
+messages of :mod:`soibag.loop.mcap_log`, the cloud as a ``PointCloud2`` every frame, one
+compressed chunk per record, flushed), each write timed (per step, the median of three
+passes): a step record's write is what the loop adds to that control period.  The
+reference, no recorder, adds nothing; the cycle (perception + tracking + Jacobian +
+controller) of the same run is printed beside it, and the ratio MCAP / JSON lines.  The
+target is at most 2 ms added per cycle.  (Whole runs with and without a recorder differ
+by less than the noise of a shared machine's loop period, so the writes are timed on
+their own.)
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from soibag.benchmarks.report import format_table
 from soibag.loop import (
@@ -72,17 +73,28 @@ def _run(recorder: RunRecorder | None, max_steps: int) -> BaggingReport:
     )  # fmt: skip
 
 
-def _write_times(path: Path, writes: list[tuple[dict[str, Any], Any]]) -> tuple[list[float], int]:
-    """Each step record's write time (s) into a recorder at ``path``, and the file's size."""
-    times = []
-    with RunRecorder(path) as rec:
+def _write_times(
+    paths: Mapping[str, Path], writes: list[tuple[dict[str, Any], Any]], repeat: int
+) -> dict[str, NDArray[np.float64]]:
+    """Each step record's write time (s) into a recorder of each format, the formats
+    interleaved record by record; per step, the median over ``repeat`` passes."""
+    times: dict[str, list[list[float]]] = {fmt: [] for fmt in paths}
+    for _ in range(repeat):
+        recs = {fmt: RunRecorder(path) for fmt, path in paths.items()}
+        for rec in recs.values():
+            rec.open()
+        for fmt in paths:
+            times[fmt].append([])
         for record, cloud in writes:
-            t0 = time.perf_counter()
-            rec.write(record, cloud=cloud)
-            dt = time.perf_counter() - t0
-            if record["type"] == "step":
-                times.append(dt)
-    return times, path.stat().st_size
+            for fmt, rec in recs.items():
+                t0 = time.perf_counter()
+                rec.write(record, cloud=cloud)
+                dt = time.perf_counter() - t0
+                if record["type"] == "step":
+                    times[fmt][-1].append(dt)
+        for rec in recs.values():
+            rec.close()
+    return {fmt: np.median(np.asarray(t), axis=0) for fmt, t in times.items()}
 
 
 def run(quick: bool = False) -> str:
@@ -91,7 +103,7 @@ def run(quick: bool = False) -> str:
     Parameters
     ----------
     quick : bool, optional
-        30 control steps instead of the whole run (at most 120).
+        30 control steps instead of the whole run (at most 120), and one pass.
 
     Returns
     -------
@@ -114,9 +126,11 @@ def run(quick: bool = False) -> str:
         formats = ("jsonl",)
         missing = str(exc)
     with tempfile.TemporaryDirectory() as tmp:
+        paths = {fmt: Path(tmp) / f"run.{fmt}" for fmt in formats}
+        per_step = _write_times(paths, cap.writes, 1 if quick else 3)
         for fmt in formats:
-            times, size = _write_times(Path(tmp) / f"run.{fmt}", cap.writes)
-            ms = np.asarray(times) * 1e3
+            ms = per_step[fmt] * 1e3
+            size = paths[fmt].stat().st_size
             medians[fmt] = float(np.median(ms))
             worst = max(worst, float(np.percentile(ms, 95)))
             rows.append([fmt, f"{np.median(ms):.3f}", f"{np.percentile(ms, 95):.3f}",
