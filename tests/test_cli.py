@@ -206,6 +206,67 @@ def test_demo_failure_exit_status_and_errors() -> None:
     assert out.returncode == 2 and "unknown object" in out.stderr
 
 
+def test_replay_reads_either_format_and_names_a_cut(tmp_path: Path) -> None:
+    """`soibag replay RUN`: the report of a JSON-lines or MCAP record; a cut or foreign
+    file is a plain message, not a traceback."""
+    pytest.importorskip("mcap_ros2")
+    import numpy as np
+
+    from soibag.loop import RunRecorder
+    from soibag.objects import catalogue
+
+    box = catalogue()["coffee_box"]
+    t = 2 * np.pi * np.arange(32) / 32
+    rim = np.column_stack([0.12 * np.cos(t), 0.08 * np.sin(t), np.full(32, 0.46)])  # around it
+    records = [
+        {"type": "start", "object": box.name, "perimeter": 0.68, "n_x": 32, "gamma": 0.05,
+         "controller": "mpc", "bottom_vertices": box.bottom_vertices(), "penetration_tol": 0.005,
+         "max_stretch": 0.1, "enclose_margin": 0.003},
+        {"type": "step", "phase": "at_goal", "estimate": rim, "error": 0.01, "command": [0.0] * 12,
+         "poses": [0.0] * 12, "penetration": 0.0, "stretch": 0.0,
+         "timings": dict.fromkeys(("capture", "perception", "tracking", "jacobian", "control",
+                                   "arm"), 0.001)},
+        {"type": "final", "estimate": rim, "penetration": 0.0, "stretch": 0.0},
+        {"type": "end", "outcome": "bagged", "fault": None, "setup_s": {}, "n_replans": 0,
+         "time_s": 1.0},
+    ]  # fmt: skip
+    outputs = []
+    for name in ("run.jsonl", "run.mcap"):
+        with RunRecorder(tmp_path / name) as rec:
+            for r in records:
+                rec.write(r)
+        out = run("replay", str(tmp_path / name))
+        assert out.returncode == 0 and out.stderr == "", out.stderr
+        assert out.stdout.splitlines()[0] == f"replayed {tmp_path / name}: mpc, 1 steps"
+        assert "SUCCESS: bagged after 1 steps" in out.stdout
+        outputs.append(out.stdout.split("\n", 1)[1])
+    assert outputs[0] == outputs[1]  # the same report from either format
+    from mcap.reader import make_reader
+
+    with (tmp_path / "run.mcap").open("rb") as fh:
+        third = make_reader(fh).get_summary().chunk_indexes[2]  # the final record's chunk
+    data = (tmp_path / "run.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: third.chunk_start_offset + 20])
+    out = run("replay", str(tmp_path / "cut.mcap"))
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "warning:" in out.stderr and "read the 2 records before the cut" in out.stderr
+    assert "FAILED (interrupted)" in out.stdout
+    (tmp_path / "notes.mcap").write_text("not a run")
+    out = run("replay", str(tmp_path / "notes.mcap"))
+    assert out.returncode == 2 and "not an MCAP file" in out.stderr and out.stdout == ""
+
+
+def test_demo_refuses_an_mcap_record_without_the_extra(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from soibag.cli import main
+
+    monkeypatch.setitem(sys.modules, "mcap.writer", None)  # as if not installed
+    assert main(["demo", "--record", str(tmp_path / "run.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert 'pip install "soibag[mcap]"' in err and not (tmp_path / "run.mcap").exists()
+
+
 def test_demo_phase_runs() -> None:
     from soibag.cli import _phase_runs as encode
     from soibag.loop import Phase

@@ -346,3 +346,13 @@ def test_without_the_extra_the_error_names_it(tmp_path: Path, run: Run,
     with pytest.raises(ImportError, match=r"soibag\[mcap\]"):
         RunRecorder.load(run.mcap)
     RunRecorder(tmp_path / "run.jsonl")  # JSON lines need nothing
+
+
+def test_the_recorder_benchmark_prints_each_format_and_the_ratio() -> None:
+    """A smoke run of `soibag bench kernels --only record` (its figures are not checked)."""
+    from soibag.benchmarks.record import run as bench
+
+    text = bench(quick=True)
+    rows = {ln.split("|")[1].strip() for ln in text.splitlines() if ln.startswith("| ")}
+    assert {"none", "jsonl", "mcap"} <= rows
+    assert "ratio MCAP / JSON lines (median per frame)" in text and "budget 2 ms" in text
