@@ -6,8 +6,9 @@ One closed-loop run on the simulator (MPC, the coffee box from the hard start of
 sequence of writes is then replayed, in the same process and record by record in turn,
 into a JSON-lines :class:`~soibag.loop.RunRecorder` and an MCAP one (``.mcap``: the ROS 2
 messages of :mod:`soibag.loop.mcap_log`, the cloud as a ``PointCloud2`` every frame, one
-compressed chunk per record, flushed), each write timed (per step, the median of three
-passes): a step record's write is what the loop adds to that control period.  The
+compressed chunk per record, flushed), each write timed (per step, the fastest of five
+passes: a shared machine's load comes and goes within a pass, the cost of a record's
+data does not): a step record's write is what the loop adds to that control period.  The
 reference, no recorder, adds nothing; the cycle (perception + tracking + Jacobian +
 controller) of the same run is printed beside it, and the ratio MCAP / JSON lines.  The
 target is at most 2 ms added per cycle.  (Whole runs with and without a recorder differ
@@ -77,7 +78,7 @@ def _write_times(
     paths: Mapping[str, Path], writes: list[tuple[dict[str, Any], Any]], repeat: int
 ) -> dict[str, NDArray[np.float64]]:
     """Each step record's write time (s) into a recorder of each format, the formats
-    interleaved record by record; per step, the median over ``repeat`` passes."""
+    interleaved record by record; per step, the fastest of ``repeat`` passes."""
     times: dict[str, list[list[float]]] = {fmt: [] for fmt in paths}
     for _ in range(repeat):
         recs = {fmt: RunRecorder(path) for fmt, path in paths.items()}
@@ -94,7 +95,7 @@ def _write_times(
                     times[fmt][-1].append(dt)
         for rec in recs.values():
             rec.close()
-    return {fmt: np.median(np.asarray(t), axis=0) for fmt, t in times.items()}
+    return {fmt: np.min(np.asarray(t), axis=0) for fmt, t in times.items()}
 
 
 def run(quick: bool = False) -> str:
@@ -127,7 +128,7 @@ def run(quick: bool = False) -> str:
         missing = str(exc)
     with tempfile.TemporaryDirectory() as tmp:
         paths = {fmt: Path(tmp) / f"run.{fmt}" for fmt in formats}
-        per_step = _write_times(paths, cap.writes, 1 if quick else 3)
+        per_step = _write_times(paths, cap.writes, 1 if quick else 5)
         for fmt in formats:
             ms = per_step[fmt] * 1e3
             size = paths[fmt].stat().st_size
@@ -137,7 +138,8 @@ def run(quick: bool = False) -> str:
                          f"{ms.max():.3f}", f"{size / 1024:.0f}",
                          f"{np.median(ms) / cycle * 100:.0f} %"])  # fmt: skip
         head = (
-            f"recorder cost per frame, ms, over the {rep.steps} steps of one run (coffee box, "
+            f"recorder cost per frame, ms (each step's fastest of {1 if quick else 5} passes), "
+            f"over the {rep.steps} steps of one run (coffee box, "
             f"bag 1000, MPC; its median cycle {cycle:.2f} ms; {len(cap.writes)} records, a "
             f"rim cloud of {np.median([len(c) for _, c in cap.writes if c is not None]):.0f} "
             f"points each frame)"
