@@ -302,7 +302,10 @@ def test_write_refuses_bad_records_and_clouds(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="cloud"):
             rec.write({"type": "note"}, cloud=np.zeros((4, 2)))
         rec.write({"type": "note", "text": "an empty cloud is a cloud"}, cloud=np.zeros((0, 3)))
-    assert [r["type"] for r in RunRecorder.load(tmp_path / "r.mcap")] == ["note"]
+        rec.write({"type": "start"})  # records that make no report: no verdict, no error
+        rec.write({"type": "end"})
+    assert [r["type"] for r in RunRecorder.load(tmp_path / "r.mcap")] == ["note", "start", "end"]
+    assert not any(ch.topic == "/soibag/verdict" for _, ch, _, _ in decoded(tmp_path / "r.mcap"))
     clouds = [m for _, ch, _, m in decoded(tmp_path / "r.mcap") if ch.topic == "/soibag/rim_cloud"]
     assert len(clouds) == 1 and clouds[0].width == 0 and bytes(clouds[0].data) == b""
 

@@ -437,7 +437,11 @@ class RunRecorder:
             self._kept.append({**data, "line": len(self._kept) + 1})
             verdict = None
             if data["type"] == "end" and any(r["type"] == "start" for r in self._kept):
-                verdict = _verdict_json(_report(self._kept, self.path))
+                try:  # the replay's report of what was written, on /soibag/verdict
+                    verdict = _verdict_json(_report(self._kept, self.path))
+                except (KeyError, TypeError, ValueError) as exc:  # hand-made records
+                    logger.warning("%s: no verdict message: the records make no report "
+                                   "(%s: %s)", self.path, type(exc).__name__, exc)  # fmt: skip
             self._log.write(data, text, cloud=pts, verdict=verdict)
             return
         fh = self._fh
