@@ -41,7 +41,9 @@ mcap_ros2_decoder = pytest.importorskip("mcap_ros2.decoder")
 typesys = pytest.importorskip("rosbags.typesys")
 
 BOX = catalogue()["coffee_box"]
-STORES = (typesys.Stores.ROS2_HUMBLE, typesys.Stores.ROS2_JAZZY, typesys.Stores.ROS2_KILTED)
+# the ROS 2 distributions' definitions (Kilted where this rosbags has it)
+STORES = tuple(getattr(typesys.Stores, f"ROS2_{d}") for d in ("HUMBLE", "JAZZY", "KILTED")
+               if hasattr(typesys.Stores, f"ROS2_{d}"))  # fmt: skip
 REPORT_FIELDS = ("success", "outcome", "reason", "steps", "phases", "final_error", "plan",
                  "controller", "n_replans", "time_s", "timings", "timings_p95", "setup_s",
                  "verdict", "perimeter", "perimeter_source", "perimeter_events")  # fmt: skip
@@ -262,6 +264,7 @@ def test_a_truncated_file_reads_back_everything_before_the_cut(run: Run, tmp_pat
 def test_the_schemas_are_ros2s_definitions() -> None:
     """Each schema parses, with rosbags, to the fields (names, types, constants) that
     ROS 2 Humble, Jazzy and Kilted define for the type and every type it uses."""
+    assert len(STORES) >= 2
     checked = set()
     for datatype in sorted(set(TOPICS.values())):
         text = msg_definition(datatype)
