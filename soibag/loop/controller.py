@@ -646,7 +646,8 @@ class BaggingController:
         if self.guard is None or self.perimeter is None:
             raise ControlFault("the perimeter is unknown: observe a first frame before step()")
         if self.grasps is not None:  # raises ControlFault on a slip
-            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
+            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim,
+                               observed=self.observed)  # fmt: skip
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()
