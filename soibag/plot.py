@@ -55,6 +55,8 @@ FloatArray = NDArray[np.float64]
 _CM = 100.0
 #: Colours of the three key shapes of a deformation path (the paper's Fig. 15 g–l).
 _START, _DAGGER, _GOAL = "#1f4fd8", "#d62728", "#2ca02c"
+#: Colours of the object's mesh and of the obstacle boxes in every 3-D scene.
+_OBJECT, _OBSTACLE = "tab:orange", "0.15"
 #: Colour of each supervisor phase (by :class:`~soibag.loop.Phase` value) in a run's band.
 _PHASE_COLOURS: dict[str, str] = {
     "follow_path": "#4c72b0",
@@ -138,35 +140,61 @@ def _obstacle_boxes(scene: object) -> list[tuple[FloatArray, FloatArray, FloatAr
     return boxes
 
 
-def _draw_scene(ax: Any, scene: object | None, obj: BaggableObject | None) -> list[FloatArray]:
-    """Draw the object's mesh (grey) and the obstacle boxes (black); their points, cm."""
+def _draw_object(ax: Any, obj: BaggableObject | None) -> tuple[list[FloatArray], list[Any]]:
+    """Draw the object's mesh (translucent orange); its vertices (cm) and legend entry."""
+    from matplotlib.patches import Patch
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped,unused-ignore]
 
+    if obj is None:
+        return [], []
+    verts = np.asarray(obj.mesh.vertices, dtype=np.float64) * _CM
+    faces = np.asarray(obj.mesh.faces)
+    ax.add_collection3d(
+        Poly3DCollection(verts[faces], facecolor=_OBJECT, edgecolor="none", alpha=0.35)
+    )
+    return [verts], [Patch(facecolor=_OBJECT, alpha=0.6, label=f"{obj.name} (object)")]
+
+
+def _draw_obstacles(ax: Any, scene: object | None) -> tuple[list[FloatArray], list[Any]]:
+    """Draw ``scene.obstacles`` as dark translucent boxes; their corners (cm), legend entry."""
+    from matplotlib.patches import Patch
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped,unused-ignore]
+
+    boxes = _obstacle_boxes(scene) if scene is not None else []
     extents: list[FloatArray] = []
-    if obj is None and scene is not None:
-        obj = getattr(scene, "obj", None)
-    if obj is not None:
-        verts = np.asarray(obj.mesh.vertices, dtype=np.float64) * _CM
-        faces = np.asarray(obj.mesh.faces)
-        mesh = Poly3DCollection(
-            verts[faces], facecolor="tab:orange", edgecolor="none", alpha=0.35, label=obj.name
-        )
-        ax.add_collection3d(mesh)
-        extents.append(verts)
-    for k, (c, s, r) in enumerate(_obstacle_boxes(scene) if scene is not None else []):
+    for c, s, r in boxes:
         quads = _box_faces(c * _CM, s * _CM, r)
         ax.add_collection3d(
             Poly3DCollection(
-                quads,
-                facecolor="0.15",
-                edgecolor="black",
-                linewidth=0.5,
-                alpha=0.25,
-                label="obstacle" if k == 0 else None,
+                quads, facecolor=_OBSTACLE, edgecolor="black", linewidth=0.5, alpha=0.25
             )
         )
         extents.append(quads.reshape(-1, 3))
-    return extents
+    handles = [
+        Patch(
+            facecolor=_OBSTACLE,
+            alpha=0.4,
+            edgecolor="black",
+            lw=0.5,
+            label="obstacle" if len(boxes) == 1 else f"obstacles ({len(boxes)})",
+        )
+    ]
+    return extents, handles if boxes else []
+
+
+def _draw_scene(
+    ax: Any, scene: object | None, obj: BaggableObject | None
+) -> tuple[list[FloatArray], list[Any]]:
+    """Draw the object's mesh and the obstacle boxes: their points (cm) and legend entries.
+
+    The one renderer of a scene, shared by :func:`plot_plan`, :func:`plot_scene` and
+    :func:`plot_bagging_run`.  ``obj`` defaults to ``scene.obj``.
+    """
+    if obj is None and scene is not None:
+        obj = getattr(scene, "obj", None)
+    pts, handles = _draw_object(ax, obj)
+    box_pts, box_handles = _draw_obstacles(ax, scene)
+    return pts + box_pts, handles + box_handles
 
 
 # ------------------------------------------------------------------------------- Fig. 7
@@ -291,7 +319,12 @@ def plot_bagging_sois(
     ncols = check_int(ncols, "ncols", minimum=1)
     nrows = -(-len(items) // ncols)
     ncols = min(ncols, len(items))
-    fig = _figure(ncols, (3.6 * ncols, 3.6 * nrows + 0.6))
+    # as many legend columns as the figure's width holds (about 1.6 in each), the height
+    # grown by the legend's rows: the legend is never cut off, nor squeezes the panels
+    n_entries = 5
+    legend_cols = max(1, min(n_entries, int(3.6 * ncols / 1.6)))
+    legend_rows = -(-n_entries // legend_cols)
+    fig = _figure(ncols, (3.6 * ncols, 3.6 * nrows + 0.3 + 0.25 * legend_rows))
     axes = fig.subplots(nrows, ncols, squeeze=False)
     for ax in axes.flat[len(items) :]:
         ax.set_visible(False)
@@ -325,7 +358,7 @@ def plot_bagging_sois(
         ax.set_ylabel("y in F_m (cm)")
         ax.grid(alpha=0.3)
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncols=5, fontsize=8)
+    fig.legend(handles, labels, loc="outside lower center", ncols=legend_cols, fontsize=8)
     return fig
 
 
@@ -341,13 +374,16 @@ def plot_plan(
     n_shown: int = 10,
     title: str | None = None,
     ax: Any = None,
+    colorbar: bool = True,
 ) -> Figure:
     """A deformation path ``G`` around the object and the obstacles (the paper's Fig. 15 g–l).
 
-    The rims of ``G_pre-bagging`` are drawn with colours running from blue (``x0``) to
-    red (``x†``), those of ``G_bagging`` from red to green (``x*``); the start, the
-    bagging SOI and the goal are drawn thicker.  The object is the translucent orange
-    mesh, each obstacle a dark translucent box.  World frame, centimetres.
+    Each rim's colour says where on ``G`` it is: one ramp over the waypoint index ``k``,
+    from blue (``x0``, ``k = 0``) through red (``x†``, the end of ``G_pre-bagging``) to
+    green (``x*``, the end of ``G_bagging``), explained by a colour bar marking the three;
+    the start, the bagging SOI and the goal are drawn thicker.  The object is the
+    translucent orange mesh, each obstacle a dark translucent box; the legend names
+    them and the three key rims.  World frame, centimetres.
 
     Parameters
     ----------
@@ -364,13 +400,17 @@ def plot_plan(
         Axes title (default: the planner, the number of waypoints and the outcome).
     ax : mpl_toolkits.mplot3d.axes3d.Axes3D, optional
         Draw into this 3-D axes (to compose panels); a new figure otherwise.
+    colorbar : bool, optional
+        Draw the colour bar of the ramp beside the axes (leave it out of composed panels
+        that share one, drawn by the caller).
 
     Returns
     -------
     matplotlib.figure.Figure
-        The figure holding the axes.
+        The figure holding the axes (and the colour bar's).
     """
-    from matplotlib.colors import LinearSegmentedColormap
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import LinearSegmentedColormap, Normalize
     from matplotlib.lines import Line2D
 
     stages = []
@@ -385,39 +425,53 @@ def plot_plan(
         raise ValueError("plan has no waypoints to draw")
     n_shown = check_int(n_shown, "n_shown", minimum=2)
     if ax is None:
-        fig = _figure(1, (6.4, 5.8))
+        fig = _figure(1, (7.6 if colorbar else 6.4, 5.8))
         ax = _axes_3d(fig)
     else:
         fig = ax.get_figure()
-    extents = _draw_scene(ax, scene, None)
-    maps = (
-        LinearSegmentedColormap.from_list("pre", [_START, _DAGGER]),
-        LinearSegmentedColormap.from_list("bag", [_DAGGER, _GOAL]),
-    )
-    for rims, cmap in zip(stages, maps, strict=True):
+    extents, scene_handles = _draw_scene(ax, scene, None)
+    # one colour ramp over the whole path: waypoint k of G, x0 (blue) -> x† (red) -> x* (green)
+    k1, k2 = stages[0].shape[0], stages[1].shape[0]
+    n_way = k1 + k2 - 1 if k1 and k2 else k1 + k2  # G_bagging starts at G_pre-bagging's end
+    last = max(n_way - 1, 1)
+    k_dagger = k1 - 1 if k1 else 0
+    if k1 <= 1:  # no pre-bagging stage: x† -> x*
+        ramp, marks = [(0.0, _DAGGER), (1.0, _GOAL)], {0: "x†", n_way - 1: "x*"}
+    elif k2 <= 1:  # no bagging stage: x0 -> x†
+        ramp, marks = [(0.0, _START), (1.0, _DAGGER)], {0: "x0", n_way - 1: "x†"}
+    else:
+        ramp = [(0.0, _START), (k_dagger / last, _DAGGER), (1.0, _GOAL)]
+        marks = {0: "x0", k_dagger: "x†", n_way - 1: "x*"}
+    cmap = LinearSegmentedColormap.from_list("soi_path", ramp)
+    norm = Normalize(0.0, float(last))
+    for stage, rims in enumerate(stages):
         if rims.shape[0] == 0:
             continue
+        offset = k_dagger if stage == 1 else 0
         idx = np.unique(np.linspace(0, rims.shape[0] - 1, min(n_shown, rims.shape[0])).round())
         for j in idx.astype(int):
-            t = j / max(rims.shape[0] - 1, 1)
             ends = j in (0, rims.shape[0] - 1)
             ring = _closed(rims[j] * _CM)
-            ax.plot(*ring.T, color=cmap(t), lw=2.2 if ends else 0.9, alpha=1.0 if ends else 0.8)
+            colour = cmap(norm(offset + j))
+            ax.plot(*ring.T, color=colour, lw=2.2 if ends else 0.9, alpha=1.0 if ends else 0.8)
         extents.append(rims.reshape(-1, 3) * _CM)
     handles: list[Any] = [
         Line2D([], [], color=_START, lw=2.2, label="x0 (start)"),
         Line2D([], [], color=_DAGGER, lw=2.2, label="x† (bagging SOI)"),
         Line2D([], [], color=_GOAL, lw=2.2, label="x* (goal)"),
+        *scene_handles,
     ]
-    if scene is not None and _obstacle_boxes(scene):
-        from matplotlib.patches import Patch
-
-        handles.append(Patch(facecolor="0.15", alpha=0.4, label="obstacle"))
     ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+    if colorbar:
+        bar = fig.colorbar(
+            ScalarMappable(norm=norm, cmap=cmap), ax=ax, shrink=0.55, pad=0.05, aspect=25
+        )
+        bar.set_ticks(list(marks), labels=[f"{m} (k = {k})" for k, m in marks.items()])
+        bar.ax.tick_params(labelsize=7)
+        bar.set_label("rim colour: waypoint k of the path G", fontsize=8)
     if title is None:
-        k = stages[0].shape[0] + max(stages[1].shape[0] - 1, 0)
         ok = getattr(plan, "success", None)
-        title = f"{getattr(plan, 'planner', 'plan')}: {k} waypoints" + (
+        title = f"{getattr(plan, 'planner', 'plan')}: {n_way} waypoints" + (
             "" if ok is None else (", success" if ok else ", FAILED")
         )
     ax.set_title(title, fontsize=10)
@@ -459,18 +513,18 @@ def plot_scene(
         ax = _axes_3d(fig)
     else:
         fig = ax.get_figure()
-    extents = _draw_scene(ax, scene, obj)
+    extents, handles = _draw_scene(ax, scene, obj)
     palette = (_START, _DAGGER, _GOAL, "tab:purple", "tab:brown", "tab:cyan", "tab:pink")
     for i, (label, ring) in enumerate(rims):
         r = check_ring(ring, f"rims[{i}]") * _CM
         color = palette[i % len(palette)]  # never the object's orange
-        ax.plot(*_closed(r).T, "-", lw=1.5, color=color, label=str(label))
+        (line,) = ax.plot(*_closed(r).T, "-", lw=1.5, color=color, label=str(label))
         ax.scatter(*r.T, s=8, color=color, depthshade=False)
+        handles.append(line)
         extents.append(r)
     if not extents:
         raise ValueError("nothing to draw: give a scene with an object or obstacles, or rims")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
     n_obs = len(_obstacle_boxes(scene)) if scene is not None else 0
     shown = getattr(obj, "name", None) or getattr(getattr(scene, "obj", None), "name", "scene")
     ax.set_title(f"{shown}, {n_obs} obstacle(s)", fontsize=10)
@@ -620,13 +674,18 @@ def plot_tracking_frame(
 
 
 def plot_bagging_run(
-    report: BaggingReport | str | Path, obj: BaggableObject | None = None, *, snapshots: int = 6
+    report: BaggingReport | str | Path,
+    obj: BaggableObject | None = None,
+    *,
+    scene: Any = None,
+    snapshots: int = 6,
 ) -> Figure:
     """A closed-loop run like the paper's Fig. 14: rim snapshots, the path, the error.
 
     Left: the tracked rim at ``snapshots`` instants over the run in 3-D (coloured from
     early to late), the planned path ``G`` (its keypoint 0 as a line, ``x†`` and ``x*``
-    dashed) and the object's bottom outline.  Right: the mean keypoint distance to the
+    dashed), the object's bottom outline and, with ``scene``, its obstacle boxes (drawn as
+    in :func:`plot_plan`).  Right: the mean keypoint distance to the
     current target and the grasps' rise per step; under it a band coloured by the
     supervisor's phase at each step (one rectangle per run of steps in one phase, a legend
     naming the phases; empty for a run without steps).  A run that tracked no rim (a fault
@@ -637,19 +696,33 @@ def plot_bagging_run(
     report : BaggingReport or str or Path
         A run's report, or a :class:`~soibag.pipeline.RunRecorder` file (replayed).
     obj : BaggableObject, optional
-        The object, to draw its bottom outline.
+        The object, to draw its bottom outline (default: ``scene.obj``).
+    scene : Scene, optional
+        The run's scene (``BaggingTask.scene``): its ``obstacles`` (boxes with ``center``
+        (3,), ``size`` (3,), ``rotation`` (3, 3), metres) are drawn as dark translucent
+        boxes.
     snapshots : int, optional
         Number of rim snapshots (at least 2).
 
     Returns
     -------
     matplotlib.figure.Figure
+
+    Raises
+    ------
+    ValueError
+        ``snapshots`` below 2.
+    TypeError
+        An obstacle of ``scene`` without ``center``, ``size`` and ``rotation``.
     """
     from soibag.loop import BaggingReport, RunRecorder
 
-    rep = report if isinstance(report, BaggingReport) else RunRecorder.replay(report)
     if snapshots < 2:
         raise ValueError(f"snapshots must be at least 2, got {snapshots}")
+    boxes = _obstacle_boxes(scene) if scene is not None else []  # checked before any work
+    rep = report if isinstance(report, BaggingReport) else RunRecorder.replay(report)
+    if obj is None and scene is not None:
+        obj = getattr(scene, "obj", None)
     fig = _figure(2, (12.0, 5.4))
     grid = fig.add_gridspec(1, 2)
     # right: the error over the steps, the phase band under it, the band's legend
@@ -702,9 +775,8 @@ def plot_bagging_run(
     if obj is not None:
         v = obj.bottom_vertices() * cm
         ring = np.vstack([v, v[:1]])
-        ax.plot(
-            ring[:, 0], ring[:, 1], ring[:, 2], color="tab:orange", lw=2, label="object bottom V"
-        )
+        ax.plot(ring[:, 0], ring[:, 1], ring[:, 2], color=_OBJECT, lw=2, label="object bottom V")
+    _, obstacle_handles = _draw_obstacles(ax, scene) if boxes else ([], [])
     ax.set_xlabel("x (cm)")
     ax.set_ylabel("y (cm)")
     ax.set_zlabel("z (cm)")
@@ -712,8 +784,13 @@ def plot_bagging_run(
         f"{rep.controller}: {'bagged' if rep.success else 'failed'} in {rep.steps} steps",
         fontsize=10,
     )
-    if ax.get_lines():
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.05, 1.0))
+    if ax.get_lines() or obstacle_handles:
+        ax.legend(
+            handles=[*ax.get_lines(), *obstacle_handles],
+            fontsize=7,
+            loc="upper left",
+            bbox_to_anchor=(-0.05, 1.0),
+        )
     ax2 = fig.add_subplot(right[0])
     steps = np.arange(rep.errors.shape[0])
     ax2.plot(steps, rep.errors * cm, color="tab:blue", label="mean keypoint error to target")

@@ -15,6 +15,7 @@ from helpers import render_curve
 
 matplotlib.use("Agg")
 
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
@@ -97,6 +98,38 @@ def test_plot_bagging_sois_bad_input() -> None:
         plot_bagging_sois([(catalogue()["coffee_box"], soi)], ncols=0)
 
 
+def _inside(inner: object, outer: object, tol: float = 0.5) -> bool:
+    """Whether the display box ``inner`` lies within ``outer`` (pixels, a rounding's slack)."""
+    return bool(
+        inner.x0 >= outer.x0 - tol  # type: ignore[attr-defined]
+        and inner.y0 >= outer.y0 - tol  # type: ignore[attr-defined]
+        and inner.x1 <= outer.x1 + tol  # type: ignore[attr-defined]
+        and inner.y1 <= outer.y1 + tol  # type: ignore[attr-defined]
+    )
+
+
+@pytest.mark.parametrize("n_items", [1, 2, 6])
+def test_plot_bagging_sois_legend_within_the_figure(n_items: int) -> None:
+    """One panel (example 08's figure) to six: the legend, titles and labels all show."""
+    objects = list(catalogue().values())[:n_items]
+    items = [(o, bagging_soi(o.bottom_vertices(), 0.68, 16)) for o in objects]
+    fig = plot_bagging_sois(items, ncols=min(n_items, 3))
+    canvas = FigureCanvasAgg(fig)  # as savefig draws it: the layout is final
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    page = fig.bbox
+    (legend,) = fig.legends
+    box = legend.get_window_extent(renderer)
+    assert _inside(box, page), (box, page)
+    assert len(legend.get_texts()) == 5  # every entry, none dropped to fit
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        assert _inside(ax.title.get_window_extent(renderer), page), ax.get_title()
+        label = ax.xaxis.label.get_window_extent(renderer)
+        assert _inside(label, page) and not label.overlaps(box), ax.get_title()
+
+
 def test_plot_estimate_draws_cloud_nodes_and_projection() -> None:
     curve = RimCurve()
     rc = sample_rim_cloud(curve, 2000, n_outliers=0, n_nodes=24, rng=0)
@@ -148,7 +181,7 @@ def test_plot_plan_colours_and_obstacles() -> None:
     scene = SimpleNamespace(obj=catalogue()["coffee_box"], obstacles=[box])
     fig = plot_plan(plan, scene, n_shown=5)
     assert isinstance(fig, Figure)
-    (ax,) = fig.axes
+    ax, _bar = fig.axes  # the path and its colour bar
     lines = ax.get_lines()
     assert len(lines) == 5 + 5  # n_shown rims of each stage
     np.testing.assert_allclose(_lines3d(ax)[0], _closed(plan.pre_bagging[0]) * 100)
@@ -163,7 +196,37 @@ def test_plot_plan_colours_and_obstacles() -> None:
     np.testing.assert_allclose(box_faces.reshape(-1, 3).min(axis=0), [27.5, -10.0, 5.0])
     np.testing.assert_allclose(box_faces.reshape(-1, 3).max(axis=0), [32.5, 10.0, 35.0])
     assert "obstacle" in _labels(ax) and "x† (bagging SOI)" in _labels(ax)
+    assert "coffee_box (object)" in _labels(ax)
     assert "cbirrt" in ax.get_title() and "success" in ax.get_title()
+
+
+def test_plot_plan_colour_bar_explains_the_ramp() -> None:
+    """The rims' colours are a colour bar's: waypoint k of G, x0, x† and x* marked."""
+    plan = _fake_plan()  # 20 pre-bagging rims, 6 bagging rims from x†: G has 25
+    fig = plot_plan(plan, n_shown=20)
+    ax, cax = fig.axes
+    assert cax.get_ylabel() == "rim colour: waypoint k of the path G"
+    bar = cax._colorbar  # type: ignore[attr-defined]
+    assert bar.norm.vmin == 0.0 and bar.norm.vmax == 24.0
+    ticks = dict(zip(cax.get_yticks(), [t.get_text() for t in cax.get_yticklabels()],
+                     strict=True))  # fmt: skip
+    assert ticks == {0.0: "x0 (k = 0)", 19.0: "x† (k = 19)", 24.0: "x* (k = 24)"}
+    # every rim drawn has the bar's colour of its index on G: pre-bagging 0..19, then 19..24
+    index = [*range(20), *range(19, 25)]
+    colours = [matplotlib.colors.to_rgba(line.get_color()) for line in ax.get_lines()]
+    assert len(colours) == len(index)
+    for k, colour in zip(index, colours, strict=True):
+        np.testing.assert_allclose(colour, bar.cmap(bar.norm(k)), atol=1e-9)
+    # the ramp's three anchors are the legend's colours (the same blue, red, green)
+    np.testing.assert_allclose(colours[0], matplotlib.colors.to_rgba("#1f4fd8"), atol=0.01)
+    np.testing.assert_allclose(colours[19], matplotlib.colors.to_rgba("#d62728"), atol=0.01)
+    np.testing.assert_allclose(colours[-1], matplotlib.colors.to_rgba("#2ca02c"), atol=0.01)
+    # composed panels may leave it out
+    assert len(plot_plan(plan, colorbar=False).axes) == 1
+    # a plan of one stage: the bar spans that stage
+    only = SimpleNamespace(pre_bagging=plan.pre_bagging, bagging=np.zeros((0, 16, 3)))
+    cax = plot_plan(only).axes[1]
+    assert [t.get_text() for t in cax.get_yticklabels()] == ["x0 (k = 0)", "x† (k = 19)"]
 
 
 def test_plot_plan_bad_input() -> None:
@@ -183,7 +246,7 @@ def test_plot_scene() -> None:
     fig = plot_scene(obj=obj, rims=[("x†", soi.x_dagger), ("x*", soi.x_star)])
     (ax,) = fig.axes
     np.testing.assert_allclose(_lines3d(ax)[1], _closed(soi.x_star) * 100)
-    assert _labels(ax) == ["grapefruit", "x†", "x*"]
+    assert _labels(ax) == ["grapefruit (object)", "x†", "x*"]
     assert "grapefruit" in ax.get_title()
     with pytest.raises(ValueError, match="nothing to draw"):
         plot_scene()
@@ -325,6 +388,73 @@ def test_plot_bagging_run_without_steps(tmp_path: Path) -> None:
     assert [t.get_text() for t in fig.axes[0].texts] == ["no rim was tracked"]
     assert len(_band(fig).patches) == 0  # type: ignore[attr-defined]
     fig.savefig(tmp_path / "fault.png")
+
+
+def test_plot_bagging_run_draws_the_scene_obstacles() -> None:
+    """``scene=``: the obstacles as plan plots draw them, the outline of ``scene.obj``."""
+    obj = catalogue()["coffee_box"]
+    boxes = [
+        SimpleNamespace(center=np.array([0.3, 0.0, 0.2]), size=np.array([0.05, 0.2, 0.3]),
+                        rotation=np.eye(3)),
+        SimpleNamespace(center=np.array([-0.3, 0.1, 0.4]), size=np.array([0.1, 0.1, 0.1]),
+                        rotation=np.eye(3)),
+    ]  # fmt: skip
+    scene = SimpleNamespace(obj=obj, obstacles=boxes)
+    fig = plot_bagging_run(_report((Phase.FOLLOW_PATH,) * 4), scene=scene)
+    ax = fig.axes[0]
+    polys = [c for c in ax.collections if isinstance(c, Poly3DCollection)]
+    assert len(polys) == 2  # one per box, no object mesh over the rims
+    for poly, box in zip(polys, boxes, strict=True):
+        corners = _poly_faces(poly).reshape(-1, 3)
+        np.testing.assert_allclose(corners.min(axis=0), (box.center - box.size / 2) * 100)
+        np.testing.assert_allclose(corners.max(axis=0), (box.center + box.size / 2) * 100)
+    # drawn as plot_plan draws them: the same colours
+    plan_polys = [c for c in plot_plan(_fake_plan(), scene).axes[0].collections
+                  if isinstance(c, Poly3DCollection)]  # fmt: skip
+    np.testing.assert_allclose(polys[0].get_facecolor(), plan_polys[1].get_facecolor())
+    assert "obstacles (2)" in _labels(ax) and "object bottom V" in _labels(ax)
+    outline = [ln for ln in ax.get_lines() if ln.get_label() == "object bottom V"]
+    np.testing.assert_allclose(np.column_stack(outline[0].get_data_3d())[:-1],
+                               obj.bottom_vertices() * 100)  # fmt: skip
+    # without a scene: no box
+    bare = plot_bagging_run(_report((Phase.FOLLOW_PATH,) * 4))
+    assert not [c for c in bare.axes[0].collections if isinstance(c, Poly3DCollection)]
+
+
+def test_plot_bagging_run_bad_scene(tmp_path: Path) -> None:
+    bad = SimpleNamespace(obj=None, obstacles=[object()])
+    with pytest.raises(TypeError, match=r"scene.obstacles\[0\]"):
+        plot_bagging_run(_report((Phase.FOLLOW_PATH,)), scene=bad)
+    # checked before the record is read: the scene's error, not the missing file's
+    with pytest.raises(TypeError, match="obstacles"):
+        plot_bagging_run(tmp_path / "missing.jsonl", scene=bad)
+
+
+def test_camera_tracking_example_shares_one_depth_scale() -> None:
+    """examples/02: the three depth panels share one norm and one colour bar."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "camera_tracking", ROOT / "examples" / "02_camera_tracking.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    fig = module.tracking_figure()
+    depth = [ax.images[0] for ax in fig.axes if "depth (crop)" in ax.get_title()]
+    assert len(depth) == 3
+    norms = {id(im.norm) for im in depth}
+    assert len(norms) == 1, "each depth panel has its own scale"
+    bars = [ax for ax in fig.axes if ax.get_ylabel() == "depth from the camera (m)"]
+    assert len(bars) == 1
+    assert bars[0]._colorbar.mappable.norm is depth[0].norm  # type: ignore[attr-defined]
+    # the scale spans the 1st-99th percentile of the three panels' readings together
+    values = np.concatenate([np.ma.filled(im.get_array(), np.nan).ravel() for im in depth])
+    lo, hi = np.nanpercentile(values, [1, 99])
+    assert depth[0].norm.vmin == pytest.approx(lo) and depth[0].norm.vmax == pytest.approx(hi)
+    # the rim rises toward the camera: the frames differ on that one scale
+    medians = [np.nanmedian(np.ma.filled(im.get_array(), np.nan)) for im in depth]
+    assert medians[0] != medians[-1]
 
 
 @pytest.mark.parametrize(

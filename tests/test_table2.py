@@ -126,6 +126,35 @@ def test_paper_table_has_every_object_and_method() -> None:
         assert set(PAPER_TABLE2[obj]) == {"ffg_rrt", "ts_rrt", "ibvs", "ssvs", "ours"}
 
 
+def _by_hand(objects: tuple[str, ...], scenes: tuple[str, ...]) -> Table2:
+    """A table of one successful trial per planning cell and one MPC run per object."""
+    trials = [TrialResult(TrialSpec("planning", name, planner, 0, 0), True, 0.5)
+              for name in (*objects, *scenes) for planner in ("ffg_rrt", "ts_rrt", "cbirrt")]
+    trials += [TrialResult(TrialSpec("manipulation", name, "mpc", 0, 0), True, 9.0)
+               for name in objects]  # fmt: skip
+    return Table2(tuple(trials), objects, scenes, 1, 1, 0)
+
+
+def test_the_planner_rows_say_why_they_have_no_manipulation_trial() -> None:
+    md = _by_hand(("coffee_box",), ("narrow_passage",)).to_markdown()
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in md.splitlines() if line.startswith("| ")}  # fmt: skip
+    # our manipulation cell of FFG-RRT and TS-RRT carries a mark, beside the paper's 8/8
+    for label in ("FFG-RRT", "TS-RRT"):
+        assert rows[label][4:] == ["- (a)", "8/8"], rows[label]
+    assert rows["IBVS"][4] == "-" and rows["Ours (CBiRRT + MPC)"][4].startswith("1/1")
+    # ... and the mark's footnote says why, and what the paper reports
+    (note,) = [line for line in md.splitlines() if line.startswith("(a) ")]
+    assert "no manipulation trial" in note and "8/8" in note
+    assert md.index(note) < md.index("beyond the paper")
+    # the planning-only table names our row by its planner: no controller ran there
+    beyond = md[md.index("beyond the paper"):]
+    assert "| narrow_passage | CBiRRT (ours)" in beyond
+    assert "MPC" not in beyond.split("wall time")[0]
+    # without the paper's objects, no footnote
+    assert "(a)" not in _by_hand((), ("narrow_passage",)).to_markdown()
+
+
 def _tiny() -> Table2:
     return run_table2(["grapefruit"], scenes=["coffee_box+obstacle"], planning_trials=1,
                       manipulation_trials=1, planners=("cbirrt",), controllers=("mpc",),

@@ -108,6 +108,16 @@ _ROWS: tuple[tuple[str, str, str | None, str | None], ...] = (
     ("ssvs", "SSVS", None, "ssvs"),
     ("ours", "Ours (CBiRRT + MPC)", "cbirrt", "mpc"),
 )
+#: A row's label where only its planner ran (the planning-only scenes).
+_PLANNER_LABELS: Mapping[str, str] = {"cbirrt": "CBiRRT (ours)"}
+#: The mark on our empty manipulation cell of the FFG-RRT and TS-RRT rows, and its note.
+_NO_MANIPULATION_MARK = "(a)"
+_NO_MANIPULATION_NOTE = (
+    "(a) FFG-RRT and TS-RRT are planners: our reproduction runs no manipulation trial for "
+    "them (the closed loop runs for the controllers IBVS, SSVS and ours, the MPC following "
+    "CBiRRT's plan). The paper reports 8/8 manipulation success in these rows, without "
+    "naming the controller that executed their plans (presumably its MPC)."
+)
 
 
 def wilson_interval(
@@ -288,7 +298,9 @@ class Table2:
         -------
         str
             One Markdown table per object (the paper's 13 columns do not fit a page as
-            one), rows FFG-RRT, TS-RRT, IBVS, SSVS, Ours as in the paper, then notes.
+            one), rows FFG-RRT, TS-RRT, IBVS, SSVS, Ours as in the paper, a footnote on
+            the manipulation cells the planner rows leave empty, then the planning-only
+            scenes (rows named by planner) and notes.
         """
 
         out = [
@@ -303,8 +315,11 @@ class Table2:
             rows = []
             for key, label, planner, ctrl in _ROWS:
                 paper = PAPER_TABLE2.get(obj, {}).get(key, ("-", "-", "-"))
-                # FFG-RRT / TS-RRT rows: the paper executed their plans with its MPC; we
-                # run the closed loop for ours only (manipulation of their plans: "-").
+                # FFG-RRT / TS-RRT rows: planners only, no manipulation trial of ours beside
+                # the paper's 8/8 — the footnote below the tables says why.
+                manipulation = self._rate("manipulation", obj, ctrl)
+                if ctrl is None and paper[2] != "-":
+                    manipulation = f"{manipulation} {_NO_MANIPULATION_MARK}"
                 rows.append(
                     [
                         label,
@@ -312,7 +327,7 @@ class Table2:
                         paper[0],
                         self._time(obj, planner),
                         paper[1],
-                        self._rate("manipulation", obj, ctrl),
+                        manipulation,
                         paper[2],
                     ]
                 )
@@ -332,6 +347,9 @@ class Table2:
                 )
             )
             out.append("")
+        if self.objects:
+            out.append(_NO_MANIPULATION_NOTE)
+            out.append("")
         if self.scenes and self.planning_trials:
             out.append("### beyond the paper: scenes where the straight deformation is blocked")
             rows = []
@@ -342,7 +360,7 @@ class Table2:
                     rows.append(
                         [
                             scene,
-                            label,
+                            _PLANNER_LABELS.get(planner, label),  # the planner, no controller
                             self._rate("planning", scene, planner),
                             self._time(scene, planner),
                         ]
