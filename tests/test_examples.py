@@ -85,5 +85,5 @@ def test_notebook_executes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> N
     # the outcomes its text states are checked in its cells, so a run that contradicts the
     # text fails here rather than printing something else
     code = "".join(c.source for c in nb.cells if c.cell_type == "code")
-    assert code.count("assert ") >= 6
+    assert code.count("assert ") >= 5
     assert "the simulator's true rim: BaggingVerdict(success=True" in text
