@@ -7,13 +7,16 @@ wrong with it.  None of them uses ``assert``.
 
 from __future__ import annotations
 
-import logging
 import math
 import numbers
+import sys
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from soibag.errors import UnitsWarning
 
 __all__ = [
     "as_rng",
@@ -29,12 +32,12 @@ __all__ = [
     "check_unit_interval",
     "check_vector",
     "check_weights",
+    "user_stacklevel",
     "warn_length_scale",
+    "warn_user",
 ]
 
 FloatArray = NDArray[np.float64]
-
-logger = logging.getLogger(__name__)
 
 #: Range of lengths, m, that a bag, its rim or its workspace plausibly spans.  A length
 #: outside it is far more often a unit mistake (millimetres) than a real bag.
@@ -335,15 +338,60 @@ def check_weights(
     return w
 
 
+def _in_package(name: object) -> bool:
+    return isinstance(name, str) and (name == "soibag" or name.startswith("soibag."))
+
+
+def user_stacklevel() -> int:
+    """The ``stacklevel`` of ``warnings.warn`` that names the first caller outside soibag.
+
+    Counted for a ``warnings.warn`` call made in the function that calls this one: 1 is
+    that function, 2 its caller, and so on up to the first frame whose module is not
+    ``soibag`` or one of its submodules (the user's call, however deep inside the
+    library the warning arose).
+
+    Returns
+    -------
+    int
+        At least 2.
+    """
+    frame = sys._getframe(2)  # the caller of the function that warns
+    level = 2
+    while frame.f_back is not None and _in_package(frame.f_globals.get("__name__")):
+        frame = frame.f_back
+        level += 1
+    return level
+
+
+def warn_user(message: str, category: type[Warning]) -> None:
+    """``warnings.warn(message, category)`` attributed to the user's call.
+
+    The warning's file and line are those of the first caller outside soibag
+    (:func:`user_stacklevel`), so the default filter shows it once per line of the user's
+    code and the message points where the mistake is.
+
+    Parameters
+    ----------
+    message : str
+        The warning's text.
+    category : type of Warning
+        A subclass of :class:`soibag.errors.SoibagWarning`, for example
+        :class:`~soibag.errors.UnitsWarning`.
+    """
+    warnings.warn(message, category, stacklevel=user_stacklevel())
+
+
 def warn_length_scale(
     value: object, name: str, *, low: float | None = None, high: float | None = None
 ) -> None:
-    """Warn (``logging``, level WARNING) when a length looks like it is not in metres.
+    """Warn (:class:`~soibag.errors.UnitsWarning`) when a length looks like it is not in metres.
 
     soibag works in SI units.  A rim perimeter of ``680`` or a cloud spanning hundreds of
     units is almost always millimetres passed where metres were meant; the computation
-    may still "succeed" on it, so the warning names the likely cause.  Nothing is raised
-    and the value is not changed.
+    may still "succeed" on it, so the warning names the argument, its value, the
+    plausible range and the likely cause.  It is a ``warnings.warn`` pointing at the
+    user's call (:func:`warn_user`), so it is shown by default; nothing is raised and the
+    value is not changed.
 
     Parameters
     ----------
@@ -362,18 +410,14 @@ def warn_length_scale(
         return
     size = float(arr.max())
     if size > hi:
-        logger.warning(
-            "%s = %.6g m is far larger than a bag (> %g m): soibag works in metres; "
-            "was it given in millimetres?",
-            name,
-            size,
-            hi,
+        warn_user(
+            f"{name} = {size:.6g} m is far larger than a bag (> {hi:g} m): soibag works in "
+            "metres; was it given in millimetres?",
+            UnitsWarning,
         )
     elif 0.0 < size < lo:
-        logger.warning(
-            "%s = %.6g m is far smaller than a bag (< %g m): soibag works in metres; "
-            "was it given in kilometres or already scaled?",
-            name,
-            size,
-            lo,
+        warn_user(
+            f"{name} = {size:.6g} m is far smaller than a bag (< {lo:g} m): soibag works in "
+            "metres; was it given in kilometres or already scaled?",
+            UnitsWarning,
         )

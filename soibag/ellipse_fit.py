@@ -340,9 +340,9 @@ def bagging_soi(
 
     Notes
     -----
-    A perimeter or an outline far outside a bag's size (beyond 5 m, below 1 cm) is
-    logged as a warning naming millimetres as the likely cause; it is not refused, since
-    the geometry is scale-free.
+    A perimeter or an outline far outside a bag's size (beyond 5 m, below 1 cm) gives a
+    :class:`~soibag.errors.UnitsWarning` naming millimetres as the likely cause; it is not
+    refused, since the geometry is scale-free.
 
     Raises
     ------

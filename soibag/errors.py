@@ -30,6 +30,8 @@ __all__ = [
     "SafetyViolation",
     "SoibagError",
     "SoibagWarning",
+    "UnitsWarning",
+    "WorkspaceWarning",
 ]
 
 
@@ -189,4 +191,27 @@ class PerimeterWarning(SoibagWarning):
 
     The loop carries on with the measurement (:mod:`soibag.loop.perimeter`); the run's
     report says so too.
+    """
+
+
+class UnitsWarning(SoibagWarning):
+    """A length far outside what a bag, its rim or its workspace spans: likely wrong units.
+
+    soibag works in metres; a perimeter of ``680`` or a cloud spanning hundreds of units
+    is almost always millimetres passed where metres were meant.  The computation goes on
+    with the value as given (it may even "succeed"), so the warning names the argument,
+    its value and the likely cause.  Issued with ``warnings.warn``, pointing at the call
+    in the user's code; ``warnings.simplefilter("error", UnitsWarning)`` makes it an
+    error.
+    """
+
+
+class WorkspaceWarning(SoibagWarning):
+    """A grasp starts outside the workspace box of the safety limits.
+
+    :func:`~soibag.hardware.safety.saturate` lets an arm outside the box move only back
+    towards it, so the Jacobian probe and most commands are cut: the run is likely to
+    fail.  Issued at set-up (:func:`soibag.loop.run_bagging`,
+    :meth:`soibag.loop.BaggingController.check_workspace`) naming the grasp, the axis
+    and the bound (:meth:`soibag.hardware.SafetyLimits.outside_workspace`).
     """

@@ -29,7 +29,9 @@ from soibag._validate import (
     check_positive,
     check_vector,
     warn_length_scale,
+    warn_user,
 )
+from soibag.errors import UnitsWarning
 from soibag.frames import Frame
 
 __all__ = ["BaggableObject", "Catalogue", "catalogue", "load_object"]
@@ -516,8 +518,8 @@ def load_object(
         The object's name; the file's stem by default.
     scale : float, optional
         Factor applied to the coordinates, e.g. ``1e-3`` for a scan in millimetres.  A
-        mesh that spans more than 5 m (or less than 1 cm) after scaling is logged as a
-        warning naming the likely unit mistake.
+        mesh that spans more than 5 m (or less than 1 cm) after scaling gives a
+        :class:`~soibag.errors.UnitsWarning` naming the likely unit mistake.
 
     Returns
     -------
@@ -546,12 +548,10 @@ def load_object(
         # a scan in millimetres loaded with scale=1 is a 100 m object
         size = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
         if size > 5.0:
-            logger.warning(
-                "the mesh in %s spans %.4g m after scale=%g: soibag works in metres; was it "
-                "given in millimetres? (load_object(path, scale=1e-3))",
-                p.name,
-                size,
-                factor,
+            warn_user(
+                f"the mesh in {p.name} spans {size:.4g} m after scale={factor:g}: soibag "
+                "works in metres; was it given in millimetres? (load_object(path, scale=1e-3))",
+                UnitsWarning,
             )
         else:
             warn_length_scale(size, f"the size of the mesh in {p.name}")

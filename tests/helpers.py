@@ -6,11 +6,14 @@ puts this directory on ``sys.path``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import warnings
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
 from soibag.ellipse_fit import bagging_soi
+from soibag.errors import SoibagWarning
 from soibag.geometry import Box
 from soibag.hardware.protocols import CameraIntrinsics, RGBDFrame
 from soibag.objects import catalogue
@@ -26,6 +29,14 @@ N_X = 16
 SMALL_CAMERA = CameraIntrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
 #: Its pose: above and in front of a rim at 0.45 m.
 FRONT_POSE = look_at((0.0, -0.40, 1.00), (0.0, 0.0, 0.45))
+
+
+@contextlib.contextmanager
+def no_soibag_warning() -> Iterator[None]:
+    """A block in which any :class:`~soibag.errors.SoibagWarning` is an error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SoibagWarning)
+        yield
 
 
 def render_curve(

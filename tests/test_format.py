@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
-import logging
+import subprocess
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from helpers import no_soibag_warning
 
 from soibag._format import summary_repr, summary_value
 from soibag._validate import warn_length_scale
+from soibag.errors import SoibagWarning, UnitsWarning
 
 
 @dataclass(frozen=True, repr=False)
@@ -48,16 +51,47 @@ def test_summary_value(value: object, expected: str) -> None:
     assert summary_value(value) == expected
 
 
-def test_warn_length_scale(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.WARNING, logger="soibag._validate"):
+def test_warn_length_scale() -> None:
+    assert issubclass(UnitsWarning, SoibagWarning) and issubclass(UnitsWarning, UserWarning)
+    with no_soibag_warning():
         warn_length_scale(0.68, "perimeter")
-        assert caplog.records == []
+    with pytest.warns(UnitsWarning, match="millimetres") as rec:
         warn_length_scale(680.0, "perimeter")
-        assert "millimetres" in caplog.text and "perimeter" in caplog.text
-        caplog.clear()
+    assert len(rec) == 1 and str(rec[0].message).startswith("perimeter = 680 m")
+    assert "5 m" in str(rec[0].message)  # the plausible range's bound
+    with pytest.warns(UnitsWarning, match="far smaller"):
         warn_length_scale(np.array([[0.0, 1e-5, np.nan]]), "x")
-        assert "far smaller" in caplog.text
-        caplog.clear()
+    with no_soibag_warning():
         warn_length_scale(np.array([np.nan]), "x")
         warn_length_scale(0.0, "x")
-        assert caplog.records == []
+
+
+def test_units_warning_points_at_the_users_call() -> None:
+    """However deep in the library it arises, the warning names the caller's line."""
+    from soibag.ellipse_fit import bagging_soi
+    from soibag.objects import catalogue
+
+    v = catalogue()["coffee_box"].bottom_vertices()
+    with pytest.warns(UnitsWarning) as rec:
+        line = sys._getframe().f_lineno + 1
+        soi = bagging_soi(v * 1000.0, 680.0, 32)
+    assert soi.success  # it still runs: the warning is what tells the user
+    texts = [str(w.message) for w in rec]
+    assert any(t.startswith("perimeter = 680 m") and "millimetres" in t for t in texts)
+    assert any(t.startswith("the extent of vertices = 100 m") for t in texts)
+    assert {(w.filename, w.lineno) for w in rec} == {(__file__, line)}
+    with no_soibag_warning():
+        bagging_soi(v, 0.68, 32)
+
+
+def test_units_warning_is_shown_by_default() -> None:
+    """In a fresh interpreter with the default filters, the warning reaches stderr."""
+    code = (
+        "from soibag.objects import catalogue\n"
+        "from soibag.ellipse_fit import bagging_soi\n"
+        "bagging_soi(catalogue()['coffee_box'].bottom_vertices() * 1000, 680, 32)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=False)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "<string>:3: UnitsWarning: perimeter = 680 m is far larger than a bag" in out.stderr

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from helpers import no_soibag_warning
 
+from soibag.errors import UnitsWarning
 from soibag.objects import BaggableObject, catalogue, load_object
 
 PAPER_OBJECTS = ("coffee_box", "canned_pineapple", "grapefruit", "triangular_prism")
@@ -185,7 +187,8 @@ def test_load_object_round_trip(tmp_path: Path) -> None:
     assert obj.name == "scan_box"
     np.testing.assert_allclose(obj.bounds[1] - obj.bounds[0], [0.08, 0.05, 0.12], atol=1e-9)
     assert obj.signed_distance([[0.0, 0.0, 0.0]])[0] == pytest.approx(-0.025)
-    assert load_object(path, name="box").name == "box"
+    with pytest.warns(UnitsWarning, match="millimetres"):  # no scale: a 120 m box
+        assert load_object(path, name="box").name == "box"
 
 
 def test_load_large_mesh(tmp_path: Path) -> None:
@@ -284,16 +287,14 @@ def test_unknown_catalogue_name_lists_the_known_ones() -> None:
     assert "banana" not in cat
 
 
-def test_mesh_in_millimetres_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_mesh_in_millimetres_warns(tmp_path: Path) -> None:
     path = tmp_path / "tin.stl"
     trimesh.creation.cylinder(radius=42.0, height=110.0).export(path)
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match=r"millimetres.*scale=1e-3") as rec:
         load_object(path)
-    assert "millimetres" in caplog.text and "scale=1e-3" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="soibag"):
+    assert rec[0].filename == __file__  # the user's call, not the library's line
+    with no_soibag_warning():
         obj = load_object(path, scale=1e-3)
-    assert caplog.text == ""
     assert obj.bounds[1, 2] - obj.bounds[0, 2] == pytest.approx(0.11)
 
 

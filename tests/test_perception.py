@@ -6,10 +6,11 @@ import colorsys
 
 import numpy as np
 import pytest
-from helpers import box_between, render_curve
+from helpers import box_between, no_soibag_warning, render_curve
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from soibag.errors import UnitsWarning
 from soibag.hardware.protocols import CameraIntrinsics, RGBDFrame
 from soibag.perception import (
     DEFAULT_HSV_HIGH,
@@ -413,14 +414,13 @@ def test_default_depth_offset_centres_the_cloud_on_the_sim_rim_axis() -> None:
     assert abs(centred) < 0.15 * abs(raw)
 
 
-def test_depth_far_beyond_range_warns_of_units(caplog: pytest.LogCaptureFixture) -> None:
+def test_depth_far_beyond_range_warns_of_units() -> None:
     intr = CameraIntrinsics(8, 6, 100.0, 100.0, 4.0, 3.0)
     color = np.zeros((6, 8, 3), dtype=np.uint8)
     color[:] = GREEN
     frame = _frame(color, np.full((6, 8), 1400.0), intr)  # millimetres, as floats
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match="millimetres"):
         assert rim_cloud(frame).shape == (0, 3)
-    assert "millimetres" in caplog.text
 
 
 def test_integer_depth_is_refused_with_the_depth_scale() -> None:
@@ -440,18 +440,15 @@ def test_frame_repr_is_one_line() -> None:
     assert "\n" not in text and "color=array(6, 8, 3)" in text and len(text) < 200
 
 
-def test_workspace_and_tube_radius_in_millimetres_warn(caplog: pytest.LogCaptureFixture) -> None:
+def test_workspace_and_tube_radius_in_millimetres_warn() -> None:
     intr = CameraIntrinsics(8, 6, 100.0, 100.0, 4.0, 3.0)
     color = np.zeros((6, 8, 3), dtype=np.uint8)
     color[:] = GREEN
     frame = _frame(color, np.full((6, 8), 1.0), intr)
-    with caplog.at_level("WARNING", logger="soibag"):
+    with no_soibag_warning():
         rim_cloud(frame, workspace=((-1.0, -1.0, 0.0), (1.0, 1.0, 1.5)))
-    assert caplog.text == ""
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match="millimetres") as rec:
         rim_cloud(frame, workspace=((-1000.0, -1000.0, 0.0), (1000.0, 1000.0, 1500.0)))
-    assert "workspace = 1500 m" in caplog.text and "millimetres" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="soibag"):
+    assert "workspace = 1500 m" in str(rec[0].message)
+    with pytest.warns(UnitsWarning, match="tube_radius = 4 m"):
         rim_cloud(frame, tube_radius=4.0)
-    assert "tube_radius = 4 m" in caplog.text

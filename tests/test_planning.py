@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 
@@ -14,7 +13,7 @@ from hypothesis import strategies as st
 
 from soibag.cbirrt import PlanResult
 from soibag.ellipse_fit import bagging_soi
-from soibag.errors import PlanningFailed
+from soibag.errors import PlanningFailed, UnitsWarning
 from soibag.frames import align_ring
 from soibag.objects import catalogue
 from soibag.planning import (
@@ -435,15 +434,16 @@ def test_registered_planner_is_used_and_unknown_names_are_listed() -> None:
         register_planner("", counting)
 
 
-def test_millimetres_warn_and_fail_fast(caplog: pytest.LogCaptureFixture) -> None:
+def test_millimetres_warn_and_fail_fast() -> None:
     _, xd, xs = grapefruit_soi()
     x0 = align_ring(initial_rim([0.0, 0.0, 0.40], OMEGA, N_X), xd)
     t0 = time.perf_counter()
-    with caplog.at_level(logging.WARNING), pytest.raises(ValueError, match="millimetres"):
+    with pytest.warns(UnitsWarning) as rec, pytest.raises(ValueError, match="millimetres"):
         plan_soi_path(1000 * x0, 1000 * xd, 1000 * xs, perimeter=1000 * OMEGA,
                       config=PlannerConfig(time_limit=30.0))
     assert time.perf_counter() - t0 < 1.0  # not the 30 s budget
-    assert "perimeter" in caplog.text and "millimetres" in caplog.text
+    texts = [str(w.message) for w in rec]
+    assert any("perimeter" in t and "millimetres" in t for t in texts)
 
 
 def test_scene_accepts_one_box_and_results_print_in_one_line() -> None:

@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
 import pytest
+from helpers import no_soibag_warning
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
 from soibag.benchmarks.projection import measure, reference_project_stable, saddled_rim
+from soibag.errors import UnitsWarning
 from soibag.scenarios import realistic_rim
 from soibag.stable_projection import (
     Ellipse3D,
@@ -408,31 +409,31 @@ def test_project_check_false_same_answer() -> None:
         project_stable(np.outer(np.linspace(0, 1, 10), [1.0, 2.0, 3.0]), OMEGA, check=False)
 
 
-def test_project_millimetres_warn_and_fail(caplog: pytest.LogCaptureFixture) -> None:
+def _texts(record: pytest.WarningsRecorder) -> str:
+    return "\n".join(str(w.message) for w in record)
+
+
+def test_project_millimetres_warn_and_fail() -> None:
     x = saddled_rim(30, rng=12)
-    with caplog.at_level(logging.WARNING, logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         res = project_stable(x * 1000.0, OMEGA)
-    assert "diameter of x" in caplog.text and "millimetres" in caplog.text
+    assert "diameter of x" in _texts(rec) and "millimetres" in _texts(rec)
     assert not res.success
     assert "units" in res.message and "metres" in res.message
     # C4 and C5 still hold: the answer is an ellipse of perimeter ω at the centroid
     assert abs(res.perimeter_ratio - 1.0) <= 1e-3 and res.center_offset < 0.01
-    caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         res = project_stable(x, 680.0, lambda5=10.0)
-    assert "perimeter" in caplog.text and "millimetres" in caplog.text
+    assert "perimeter" in _texts(rec) and "millimetres" in _texts(rec)
     assert not res.success and "units" in res.message
     # both in millimetres: consistent sizes, so it converges, but both lengths are flagged
-    caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         res = project_stable(x * 1000.0, 680.0, lambda5=10.0)
     assert res.success, res.message
-    assert "perimeter" in caplog.text and "diameter of x" in caplog.text
+    assert "perimeter" in _texts(rec) and "diameter of x" in _texts(rec)
     # metres: silent
-    caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="soibag"):
+    with no_soibag_warning():
         assert project_stable(x, OMEGA).success
-    assert caplog.text == ""
 
 
 def test_stable_projection_repr_is_one_line() -> None:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import no_soibag_warning
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from soibag.errors import UnitsWarning
 from soibag.synthetic import RimCloud, RimCurve, sample_rim_cloud
 
 
@@ -138,17 +140,13 @@ def test_bad_inputs() -> None:
         sample_rim_cloud(c, 10, rng="seed")  # type: ignore[arg-type]
 
 
-def test_lengths_in_millimetres_warn(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level("WARNING", logger="soibag"):
+def test_lengths_in_millimetres_warn() -> None:
+    with no_soibag_warning():
         RimCurve()
-    assert caplog.text == ""
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match="perimeter = 680 m.*millimetres"):
         curve = RimCurve(perimeter=680.0, saddle=10.0, sag=8.0)
-    assert "perimeter = 680 m" in caplog.text and "millimetres" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match="tube_radius = 3 m"):
         sample_rim_cloud(curve, 100, n_outliers=0, tube_radius=3.0, rng=0)
-    assert "tube_radius = 3 m" in caplog.text
 
 
 def test_reprs_are_one_line() -> None:

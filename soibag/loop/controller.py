@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-import warnings
 from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
@@ -35,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from soibag._validate import as_rng, check_positive, check_rigid_transform
+from soibag._validate import as_rng, check_positive, check_rigid_transform, warn_user
 from soibag.broyden import BroydenJacobian
 from soibag.control import ShapeController, check_controller, make_controller
 from soibag.ellipse_fit import BaggingSOI
@@ -251,7 +250,7 @@ class BaggingController:
             self._event(m, "unchecked", given, msg)
         elif inconsistent(given, m, tol) and m.method != "arc_fit":
             msg = describe_switch(given, m, True, "at the first frame")
-            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            warn_user(msg, PerimeterWarning)
             logger.warning(msg)
             self._use_perimeter(m.perimeter, "corrected")
             self._switches += 1
@@ -264,7 +263,7 @@ class BaggingController:
                 f"first frame as {m.describe()}: keeping the given value until the rim is "
                 "seen whole"
             )
-            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            warn_user(msg, PerimeterWarning)
             logger.warning(msg)
             self._event(m, "disputed", given, msg)
         else:
@@ -295,7 +294,7 @@ class BaggingController:
             f"the first frame cannot be completed with the perimeter given ({given:.3f} m: "
             f"{why}); using the measured {m.describe()}"
         )
-        warnings.warn(msg, PerimeterWarning, stacklevel=3)
+        warn_user(msg, PerimeterWarning)
         logger.warning(msg)
         self._event(m, "corrected", given, msg)
         return retry
@@ -317,7 +316,7 @@ class BaggingController:
         given = self.perimeter_source in ("given", "corrected")
         msg = describe_switch(before, m, given, "on the tracked rim")
         if given:
-            warnings.warn(msg, PerimeterWarning, stacklevel=3)
+            warn_user(msg, PerimeterWarning)
             logger.warning(msg)
         else:
             logger.info(msg)
