@@ -390,14 +390,18 @@ def probe_jacobian(
                 continue
             if not allowed >= min_motion * s[k]:
                 raise RobotError(
-                    f"probe of pose entry {k}: the safety limits allow only {allowed:.3g} "
-                    f"of motion (the probe asks {2.0 * s[k]:.3g})"
+                    f"probe of pose entry {k} ({_ENTRIES[k]}): the safety limits allow only "
+                    f"{allowed:.3g} of motion (the probe asks {2.0 * s[k]:.3g})"
+                    + _workspace_note(limits, r0, k)
                 )
             if not moved >= min_motion * allowed:
+                note = _workspace_note(limits, r0, k)
                 raise RobotError(
-                    f"probe of pose entry {k} moved {moved:.3g} instead of {allowed:.3g}: "
-                    "the arm refused or saturated it (lower step or check the limits)"
-                )
+                    f"probe of pose entry {k} ({_ENTRIES[k]}) moved {moved:.3g} instead of "
+                    f"{allowed:.3g}: "
+                    + (note.removeprefix(": ") if note else
+                       "the arm refused or saturated it (lower step or check the limits)")
+                )  # fmt: skip
             J[:, k] = (xp - xm) / moved
         _return_to(send, arm, r0, s, return_tol, max_return_steps)
     except BaseException:
@@ -405,6 +409,31 @@ def probe_jacobian(
         raise
     logger.debug("probe_jacobian: |J|_F = %.4g", float(np.linalg.norm(J)))
     return J
+
+
+#: What each entry of the pose vector ``r`` (12,) is, for messages.
+_ENTRIES: tuple[str, ...] = tuple(
+    f"{side} {what}" for side in ("left", "right")
+    for what in ("x", "y", "z", "rotation x", "rotation y", "rotation z")
+)  # fmt: skip
+
+
+def _workspace_note(limits: SafetyLimits | None, r0: FloatArray, k: int) -> str:
+    """Why ``limits`` cut the probe of entry ``k`` from ``r0``: that coordinate starts
+    outside the workspace ("" if it does not)."""
+    if limits is None or k % 6 >= 3:  # a rotation entry: no workspace
+        return ""
+    side, axis = ("left", "right")[k // 6], "xyz"[k % 6]
+    outside = [w for w in limits.outside_workspace(r0) if w.startswith(f"the {side} tool "
+               f"point's {axis} ")]  # fmt: skip
+    if not outside:
+        return ""
+    return (
+        f": {'; '.join(outside)} (SafetyLimits.workspace_min/max); an arm outside the "
+        "workspace may only move back into it, so the probe's return motion was cut.  "
+        "Start the grasps inside the workspace, or give limits whose workspace holds "
+        "them (LoopConfig.guards.limits)"
+    )
 
 
 def _return_to(

@@ -211,6 +211,31 @@ def test_probe_refused_motion_raises_and_stops_the_arm() -> None:
     assert arm.stopped == 1
 
 
+def test_probe_from_outside_the_workspace_names_the_bound() -> None:
+    """A grasp below the workspace (an object placed at the origin, the bag hanging below
+    it): saturate lets the arm only move back in, so the probe's return is cut; the error
+    names the bound and the value instead of "the arm refused or saturated it"."""
+    from soibag.hardware.safety import SafetyLimits
+
+    rng = np.random.default_rng(9)
+    arm = LinearArm(rng.normal(size=(3 * N_X, 12)), rng.normal(size=(N_X, 3)))
+    arm.r0 = np.array([-0.1, 0.0, -0.11, 0.0, 0.0, 0.0, 0.1, 0.0, 0.05, 0.0, 0.0, 0.0])
+    arm.r = arm.r0.copy()
+    limits = SafetyLimits(0.01, 0.05)  # the default workspace: z in [0, 1.5] m
+    with pytest.raises(RobotError) as info:
+        probe_jacobian(arm, arm.observe, limits=limits)
+    msg = str(info.value)
+    assert msg.startswith("probe of pose entry 2 (left z) moved 0 instead of 0.005: ")
+    assert "the left tool point's z = -0.11 m is below workspace_min z = 0 m" in msg
+    assert "right tool point" not in msg  # inside: not named
+    assert "refused or saturated" not in msg
+    assert arm.stopped == 1
+    # inside the workspace the same probe works
+    arm.r0[2] = 0.05
+    arm.r = arm.r0.copy()
+    np.testing.assert_allclose(probe_jacobian(arm, arm.observe, limits=limits), arm.J, atol=1e-9)
+
+
 def test_probe_observer_failure_stops_the_arm() -> None:
     arm = LinearArm(np.ones((3 * N_X, 12)), np.zeros((N_X, 3)))
     calls = {"n": 0}

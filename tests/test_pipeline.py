@@ -515,6 +515,62 @@ def test_full_loop_bags_the_coffee_box_from_a_hard_start(seed: int) -> None:
     assert set(rep.timings) >= {"capture", "perception", "tracking", "control", "cycle"}
 
 
+def test_an_object_at_the_origin_warns_and_names_the_workspace_bound() -> None:
+    """The first-hour trap: an object placed at the origin leaves the bag hanging below
+    z = 0, outside the default workspace.  Set-up warns (WorkspaceWarning, naming the
+    grasps, the axis and the bound) before the probe; the probe's failure names the same
+    bound; with a workspace that holds the grasps the same start bags."""
+    import dataclasses
+
+    from soibag.errors import WorkspaceWarning
+    from soibag.loop import GuardConfig
+    from soibag.loop.guards import default_limits
+
+    obj = OBJ.translated([0.0, 0.0, -OBJ.bottom_height])  # bottom centre at the origin
+    sim = BagRimSim(0.68, obj=obj, rng=0)
+    z = sim.poses()[[2, 8]]
+    assert np.all(z < 0.0)  # the grasps hang below the object
+    with pytest.warns(WorkspaceWarning) as rec:
+        rep = run_bagging(sim, SimDepthCamera(sim, rng=0), BaggingTask(obj, 0.68), rng=0,
+                          max_steps=5)  # fmt: skip
+    assert len(rec) == 1 and rec[0].filename == __file__  # the user's call
+    text = str(rec[0].message)
+    assert f"the left tool point's z = {z[0]:.4g} m is below workspace_min z = 0 m" in text
+    assert f"the right tool point's z = {z[1]:.4g} m is below workspace_min z = 0 m" in text
+    assert rep.outcome is Outcome.FAULT and rep.steps == 0
+    assert rep.reason.startswith("RobotError: probe of pose entry 2 (left z) moved 0 ")
+    assert "is below workspace_min z = 0 m" in rep.reason
+    # the remedy the messages name: a workspace that holds the grasps
+    sim = BagRimSim(0.68, obj=obj, rng=0)
+    limits = dataclasses.replace(default_limits(0.68), workspace_min=np.array([-1, -1, -0.5]))
+    bc = BaggingController(BaggingTask(obj, 0.68), config=LoopConfig(
+        guards=GuardConfig(limits=limits)))  # fmt: skip
+    assert bc.check_workspace(sim.poses()) == []
+    rep = run_bagging(sim, SimDepthCamera(sim, rng=0), BaggingTask(obj, 0.68), rng=0,
+                      config=LoopConfig(guards=GuardConfig(limits=limits)))  # fmt: skip
+    assert rep.success, rep.reason
+
+
+def test_check_workspace_bad_input() -> None:
+    from soibag.errors import WorkspaceWarning
+
+    bc = BaggingController(TASK)
+    with pytest.raises(ControlFault, match="poses"):
+        bc.check_workspace(np.zeros(11))
+    with pytest.raises(ControlFault, match="poses"):
+        bc.check_workspace(np.full(12, np.nan))
+    inside = np.array([-0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 0.1, 0.0, 0.3, 0.0, 0.0, 0.0])
+    assert bc.check_workspace(inside) == []
+    outside = inside.copy()
+    outside[6] = 1.2
+    with pytest.warns(WorkspaceWarning, match="the right tool point's x = 1.2 m is above "
+                      "workspace_max x = 1 m"):  # fmt: skip
+        assert len(bc.check_workspace(outside)) == 1
+    unknown = BaggingController(BaggingTask(OBJ, None))
+    with pytest.raises(ControlFault, match="perimeter is not measured"):
+        unknown.check_workspace(inside)
+
+
 def test_straight_raise_from_a_hard_start_fails() -> None:
     """The hard start is hard: raising both arms straight up does not bag the box."""
     from soibag.benchmarks.closed_loop import StraightRaise

@@ -308,3 +308,33 @@ def test_integers_beyond_float64_are_refused_naming_the_argument() -> None:
         saturate([10**400] + [0] * 11, LIMITS, POSES)
     with pytest.raises(ValueError, match="max_translation_step"):
         SafetyLimits(10**400, 0.05)
+
+
+def test_outside_workspace_names_the_point_the_axis_and_the_bound() -> None:
+    assert LIMITS.outside_workspace(POSES) == []
+    poses = POSES.copy()
+    poses[2] = -0.11  # the left grasp 21 cm below the box (workspace_min z = 0.1)
+    poses[6] = 0.7  # the right one 20 cm beyond workspace_max x = 0.5
+    assert LIMITS.outside_workspace(poses) == [
+        "the left tool point's z = -0.11 m is below workspace_min z = 0.1 m",
+        "the right tool point's x = 0.7 m is above workspace_max x = 0.5 m",
+    ]
+    # on the bound, or within tol of it, is inside
+    poses = POSES.copy()
+    poses[2], poses[8] = 0.1, 0.9 + 1e-12
+    assert LIMITS.outside_workspace(poses) == []
+    assert LIMITS.outside_workspace(poses, tol=0.0) == [
+        "the right tool point's z = 0.9 m is above workspace_max z = 0.9 m"
+    ]
+    # a rotation entry far out is not a position
+    poses[3] = 10.0
+    assert LIMITS.outside_workspace(poses) == []
+
+
+def test_outside_workspace_bad_input() -> None:
+    with pytest.raises(ValueError, match="poses"):
+        LIMITS.outside_workspace(np.zeros(6))
+    with pytest.raises(ValueError, match="poses"):
+        LIMITS.outside_workspace(np.full(12, np.nan))
+    with pytest.raises(ValueError, match="poses"):
+        LIMITS.outside_workspace([])

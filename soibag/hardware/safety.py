@@ -139,6 +139,45 @@ class SafetyLimits:
         r = check_vector(poses, "poses", 12)
         return self._violations(du.tolist(), r.tolist(), tol)
 
+    def outside_workspace(self, poses: ArrayLike, *, tol: float = 1e-9) -> list[str]:
+        """Where the tool points at ``poses`` lie outside the workspace box, in words.
+
+        An arm outside the box may only move back towards it (:func:`saturate`), so a
+        motion away from the box on that axis — a probe's return, say — is cut to zero.
+
+        Parameters
+        ----------
+        poses : array_like, shape (12,)
+            Pose vector ``r`` (positions m, rotation vectors rad).
+        tol : float, optional
+            Distance outside the box tolerated, m.
+
+        Returns
+        -------
+        list of str
+            One entry per tool point and axis outside the box, naming the coordinate and
+            the bound, e.g. ``"the left tool point's z = -0.07 m is below workspace_min
+            z = 0 m"``; empty when both tool points are inside.
+
+        Raises
+        ------
+        ValueError
+            ``poses`` is not a finite vector of 12.
+        """
+        r = check_vector(poses, "poses", 12)
+        out: list[str] = []
+        for arm, side in ((0, "left"), (6, "right")):
+            for i, axis in enumerate("xyz"):
+                p = float(r[arm + i])
+                lo, hi = float(self.workspace_min[i]), float(self.workspace_max[i])
+                if p < lo - tol:
+                    out.append(f"the {side} tool point's {axis} = {p:.4g} m is below "
+                               f"workspace_min {axis} = {lo:.4g} m")  # fmt: skip
+                elif p > hi + tol:
+                    out.append(f"the {side} tool point's {axis} = {p:.4g} m is above "
+                               f"workspace_max {axis} = {hi:.4g} m")  # fmt: skip
+        return out
+
     def _violations(self, du: list[float], r: list[float], tol: float) -> list[str]:
         """:meth:`violations` on validated plain lists (12 floats each; no numpy overhead)."""
         out: list[str] = []

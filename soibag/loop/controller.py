@@ -38,7 +38,7 @@ from soibag._validate import as_rng, check_positive, check_rigid_transform, warn
 from soibag.broyden import BroydenJacobian
 from soibag.control import ShapeController, check_controller, make_controller
 from soibag.ellipse_fit import BaggingSOI
-from soibag.errors import ControlFault, PerimeterWarning
+from soibag.errors import ControlFault, PerimeterWarning, WorkspaceWarning
 from soibag.geometry import ring_length
 from soibag.hardware.safety import SafetyLimits
 from soibag.loop.config import LoopConfig
@@ -170,6 +170,7 @@ class BaggingController:
         self.last_timings: dict[str, float] = {}
         self._idle = 0
         self._poses: FloatArray | None = None
+        self._workspace_checked = False
 
     def _build_guard(self, perimeter: float) -> None:
         guards = self.config.guards
@@ -196,6 +197,54 @@ class BaggingController:
         if self._limits is None:
             raise ControlFault("the perimeter is not measured yet: observe a first frame")
         return self._limits
+
+    def check_workspace(self, poses: ArrayLike) -> list[str]:
+        """Warn when a grasp at ``poses`` lies outside the workspace of :attr:`limits`.
+
+        An arm outside the box may only move back towards it
+        (:func:`~soibag.hardware.safety.saturate`): the Jacobian probe's return motion and
+        most commands on that axis are cut, and the run fails.  The common cause is an
+        object placed low (the default workspace starts at ``z = 0``) with the bag hanging
+        below it.  :func:`~soibag.loop.run_bagging` calls this at set-up, before the
+        probe; :meth:`step` on its first call, unless it was called already.
+
+        Parameters
+        ----------
+        poses : array_like, shape (12,)
+            The arms' pose ``r``, m and rad.
+
+        Returns
+        -------
+        list of str
+            Each tool point coordinate outside the box, with the bound
+            (:meth:`~soibag.hardware.safety.SafetyLimits.outside_workspace`); empty when
+            both grasps are inside.
+
+        Warns
+        -----
+        WorkspaceWarning
+            A grasp outside the workspace.
+
+        Raises
+        ------
+        ControlFault
+            ``poses`` is not a finite (12,) vector, or the limits are not known yet (a
+            task with ``perimeter=None`` before a first frame).
+        """
+        outside = self.limits.outside_workspace(self._checked(poses, "poses", (12,)))
+        self._workspace_checked = True
+        if outside:
+            warn_user(
+                f"a grasp starts outside the arms' workspace: {'; '.join(outside)}.  The "
+                "safety limits let an arm outside it move only back in, so the Jacobian "
+                "probe and the commands along that axis are cut.  Place the object so "
+                "that the bag hanging below it is inside the workspace (the catalogue's "
+                "bottoms are at z = 0.40 m), or pass LoopConfig(guards=GuardConfig("
+                "limits=SafetyLimits(...))) with a workspace that holds the grasps",
+                WorkspaceWarning,
+            )
+            logger.warning("grasps outside the workspace: %s", "; ".join(outside))
+        return outside
 
     # -- the perimeter -------------------------------------------------------------------
     @property
@@ -644,6 +693,8 @@ class BaggingController:
             x = self.observe(cloud_or_rim)
         if self.guard is None or self.perimeter is None:
             raise ControlFault("the perimeter is unknown: observe a first frame before step()")
+        if not self._workspace_checked:
+            self.check_workspace(r)
         if self.grasps is not None:  # raises ControlFault on a slip
             self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()

@@ -131,6 +131,14 @@ def run_bagging(
         twice, or two cameras whose first frames have the same pose (the arms are
         stopped and nothing is recorded).
 
+    Warns
+    -----
+    WorkspaceWarning
+        At set-up, before the probe: a grasp outside the workspace of the loop's safety
+        limits (:meth:`BaggingController.check_workspace`; the default workspace starts
+        at ``z = 0``, so an object placed at the origin leaves the bag hanging below it).
+        The probe then fails with a ``RobotError`` naming the same bound.
+
     Notes
     -----
     *Several cameras.*  Each period every camera is read in turn, each through its own
@@ -320,6 +328,7 @@ def run_bagging(
                       perimeter_events=[e.to_dict() for e in bc.perimeter_events])  # fmt: skip
         header["x_star"] = bc.bagging_soi().x_star  # no probing motion for an infeasible task
         emit(header)
+        bc.check_workspace(arm.poses())  # a grasp outside it: warned before the probe fails
         t0 = time.perf_counter()
         jc = cfg.jacobian
         probe = np.tile(np.r_[[jc.probe_translation] * 3, [jc.probe_rotation] * 3], 2)
