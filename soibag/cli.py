@@ -15,14 +15,17 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from soibag import __version__
+from soibag._validate import BAG_LENGTH_RANGE
 from soibag.benchmarks import KERNELS, format_table, run_kernel
 from soibag.benchmarks.report import progress_bar
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
@@ -36,6 +39,100 @@ logger = logging.getLogger("soibag.cli")
 
 __all__ = ["main"]
 
+#: The exit status after the reader of our output went away (``soibag demo | head``):
+#: what a shell reports for a command ended by SIGPIPE (128 + 13).
+EXIT_BROKEN_PIPE = 141
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each option's default, left out where there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if (
+            "%(default)" in text
+            or default is None
+            or default is argparse.SUPPRESS
+            or action.nargs == 0  # a flag (store_true): its default is "off"
+            or not action.option_strings
+        ):
+            return action.help
+        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else default
+        return f"{text} (default: {str(shown).replace('%', '%%')})"
+
+
+def _length(what: str, low: float, high: float) -> Callable[[str], float]:
+    """An argparse ``type``: a length in metres within ``[low, high]`` (else a usage error
+    naming the plausible range, and millimetres when the value looks like them)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number of metres, got {text!r}") from None
+        if not low <= value <= high:  # NaN and infinities too
+            hint = (
+                f"; soibag works in metres: {text} mm is {value / 1000:g} m"
+                if low <= value / 1000 <= high
+                else ""
+            )
+            raise argparse.ArgumentTypeError(
+                f"{text} m is no {what}: expected metres in [{low:g}, {high:g}]{hint}"
+            )
+        return value
+
+    return parse
+
+
+def _catalogue_name(names: Sequence[str]) -> Callable[[str], str]:
+    """An argparse ``type``: one of ``names`` (else a usage error that lists them)."""
+
+    def parse(text: str) -> str:
+        if text not in names:
+            raise argparse.ArgumentTypeError(
+                f"unknown object {text!r}; choose from {', '.join(names)}"
+            )
+        return text
+
+    return parse
+
+
+def _cannot_write(flag: str, path: str | Path) -> str | None:
+    """Why the file ``path`` of option ``flag`` cannot be written (None: it can)."""
+    p = Path(path)
+    parent = p.parent
+    if p.is_dir():
+        return f"{flag} {path}: is a directory"
+    if parent.exists() and not parent.is_dir():
+        return f"{flag} {path}: {parent} is not a directory"
+    if not parent.is_dir():
+        return f"{flag} {path}: no such directory {parent}"
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        return f"{flag} {path}: not writable"
+    return None
+
+
+def _cannot_plot(flag: str, path: str | Path) -> str | None:
+    """Why a figure cannot be saved at ``path``: no matplotlib (the ``plot`` extra), a file
+    format it does not write, or the file not writable (None: it can)."""
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError:
+        return (
+            f"{flag} needs matplotlib, which is not installed: pip install -e '.[plot]' "
+            f"(or leave out {flag})"
+        )
+    formats = FigureCanvasBase.get_supported_filetypes()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    if suffix not in formats:
+        return (
+            f"{flag} {path}: matplotlib cannot write "
+            f"{'.' + suffix if suffix else 'a file without a suffix'}; "
+            f"use one of {', '.join('.' + f for f in sorted(formats))}"
+        )
+    return _cannot_write(flag, path)
+
 
 def _soi(args: argparse.Namespace) -> int:
     objects = catalogue()
@@ -44,14 +141,8 @@ def _soi(args: argparse.Namespace) -> int:
         selected = {obj.name: obj}
     elif args.object == "all":
         selected = objects
-    elif args.object in objects:
+    else:  # a catalogue name (the parser refuses others)
         selected = {args.object: objects[args.object]}
-    else:
-        print(
-            f"soibag soi: unknown object {args.object!r}; choose from {', '.join(objects)} or all",
-            file=sys.stderr,
-        )
-        return 2
     rows = []
     notes = []
     for name, obj in selected.items():
@@ -101,24 +192,70 @@ def _soi(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- soibag demo (the loop)
 
 
+_DEMO_OUTPUT = """\
+what it prints:
+  setup   one-off times: the first frame, the Jacobian probe, the plan (and any
+          re-probe), ms
+  frame   per control period, median and 95th percentile over the run, ms: capture
+          (the simulated camera's render), perception (rim_cloud), tracking (SPR),
+          jacobian (Broyden), control (supervisor, MPC, guards) and arm (arm.step: the
+          simulator's bag physics).  cycle is perception + tracking + jacobian + control
+          summed in each frame: the computation soibag does per frame (its budget: 8 ms,
+          a CR5's feedback period); capture and arm are the simulator standing in for the camera
+          and the robots, outside the cycle, so cycle can be smaller than arm.  Each
+          percentile is taken on its own, so the lines do not add up.
+  verdict the success test on the last tracked rim; stretch is the tracked rim
+          polygon's length at its longest over the run, relative to the bag's rim
+          length: L/omega - 1.  A polygon of n_x chords is shorter than the curve it
+          samples (-0.6 % for 32 keypoints on a circle), so a value at or below 0 means
+          the rim was never stretched; the run fails beyond +10 %.
+  phases  the supervisor's phases, step by step, run-length encoded
+
+--seed k runs bag k of `soibag bench kernels --only closed_loop`: its hard start (and
+the bag's physical parameters, drawn from it) from seed 1000 + k, the camera noise and
+the planner from k.
+"""
+
+
 def _add_demo_parser(sub: Any, verbose: argparse.ArgumentParser) -> None:
+    names = list(catalogue())
     demo = sub.add_parser(
-        "demo", parents=[verbose], help="the closed bagging loop on the simulator"
+        "demo",
+        parents=[verbose],
+        help="the closed bagging loop on the simulator",
+        description="The closed bagging loop (render, perceive, track, plan, servo) on the\n"
+        "simulator, from a hard start, for a catalogue object.",
+        epilog=_DEMO_OUTPUT,
+        formatter_class=_DemoHelpFormatter,
     )
-    demo.add_argument("--object", default="coffee_box", help="catalogue object name")
+    demo.add_argument(
+        "--object",
+        default="coffee_box",
+        type=_catalogue_name(names),
+        choices=names,
+        metavar="NAME",
+        help=f"catalogue object: {', '.join(names)}",
+    )
     demo.add_argument(
         "--seed",
         type=int,
         default=0,
-        help="bag k of the closed_loop benchmark (its start, bag, camera noise and planner)",
+        help="bag k of the closed_loop benchmark, >= 0 (its start and bag from seed "
+        "1000 + k; camera noise and planner from k)",
     )
     demo.add_argument(
         "--controller", default="mpc", help="controller registry name (mpc, ibvs, ssvs)"
     )
     demo.add_argument("--max-steps", type=int, default=300, help="control periods allowed")
     demo.add_argument("--record", default=None, help="write the run as JSON lines here")
-    demo.add_argument("--plot", default=None, help="write a figure of the run (extra: plot)")
+    demo.add_argument(
+        "--plot", default=None, help="write a figure of the run here (.png, .pdf, ...; extra: plot)"
+    )
     demo.set_defaults(func=_demo)
+
+
+class _DemoHelpFormatter(_HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown, and the epilog (what the demo prints) kept as it is laid out."""
 
 
 def _phase_runs(phases: Sequence[Phase]) -> str:
@@ -134,16 +271,27 @@ def _demo(args: argparse.Namespace) -> int:
     from soibag.scenarios import bagging_start
     from soibag.sim import BagRimSim, SimDepthCamera
 
-    objects = catalogue()
-    if args.object not in objects:
-        print(
-            f"soibag demo: unknown object {args.object!r}; choose from {', '.join(objects)}",
-            file=sys.stderr,
+    # refused before anything runs: a bad count, an output that cannot be written
+    for flag, value in (("--seed", args.seed), ("--max-steps", args.max_steps)):
+        if value < 0:
+            print(f"soibag demo: {flag} must be >= 0, got {value}", file=sys.stderr)
+            return 2
+    problems = [
+        problem
+        for problem in (
+            None if args.record is None else _cannot_write("--record", args.record),
+            None if args.plot is None else _cannot_plot("--plot", args.plot),
         )
+        if problem is not None
+    ]
+    for problem in problems:
+        print(f"soibag demo: {problem}", file=sys.stderr)
+    if problems:
         return 2
-    obj = objects[args.object]
+    obj = catalogue()[args.object]
     # the same seeds as bag k of `soibag bench kernels --only closed_loop`
-    start = bagging_start(obj, 1000 + args.seed)
+    start_seed = 1000 + args.seed
+    start = bagging_start(obj, start_seed)
     sim = BagRimSim(**start)
     camera = SimDepthCamera(sim, rng=args.seed)
     off = start["center"][:2] - obj.centroid[:2]
@@ -151,7 +299,12 @@ def _demo(args: argparse.Namespace) -> int:
         f"bagging {obj.name} from a hard start: rim {float(np.hypot(*off)) * 100:.1f} cm "
         f"off-centre, grasps {start['separation'] * 100:.1f} cm apart, "
         f"{(obj.bottom_height - start['center'][2]) * 100:.1f} cm below the bottom "
-        f"(bag seed {start.get('rng')}, controller {args.controller})"
+        f"(controller {args.controller})"
+    )
+    print(
+        f"  seeds   --seed {args.seed}: the start from seed {start_seed} (1000 + {args.seed}), "
+        f"which draws the bag's own seed {start.get('rng')}; camera noise and planner from "
+        f"{args.seed}"
     )
     recorder = RunRecorder(args.record) if args.record else None
     try:
@@ -171,18 +324,26 @@ def _demo(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close()
     for k, dt in report.setup_s.items():
-        print(f"  setup  {k:<12} {dt * 1e3:8.1f} ms")
+        print(f"  setup   {k:<12} {dt * 1e3:8.1f} ms")
     for k in (*STAGES, "cycle"):
         if k in report.timings:
             print(
-                f"  frame  {k:<12} {report.timings[k] * 1e3:8.2f} ms median, "
+                f"  frame   {k:<12} {report.timings[k] * 1e3:8.2f} ms median, "
                 f"{report.timings_p95[k] * 1e3:.2f} ms p95"
             )
+    if report.timings:
+        print(
+            "          (cycle = perception + tracking + jacobian + control in each frame, "
+            "soibag's own work;\n"
+            "           capture and arm are the simulator's camera and bag physics, outside "
+            "it: see --help)"
+        )
     v = report.verdict
     if v is not None:
         print(
             f"  verdict enclosed={v.enclosed} clearance={v.clearance * 100:.1f} cm "
-            f"penetration={v.penetration * 1e3:.1f} mm stretch={v.stretch * 100:.2f} %"
+            f"penetration={v.penetration * 1e3:.1f} mm stretch={v.stretch * 100:.2f} % "
+            "(the tracked rim at its longest vs the bag's; <= 0: never stretched)"
         )
     print(f"  phases  {_phase_runs(report.phases)}")
     status = "SUCCESS" if report.success else f"FAILED ({report.outcome.value})"
@@ -228,9 +389,8 @@ def _bench(args: argparse.Namespace) -> int:
 def _table2(args: argparse.Namespace) -> int:
     import concurrent.futures
     import json
-    from pathlib import Path
 
-    from soibag.benchmarks.table2 import PAPER_OBJECTS, TrialResult, run_table2
+    from soibag.benchmarks.table2 import PAPER_OBJECTS, TrialResult, run_table2, table2_specs
     from soibag.scenarios import HARD_SCENES
 
     if len(args.trials) > 2:
@@ -249,6 +409,9 @@ def _table2(args: argparse.Namespace) -> int:
     if args.workers < 1:
         print(f"soibag bench table2: --workers must be >= 1, got {args.workers}", file=sys.stderr)
         return 2
+    if args.seed < 0:
+        print(f"soibag bench table2: --seed must be >= 0, got {args.seed}", file=sys.stderr)
+        return 2
     out: Path | None = None
     if args.out is not None:
         out = Path(args.out)
@@ -260,15 +423,13 @@ def _table2(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"soibag bench table2: cannot write to --out {out}: {exc}", file=sys.stderr)
             return 1
-    finished: list[TrialResult] = []
-
-    def keep(result: TrialResult) -> None:
-        finished.append(result)
-        if out is not None:
-            s = result.spec
-            path = out / "trials" / f"{s.kind}-{s.obj}-{s.method}-{s.index}.json"
-            path.write_text(json.dumps(result.to_dict(), indent=1))
-
+    figure = out is not None and _cannot_plot("--out", out / "table2.png") is None
+    if out is not None and not figure:  # said now, not after the run
+        print(
+            f"soibag bench table2: {_cannot_plot('--out', out / 'table2.png')}: the table "
+            "and the trials are written without a figure",
+            file=sys.stderr,
+        )
     objects = tuple(args.objects) if args.objects else PAPER_OBJECTS
     scenes = () if args.no_hard_scenes or args.objects else HARD_SCENES
     kwargs: dict[str, Any] = {
@@ -276,14 +437,32 @@ def _table2(args: argparse.Namespace) -> int:
         "planning_trials": planning,
         "manipulation_trials": manipulation,
         "seed": args.seed,
-        "on_result": keep,
-        "progress": None,
-        "workers": args.workers,
     }
     if args.planners:
         kwargs["planners"] = tuple(args.planners)
     if args.controllers:
         kwargs["controllers"] = tuple(args.controllers)
+    total = len(table2_specs(objects, **kwargs))
+    # a tqdm bar on a terminal with the bench extra; else one plain line per trial
+    bar = sys.stderr.isatty() and _importable("tqdm")
+    finished: list[TrialResult] = []
+
+    def keep(result: TrialResult) -> None:
+        finished.append(result)
+        s = result.spec
+        if out is not None:
+            path = out / "trials" / f"{s.kind}-{s.obj}-{s.method}-{s.index}.json"
+            path.write_text(json.dumps(result.to_dict(), indent=1))
+        if not bar:
+            what = "ok" if result.success else "FAILED"
+            print(
+                f"[{len(finished)}/{total}] {s.kind} {s.obj} {s.method} {s.index}: {what} "
+                f"({result.time_s:.1f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    kwargs.update(on_result=keep, progress=bar, workers=args.workers)
     try:
         if args.workers == 1:
             table = run_table2(objects, **kwargs)
@@ -299,19 +478,24 @@ def _table2(args: argparse.Namespace) -> int:
     if out is not None:
         (out / "table2.md").write_text(text)
         (out / "table2.json").write_text(table.to_json())
-        try:
+        if figure:
             from soibag.plot import plot_table2
-        except ImportError:  # pragma: no cover - matplotlib is the plot extra
-            logger.warning("matplotlib is not installed: no figure (pip install -e '.[plot]')")
-        else:
-            try:
-                fig = plot_table2(table)
-            except ImportError:
-                logger.warning("matplotlib is not installed: no figure (pip install -e '.[plot]')")
-            else:
-                fig.savefig(out / "table2.png", dpi=130)
-        print(f"wrote {out / 'table2.md'}, table2.json, table2.png and {len(finished)} trials")
+
+            plot_table2(table).savefig(out / "table2.png", dpi=130)
+        png = ", table2.png" if figure else ""
+        print(f"wrote {out / 'table2.md'}, table2.json{png} and {len(finished)} trials")
     return 0
+
+
+def _importable(module: str) -> bool:
+    """The optional dependency ``module`` imports."""
+    import importlib
+
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        return False
+    return True
 
 
 def _option(text: str) -> tuple[str, Any]:
@@ -344,7 +528,6 @@ def _json_value(value: str) -> Any:
 
 def _population(args: argparse.Namespace) -> int:
     import concurrent.futures
-    from pathlib import Path
 
     from soibag.benchmarks.population import PopulationTrial, check_loop_options, run_population
 
@@ -357,8 +540,9 @@ def _population(args: argparse.Namespace) -> int:
             print(f"soibag bench population: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
     out = None if args.out is None else Path(args.out)
-    if out is not None and not out.parent.is_dir():
-        print(f"soibag bench population: --out {out}: no such directory", file=sys.stderr)
+    problem = None if out is None else _cannot_write("--out", out)
+    if problem is not None:
+        print(f"soibag bench population: {problem}", file=sys.stderr)
         return 2
     try:  # an unknown setting is refused before any bag runs
         loop_options = check_loop_options(dict(args.loop))
@@ -398,7 +582,6 @@ def _population(args: argparse.Namespace) -> int:
 
 def _robustness(args: argparse.Namespace) -> int:
     import concurrent.futures
-    from pathlib import Path
 
     from soibag.benchmarks.robustness import (
         FAULTS,
@@ -449,8 +632,9 @@ def _robustness(args: argparse.Namespace) -> int:
             print(f"{name}: --faults: {f}: {exc}", file=sys.stderr)
             return 2
     out = None if args.out is None else Path(args.out)
-    if out is not None and not out.parent.is_dir():
-        print(f"{name}: --out {out}: no such directory", file=sys.stderr)
+    problem = None if out is None else _cannot_write("--out", out)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
         return 2
     total = args.objects * args.starts * len(faults)
     done = [0]
@@ -490,7 +674,6 @@ def _robustness(args: argparse.Namespace) -> int:
 
 def _obstacles(args: argparse.Namespace) -> int:
     import concurrent.futures
-    from pathlib import Path
 
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
 
@@ -507,8 +690,9 @@ def _obstacles(args: argparse.Namespace) -> int:
               f"known: {', '.join(OBSTACLE_SCENES)}", file=sys.stderr)  # fmt: skip
         return 2
     out = None if args.out is None else Path(args.out)
-    if out is not None and not out.parent.is_dir():
-        print(f"{name}: --out {out}: no such directory", file=sys.stderr)
+    problem = None if out is None else _cannot_write("--out", out)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
         return 2
     total, done = len(scenes) * args.starts, [0]
 
@@ -534,31 +718,31 @@ def _obstacles(args: argparse.Namespace) -> int:
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
         "robustness",
+        formatter_class=_HelpFormatter,
         parents=[verbose],
         help="the closed loop on generated objects under injected faults (ground truth)",
     )
-    rob.add_argument("--objects", type=int, default=8, help="generated objects (default 8)")
-    rob.add_argument("--starts", type=int, default=2, help="hard starts per object (default 2)")
+    rob.add_argument("--objects", type=int, default=8, help="generated objects")
+    rob.add_argument("--starts", type=int, default=2, help="hard starts per object")
     rob.add_argument(
         "--faults",
         default="none,camera,perimeter",
-        help="comma-separated faults: none, camera, perimeter, slip, side_camera "
-        "(default none,camera,perimeter)",
+        help="comma-separated faults: none, camera, perimeter, slip, side_camera",
     )
     rob.add_argument(
-        "--kinds", default="box,cylinder,prism", help="comma-separated object kinds (default all)"
+        "--kinds", default="box,cylinder,prism", help="comma-separated object kinds"
     )
     rob.add_argument(
         "--max-scale",
         type=float,
         default=1.0,
-        help="largest object size as a fraction of the feasibility limit (default 1)",
+        help="largest object size as a fraction of the feasibility limit",
     )
     rob.add_argument(
-        "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name (default mpc)"
+        "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name"
     )
-    rob.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    rob.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    rob.add_argument("--workers", type=int, default=1, help="worker processes")
+    rob.add_argument("--seed", type=int, default=0, help="the run's seed")
     rob.add_argument("--out", default=None, help="write every run and the summary as JSON")
     rob.set_defaults(func=_robustness)
 
@@ -566,6 +750,7 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="soibag",
+        formatter_class=_HelpFormatter,
         description="Dual-arm robotic bagging with constraint-aware SOI planning.",
     )
     parser.add_argument("--version", action="version", version=f"soibag {__version__}")
@@ -581,33 +766,61 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command")
 
-    soi = sub.add_parser("soi", parents=[verbose], help="bagging SOI of catalogue objects")
-    soi.add_argument("--object", default="all", help="catalogue object name, or 'all'")
+    soi = sub.add_parser(
+        "soi",
+        parents=[verbose],
+        help="bagging SOI of catalogue objects",
+        formatter_class=_HelpFormatter,
+    )
+    names = list(catalogue())
+    soi.add_argument(
+        "--object",
+        default="all",
+        type=_catalogue_name([*names, "all"]),
+        choices=[*names, "all"],
+        metavar="NAME",
+        help=f"catalogue object: {', '.join(names)}, or all",
+    )
     soi.add_argument("--mesh", default=None, help="a mesh file to use instead of the catalogue")
     soi.add_argument("--scale", type=float, default=1.0, help="scale of --mesh (1e-3 for mm)")
-    soi.add_argument("--perimeter", type=float, default=0.68, help="rim length, m")
+    lo, hi = BAG_LENGTH_RANGE
+    soi.add_argument(
+        "--perimeter",
+        type=_length("bag's rim length", lo, hi),
+        default=0.68,
+        help=f"rim length, m, in [{lo:g}, {hi:g}]",
+    )
     soi.add_argument("--n-x", type=int, default=32, help="number of SOI keypoints")
     # the paper's experiment values (Sec. V-C), not bagging_soi's Sec. IV-B defaults
     lam = LAMBDAS_EXPERIMENT
-    exp = "the paper's experiments, Sec. V-C"
+    exp = "default: %(default)s, the paper's experiments, Sec. V-C"
+    soi.add_argument("--lambda1", type=float, default=lam.lambda1, help=f"C1 bound ({exp})")
     soi.add_argument(
-        "--lambda1", type=float, default=lam.lambda1, help=f"C1 bound ({exp}: {lam.lambda1})"
+        "--lambda2",
+        type=_length("C2 bound (a centre offset)", 0.0, 0.1),
+        default=lam.lambda2,
+        help=f"C2 bound, m, in [0, 0.1] ({exp})",
     )
+    soi.add_argument("--lambda3", type=float, default=lam.lambda3, help=f"C3 bound ({exp})")
     soi.add_argument(
-        "--lambda2", type=float, default=lam.lambda2, help=f"C2 bound, m ({exp}: {lam.lambda2})"
+        "--gamma",
+        type=_length("lift of x* above x-dagger", 0.0, 1.0),
+        default=0.05,
+        help="lift of x* above x-dagger, m, in [0, 1]",
     )
-    soi.add_argument(
-        "--lambda3", type=float, default=lam.lambda3, help=f"C3 bound ({exp}: {lam.lambda3})"
-    )
-    soi.add_argument("--gamma", type=float, default=0.05, help="lift of x* above x-dagger, m")
     soi.set_defaults(func=_soi)
 
     _add_demo_parser(sub, verbose)
 
-    bench = sub.add_parser("bench", parents=[verbose], help="benchmarks")
+    bench = sub.add_parser(
+        "bench", parents=[verbose], help="benchmarks", formatter_class=_HelpFormatter
+    )
     bench_sub = bench.add_subparsers(dest="suite", required=True)
     kernels = bench_sub.add_parser(
-        "kernels", parents=[verbose], help="kernel benchmarks against references"
+        "kernels",
+        parents=[verbose],
+        help="kernel benchmarks against references",
+        formatter_class=_HelpFormatter,
     )
     kernels.add_argument("--only", nargs="+", metavar="NAME", help=f"any of: {', '.join(KERNELS)}")
     kernels.add_argument("--quick", action="store_true", help="smoke run, fewer repetitions")
@@ -615,6 +828,7 @@ def _parser() -> argparse.ArgumentParser:
     t2 = bench_sub.add_parser(
         "table2",
         parents=[verbose],
+        formatter_class=_HelpFormatter,
         help="the paper's Table 2: planning and closed-loop trials, ours beside the paper's",
     )
     t2.add_argument(
@@ -648,15 +862,16 @@ def _parser() -> argparse.ArgumentParser:
     pop = bench_sub.add_parser(
         "population",
         parents=[verbose],
+        formatter_class=_HelpFormatter,
         help="the closed loop over many hard starts, success by the simulator's ground truth",
     )
-    pop.add_argument("--starts", type=int, default=160, help="number of bags (default 160)")
-    pop.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    pop.add_argument("--first", type=int, default=0, help="offset of the seeds (default 0)")
+    pop.add_argument("--starts", type=int, default=160, help="number of bags")
+    pop.add_argument("--workers", type=int, default=1, help="worker processes")
+    pop.add_argument("--first", type=int, default=0, help="offset of the seeds")
     pop.add_argument(
         "--controller",
         default="mpc",
-        help="mpc, ibvs, ssvs, raise or a registered name (default mpc)",
+        help="mpc, ibvs, ssvs, raise or a registered name",
     )
     pop.add_argument(
         "--option",
@@ -681,16 +896,17 @@ def _parser() -> argparse.ArgumentParser:
     obs = bench_sub.add_parser(
         "obstacles",
         parents=[verbose],
+        formatter_class=_HelpFormatter,
         help="the closed loop in the obstacle scenes (ground truth)",
     )
-    obs.add_argument("--starts", type=int, default=8, help="starts per scene (default 8)")
+    obs.add_argument("--starts", type=int, default=8, help="starts per scene")
     obs.add_argument(
         "--scenes",
         default="narrow_passage,cluttered_shelf,overhang",
-        help="comma-separated scenes (default narrow_passage,cluttered_shelf,overhang)",
+        help="comma-separated scenes",
     )
-    obs.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    obs.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    obs.add_argument("--workers", type=int, default=1, help="worker processes")
+    obs.add_argument("--seed", type=int, default=0, help="the run's seed")
     obs.add_argument("--out", default=None, help="write every run as JSON")
     obs.set_defaults(func=_obstacles)
     return parser
@@ -707,7 +923,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns
     -------
     int
-        The process exit status.
+        The process exit status: 0 success, 1 a failure (an infeasible request, a run
+        that did not bag, an error), 2 a usage error, :data:`EXIT_BROKEN_PIPE` when the
+        reader of the output went away (``soibag demo | head``; quietly, as a command
+        ended by SIGPIPE).
     """
     parser = _parser()
     args = parser.parse_args(argv)
@@ -717,10 +936,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        status: int = args.func(args)
-    except (SoibagError, ValueError, FileNotFoundError) as exc:
-        print(f"soibag: error: {exc}", file=sys.stderr)
-        return 1
+        try:
+            status: int = args.func(args)
+        except (SoibagError, ValueError, FileNotFoundError) as exc:
+            print(f"soibag: error: {exc}", file=sys.stderr)
+            status = 1
+        sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+    except BrokenPipeError:
+        # the standard way (Python's signal docs): no traceback, and the rest of the
+        # output to devnull, so the interpreter's final flush does not fail again
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):  # pragma: no cover - a stdout without a descriptor
+            pass
+        return EXIT_BROKEN_PIPE
     return status
 
 

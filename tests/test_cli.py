@@ -82,10 +82,12 @@ def test_no_command_prints_help() -> None:
 def test_bad_numeric_arguments_in_process(capsys: pytest.CaptureFixture[str]) -> None:
     from soibag.cli import main
 
-    assert main(["soi", "--object", "coffee_box", "--perimeter", "-0.68"]) == 1
-    assert "perimeter" in capsys.readouterr().err
-    assert main(["soi", "--object", "coffee_box", "--perimeter", "nan"]) == 1
-    assert "perimeter" in capsys.readouterr().err
+    # a length no bag has is a usage error (exit status 2) naming the flag
+    for bad in ("-0.68", "nan", "inf", "0"):
+        with pytest.raises(SystemExit) as info:
+            main(["soi", "--object", "coffee_box", "--perimeter", bad])
+        assert info.value.code == 2
+        assert "argument --perimeter" in capsys.readouterr().err
     assert main(["soi", "--object", "coffee_box", "--lambda1", "0"]) == 1
     assert "lambda1" in capsys.readouterr().err
 
@@ -301,3 +303,215 @@ def test_bench_table2_keeps_finished_trials_when_a_worker_dies(
     err = capsys.readouterr().err
     assert status == 1 and "worker process died" in err and "1 finished trials" in err
     assert [p.name for p in (out / "trials").iterdir()] == ["planning-grapefruit-cbirrt-0.json"]
+
+
+# ---------------------------------------------------------------- the first hour (issue 20)
+
+
+def test_soi_refuses_lengths_no_bag_has(capsys: pytest.CaptureFixture[str]) -> None:
+    """`soibag soi --perimeter 680` (millimetres) is a usage error naming the flag and the
+    plausible range, not a 123 m ellipse with exit status 0."""
+    out = run("soi", "--perimeter", "680")
+    assert out.returncode == 2 and out.stdout == ""
+    assert "argument --perimeter: 680 m is no bag's rim length" in out.stderr
+    assert "expected metres in [0.01, 5]" in out.stderr and "680 mm is 0.68 m" in out.stderr
+    from soibag.cli import main
+
+    for flag, value, shown in (("--gamma", "50", "50 mm is 0.05 m"),
+                               ("--lambda2", "5", "5 mm is 0.005 m"),
+                               ("--perimeter", "0.001", "[0.01, 5]")):  # fmt: skip
+        with pytest.raises(SystemExit) as info:
+            main(["soi", "--object", "coffee_box", flag, value])
+        err = capsys.readouterr().err
+        assert info.value.code == 2 and f"argument {flag}: {value} m is no " in err, err
+        assert shown in err
+    # the bounds themselves are lengths a bag has
+    assert main(["soi", "--object", "grapefruit", "--perimeter", "5", "--gamma", "0"]) == 0
+    assert "perimeter 5.0 m" in capsys.readouterr().out
+
+
+def _help(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """``soibag ARGS --help`` in this process, its lines joined (unwrapped)."""
+    from soibag.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main([*args, "--help"])
+    assert info.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_help_shows_defaults_and_the_object_names(capsys: pytest.CaptureFixture[str]) -> None:
+    from soibag.objects import catalogue
+
+    demo = _help(capsys, "demo")
+    assert "(default: coffee_box)" in demo and "(default: 300)" in demo
+    assert "(default: 0)" in demo and "(default: mpc)" in demo
+    assert all(name in demo for name in catalogue())
+    # what the demo prints is explained, with the two lines that puzzled a first user
+    assert "cycle can be smaller than arm" in demo
+    assert "at or below 0 means the rim was never stretched" in demo
+    soi = _help(capsys, "soi")
+    assert "(default: 0.68)" in soi and "(default: all)" in soi and "water_bottle" in soi
+    t2 = _help(capsys, "bench", "table2")
+    assert "(default: 10 8)" in t2 and "(default: 1)" in t2
+    rob = _help(capsys, "bench", "robustness")
+    assert "(default: 8)" in rob and "(default: none,camera,perimeter)" in rob
+    for text in (demo, soi, t2, rob):
+        assert "(default: None)" not in text and "(default: False)" not in text
+        assert "(default " not in text  # one style: no hand-written "(default 8)" left
+
+
+def test_demo_refuses_bad_seeds_and_objects_before_running(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = run("demo", "--seed", "-1")
+    assert out.returncode == 2 and out.stdout == ""
+    assert "--seed must be >= 0, got -1" in out.stderr
+    from soibag.cli import main
+
+    assert main(["demo", "--max-steps", "-5"]) == 2
+    err = capsys.readouterr()
+    assert "--max-steps must be >= 0, got -5" in err.err and err.out == ""
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "--object", "anvil"])
+    err = capsys.readouterr()
+    assert info.value.code == 2 and "argument --object: unknown object 'anvil'" in err.err
+    assert "grapefruit" in err.err and err.out == ""
+
+
+def test_demo_header_says_how_the_seeds_are_derived() -> None:
+    from soibag.objects import catalogue
+    from soibag.scenarios import bagging_start
+
+    out = run("demo", "--seed", "3", "--max-steps", "0")
+    line = out.stdout.splitlines()[1]
+    bag_seed = bagging_start(catalogue()["coffee_box"], 1003)["rng"]  # independent of the CLI
+    assert line == (
+        f"  seeds   --seed 3: the start from seed 1003 (1000 + 3), which draws the bag's own "
+        f"seed {bag_seed}; camera noise and planner from 3"
+    )
+    assert "bag seed" not in out.stdout.splitlines()[0]  # no second, unexplained seed
+
+
+def test_demo_into_a_closed_pipe_exits_quietly() -> None:
+    """`soibag demo | head`: no BrokenPipeError traceback once the reader has gone."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "soibag", "demo", "--max-steps", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # the reader is gone before the first line is written
+    err = proc.stderr.read()
+    assert proc.wait(timeout=300) == 141, err  # as a command ended by SIGPIPE
+    assert err == "", err  # no traceback, no "Exception ignored ... BrokenPipeError"
+
+
+def _without(module: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """The CLI in a fresh interpreter where ``import module`` fails (the extra missing)."""
+    code = (
+        f"import sys; sys.modules[{module!r}] = None\n"
+        "from soibag.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=300, check=False)  # fmt: skip
+
+
+def test_demo_checks_plot_and_record_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A missing extra or an unwritable path is refused at once, not after the loop."""
+    png = tmp_path / "run.png"
+    png.with_suffix(".txt").write_text("a file, not a directory")
+    out = _without("matplotlib", "demo", "--plot", str(png))
+    assert out.returncode == 2 and out.stdout == ""  # nothing ran
+    assert "--plot needs matplotlib, which is not installed: pip install -e '.[plot]'" in (
+        out.stderr
+    )
+    assert "Traceback" not in out.stderr and not png.exists()
+    from soibag.cli import main
+
+    for args, message in (
+        (["--plot", str(tmp_path / "run.xyz")], "matplotlib cannot write .xyz; use one of"),
+        (["--plot", str(tmp_path / "no" / "run.png")], "no such directory"),
+        (["--record", str(tmp_path)], f"--record {tmp_path}: is a directory"),
+        (["--record", str(png.with_suffix(".txt") / "run.jsonl")], "is not a directory"),
+    ):
+        assert main(["demo", *args]) == 2
+        err = capsys.readouterr()
+        assert message in err.err and err.out == "", (args, err)
+
+
+def test_bench_outputs_are_checked_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from soibag.cli import main
+
+    for suite in ("population", "robustness", "obstacles"):
+        assert main(["bench", suite, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr()
+        assert f"--out {tmp_path}: is a directory" in err.err and "[1/" not in err.err, suite
+    assert main(["bench", "table2", "--seed", "-1"]) == 2
+    assert "--seed must be >= 0, got -1" in capsys.readouterr().err
+
+
+def test_bench_table2_without_matplotlib_says_so_first_and_writes_no_figure(
+    tmp_path: Path,
+) -> None:
+    out_dir = tmp_path / "t2"
+    res = _without("matplotlib", "bench", "table2", "--trials", "1", "0", "--objects",
+                   "grapefruit", "--planners", "cbirrt", "--out", str(out_dir))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    first, *_ = res.stderr.splitlines()
+    assert "--out needs matplotlib" in first and "without a figure" in first
+    assert "[1/1] planning grapefruit cbirrt 0: ok" in res.stderr  # not a tty: plain lines
+    assert res.stdout.splitlines()[-1] == (
+        f"wrote {out_dir / 'table2.md'}, table2.json and 1 trials"
+    )
+    assert (out_dir / "table2.json").exists() and not (out_dir / "table2.png").exists()
+
+
+def _on_a_terminal(*args: str, without: str | None = None) -> str:
+    """The CLI's stderr when it is a terminal (a pseudo-terminal), stdout discarded."""
+    pty = pytest.importorskip("pty")
+    import os
+
+    block = f"import sys; sys.modules[{without!r}] = None\n" if without else ""
+    code = block + "from soibag.cli import main\nimport sys\nsys.exit(main(sys.argv[1:]))\n"
+    import fcntl
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    # a terminal of 24 x 100 characters (a new one has 0 columns: tqdm would draw nothing)
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
+                            stderr=slave)  # fmt: skip
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 4096)
+        except OSError:  # EIO: the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    assert proc.wait(timeout=300) == 0
+    return b"".join(chunks).decode(errors="replace")
+
+
+def test_bench_table2_progress_without_tqdm_is_plain_lines() -> None:
+    """On a terminal: tqdm's bar with the bench extra, one line per trial without it
+    (not 30 s of silence)."""
+    args = ("bench", "table2", "--trials", "2", "0", "--objects", "grapefruit",
+            "--planners", "cbirrt")  # fmt: skip
+    plain = _on_a_terminal(*args, without="tqdm")
+    assert "[1/2] planning grapefruit cbirrt " in plain
+    assert "[2/2] planning grapefruit cbirrt " in plain
+    pytest.importorskip("tqdm")
+    bar = _on_a_terminal(*args)
+    assert "[1/2]" not in bar and "trial" in bar  # tqdm's bar, its unit
