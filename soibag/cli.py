@@ -423,11 +423,11 @@ def _table2(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"soibag bench table2: cannot write to --out {out}: {exc}", file=sys.stderr)
             return 1
-    figure = out is not None and _cannot_plot("--out", out / "table2.png") is None
+    figure = out is not None and _importable("matplotlib")
     if out is not None and not figure:  # said now, not after the run
         print(
-            f"soibag bench table2: {_cannot_plot('--out', out / 'table2.png')}: the table "
-            "and the trials are written without a figure",
+            "soibag bench table2: matplotlib is not installed (pip install -e '.[plot]'): "
+            f"--out {out} gets the table and the trials without a figure",
             file=sys.stderr,
         )
     objects = tuple(args.objects) if args.objects else PAPER_OBJECTS

@@ -465,7 +465,8 @@ def test_bench_table2_without_matplotlib_says_so_first_and_writes_no_figure(
                    "grapefruit", "--planners", "cbirrt", "--out", str(out_dir))  # fmt: skip
     assert res.returncode == 0, res.stderr
     first, *_ = res.stderr.splitlines()
-    assert "--out needs matplotlib" in first and "without a figure" in first
+    assert "matplotlib is not installed (pip install -e '.[plot]')" in first
+    assert "without a figure" in first
     assert "[1/1] planning grapefruit cbirrt 0: ok" in res.stderr  # not a tty: plain lines
     assert res.stdout.splitlines()[-1] == (
         f"wrote {out_dir / 'table2.md'}, table2.json and 1 trials"

@@ -34,8 +34,8 @@ FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)
 
 #: Per-frame stages timed by :func:`~soibag.loop.run.run_bagging` (seconds each, in this
-#: order).  ``capture`` is the camera read and ``arm`` the time ``arm.step`` took (on the
-#: simulator: the render and the plant).
+#: order).  ``capture`` is the camera read (on the simulator: the render) and ``arm`` the
+#: time ``arm.step`` took (on the simulator: the bag's physics).
 STAGES: tuple[str, ...] = ("capture", "perception", "tracking", "jacobian", "control", "arm")
 #: The stages of a frame's ``cycle``: what the controller computes once a frame is in.
 CYCLE_STAGES: tuple[str, ...] = ("perception", "tracking", "jacobian", "control")
