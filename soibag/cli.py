@@ -201,9 +201,9 @@ what it prints:
           jacobian (Broyden), control (supervisor, MPC, guards) and arm (arm.step: the
           simulator's bag physics).  cycle is perception + tracking + jacobian + control
           summed in each frame: the computation soibag does per frame (its budget: 8 ms,
-          a CR5's feedback period); capture and arm are the simulator standing in for the camera
-          and the robots, outside the cycle, so cycle can be smaller than arm.  Each
-          percentile is taken on its own, so the lines do not add up.
+          a CR5's feedback period); capture and arm are the simulator standing in for
+          the camera and the robots, outside the cycle, so cycle can be smaller than
+          arm.  Each percentile is taken on its own, so the lines do not add up.
   verdict the success test on the last tracked rim; stretch is the tracked rim
           polygon's length at its longest over the run, relative to the bag's rim
           length: L/omega - 1.  A polygon of n_x chords is shorter than the curve it
@@ -848,8 +848,8 @@ def _parser() -> argparse.ArgumentParser:
         "--objects",
         nargs="+",
         default=None,
-        help="catalogue objects (default: the "
-        "paper's four); planning-only scenes beyond the paper are then left out",
+        help=f"catalogue objects, any of {', '.join(names)} (default: the paper's four); "
+        "planning-only scenes beyond the paper are then left out",
     )
     t2.add_argument("--planners", nargs="+", default=None, help="default: ffg_rrt ts_rrt cbirrt")
     t2.add_argument("--controllers", nargs="+", default=None, help="default: ibvs ssvs mpc")
