@@ -6,14 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from helpers import OMEGA
+from helpers import OMEGA, no_soibag_warning
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 from scipy.special import ellipe
 
 from soibag.ellipse_fit import BaggingSOI, Ellipse2D, bagging_soi, ellipse_perimeter
-from soibag.errors import InfeasibleError
+from soibag.errors import InfeasibleError, UnitsWarning
 from soibag.objects import catalogue
 
 PAPER = {"lambda1": 0.85, "lambda2": 0.005, "lambda3": 0.001}
@@ -366,13 +366,14 @@ def test_cutting_plane_matches_a_full_slsqp_solve(seed: int) -> None:
 def test_extreme_scales_raise_clearly_or_solve() -> None:
     v = catalogue()["coffee_box"].bottom_vertices()
     # a rim astronomically smaller than the object: refused by the exact diameter bound
-    with pytest.raises(InfeasibleError, match="C1") as info:
+    with pytest.raises(InfeasibleError, match="C1") as info, pytest.warns(UnitsWarning):
         bagging_soi(v, 1e-300, 16)
     assert info.value.violation is not None and info.value.violation > 0
-    with pytest.raises(InfeasibleError, match="C1"):
+    with pytest.raises(InfeasibleError, match="C1"), pytest.warns(UnitsWarning):
         bagging_soi((v - v.mean(axis=0)) * 1e160, OMEGA, 16)
     # a huge rim around a small object: a valid, finite SOI (no overflow)
-    soi = bagging_soi(v, 1e300, 16)
+    with pytest.warns(UnitsWarning, match="perimeter = 1e\\+300 m"):
+        soi = bagging_soi(v, 1e300, 16)
     assert np.all(np.isfinite(soi.x_dagger)) and soi.c1 < 1e-3
     assert soi.perimeter == pytest.approx(1e300, rel=1e-9)
     # the diameter bound is exact: a segment of length omega/2 * sqrt(lambda1) (1 % less)
@@ -400,18 +401,16 @@ def test_n_x_above_the_dense_sampling_is_refused() -> None:
 
 
 # ------------------------------------------------------------------ first-hour messages
-def test_perimeter_in_millimetres_warns(caplog: pytest.LogCaptureFixture) -> None:
+def test_perimeter_in_millimetres_warns() -> None:
     v = catalogue()["coffee_box"].bottom_vertices()
-    with caplog.at_level("WARNING", logger="soibag"):
-        bagging_soi(v, 0.68, 32)
-    assert caplog.text == ""  # metres: silent
-    with caplog.at_level("WARNING", logger="soibag"):
+    with no_soibag_warning():
+        bagging_soi(v, 0.68, 32)  # metres: silent
+    with pytest.warns(UnitsWarning, match="perimeter = 680 m.*millimetres"):
         bagging_soi(v, 680, 32)  # it still "succeeds": the geometry is scale-free
-    assert "perimeter = 680 m" in caplog.text and "millimetres" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         bagging_soi(v * 1000.0, 680, 32)
-    assert "extent of vertices" in caplog.text and "millimetres" in caplog.text
+    assert any("extent of vertices" in str(w.message) and "millimetres" in str(w.message)
+               for w in rec)  # fmt: skip
 
 
 def test_the_two_lambda_sets_are_the_papers() -> None:

@@ -14,10 +14,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import trimesh
+from helpers import no_soibag_warning
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from soibag.errors import UnitsWarning
 from soibag.hardware.protocols import CameraIntrinsics, DepthCamera, RGBDFrame
 from soibag.sim.camera import (
     LABEL_BACKGROUND,
@@ -655,16 +657,16 @@ def test_failed_composite_leaves_the_cache_clean(monkeypatch: pytest.MonkeyPatch
     np.testing.assert_array_equal(cam.render().clean_depth, expected.render().clean_depth)
 
 
-def test_lengths_in_millimetres_warn(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level("WARNING", logger="soibag"):
+def test_lengths_in_millimetres_warn() -> None:
+    with no_soibag_warning():
         SimCameraOptions()
-    assert caplog.text == ""
     T = np.eye(4)
     T[:3, 3] = [0.0, 0.0, 1400.0]  # the camera height in mm
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         SimCameraOptions(tube_radius=4.0, T_world_camera=T)
-    assert "tube_radius = 4 m" in caplog.text and "T_world_camera" in caplog.text
-    assert "millimetres" in caplog.text
+    text = "\n".join(str(w.message) for w in rec)
+    assert "tube_radius = 4 m" in text and "T_world_camera" in text
+    assert "millimetres" in text
 
 
 def test_render_repr_is_one_line() -> None:

@@ -11,7 +11,7 @@ import pytest
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from soibag.errors import SafetyViolation
+from soibag.errors import SafetyViolation, UnitsWarning
 from soibag.geometry import box_signed_distance_and_normal
 from soibag.hardware.protocols import DualArm
 from soibag.hardware.safety import SafetyLimits
@@ -471,10 +471,9 @@ def test_lowest_eigenpair_of_uncoupled_blocks(case: str) -> None:
     np.testing.assert_allclose(dense @ vec, lam * vec, atol=1e-8)
 
 
-def test_perimeter_in_millimetres_warns(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level(logging.WARNING, logger="soibag"):
+def test_perimeter_in_millimetres_warns() -> None:
+    with pytest.warns(UnitsWarning, match="perimeter = 680 m.*millimetres"):
         BagRimSim(perimeter=680.0, n_nodes=16, time_budget=0.05, max_iterations=5)
-    assert "perimeter = 680 m" in caplog.text and "millimetres" in caplog.text
 
 
 def test_step_report_repr_is_one_line() -> None:

@@ -6,10 +6,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import no_soibag_warning
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from soibag.errors import UnitsWarning
 from soibag.perception import voxel_downsample
 from soibag.spr_gmm import (
     SPRConfig,
@@ -235,7 +237,8 @@ def test_scale_invariance(scene: tuple[RimCurve, RimCurve]) -> None:
     cfg_m = dataclasses.replace(WARM, voxel=None, sigma2_min=1e-7)
     cfg_mm = dataclasses.replace(WARM, voxel=None, sigma2_init=1e-4 * 1e6, sigma2_min=1e-1)
     a = spr_register(cloud.points, prev.nodes(M), cfg_m)
-    b = spr_register(cloud.points * 1000.0, prev.nodes(M) * 1000.0, cfg_mm)
+    with pytest.warns(UnitsWarning, match="millimetres"):  # it works, and says so
+        b = spr_register(cloud.points * 1000.0, prev.nodes(M) * 1000.0, cfg_mm)
     np.testing.assert_allclose(b.nodes, a.nodes * 1000.0, atol=1e-6)
 
 
@@ -487,18 +490,15 @@ def test_benchmark_against_pycpd() -> None:
         assert node_ratio < 1.0  # and closer to the true nodes
 
 
-def test_tracker_cloud_in_millimetres_is_lost_with_reason_and_warning(
-    caplog: pytest.LogCaptureFixture,
-) -> None:
+def test_tracker_cloud_in_millimetres_is_lost_with_reason_and_warning() -> None:
     curve = RimCurve()
     tracker = SPRTracker(M)
     assert not tracker.update(sample_rim_cloud(curve, 2000, n_outliers=0, rng=0).points).lost
     mm = sample_rim_cloud(curve, 2000, n_outliers=0, rng=1).points * 1000.0
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning, match="millimetres"):
         res = tracker.update(mm)
     assert res.lost
     assert "sigma blow-up" in res.reason or "ring" in res.reason
-    assert "millimetres" in caplog.text
 
 
 def test_tracker_sigma_blow_up_reason() -> None:
@@ -523,26 +523,23 @@ def test_result_repr_is_one_line() -> None:
     assert text.startswith("SPRResult(nodes=array(40, 3)") and "\n" not in text
 
 
-def test_perimeter_in_millimetres_warns(caplog: pytest.LogCaptureFixture) -> None:
-    with caplog.at_level("WARNING", logger="soibag"):
+def test_perimeter_in_millimetres_warns() -> None:
+    with pytest.warns(UnitsWarning, match="perimeter = 680 m.*millimetres"):
         SPRTracker(M, perimeter=680.0)
-    assert "perimeter = 680 m" in caplog.text and "millimetres" in caplog.text
 
 
-def test_spr_register_and_init_ring_in_millimetres_warn(caplog: pytest.LogCaptureFixture) -> None:
+def test_spr_register_and_init_ring_in_millimetres_warn() -> None:
     curve = RimCurve()
     cloud = sample_rim_cloud(curve, 1000, n_outliers=0, rng=0).points
-    with caplog.at_level("WARNING", logger="soibag"):
+    with no_soibag_warning():
         spr_register(cloud, curve.nodes(M))
         init_ring(cloud, M)
-    assert caplog.text == ""
-    with caplog.at_level("WARNING", logger="soibag"):
+    with pytest.warns(UnitsWarning) as rec:
         spr_register(cloud * 1000.0, curve.nodes(M) * 1000.0)
-    assert "extent of cloud" in caplog.text and "extent of nodes" in caplog.text
-    caplog.clear()
-    with caplog.at_level("WARNING", logger="soibag"):
+    text = "\n".join(str(w.message) for w in rec)
+    assert "extent of cloud" in text and "extent of nodes" in text
+    with pytest.warns(UnitsWarning, match="extent of cloud.*millimetres"):
         init_ring(cloud * 1000.0, M)
-    assert "extent of cloud" in caplog.text and "millimetres" in caplog.text
 
 
 def test_engine_argument_is_gone() -> None:
