@@ -304,7 +304,8 @@ def _demo(args: argparse.Namespace) -> int:
     print(
         f"  seeds   --seed {args.seed}: the start from seed {start_seed} (1000 + {args.seed}), "
         f"which draws the bag's own seed {start.get('rng')}; camera noise and planner from "
-        f"{args.seed}"
+        f"{args.seed}",
+        flush=True,  # shown before the run (and a closed pipe stops it before it starts)
     )
     recorder = RunRecorder(args.record) if args.record else None
     try:
