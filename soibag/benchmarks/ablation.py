@@ -128,7 +128,7 @@ class Ablation:
             f"{n_scene} starts per obstacle scene, closed loop on the simulator; success by "
             "its ground truth, Wilson 95 % interval; false: the loop said bagged, the ground "
             "truth not; supervisor path: ours (follow G, encircle gate, lift at the goal), "
-            "servo: the baselines' (static x†, then x*)\n" + format_table(head, rows)
+            "servo: the baselines' (static x†, then x*)\n" + format_table(head, rows) + "\n"
         )
 
     def to_json(self) -> str:
