@@ -963,8 +963,10 @@ def plot_planner_curves(curves: PlannerCurves) -> Figure:
     """Planners' success against the time budget (OMPL's Planner Arena curve).
 
     One panel per scene group (the paper's scenes, the hard scenes): for each planner the
-    share of its runs solved within each budget, as a step curve on a logarithmic budget
-    axis, with the Wilson 95 % interval of each point as a band.
+    share of its runs solved within a budget, for every budget from the smallest of
+    ``curves.budgets`` to the largest (each run's own time is where its step is), on a
+    logarithmic budget axis, with the Wilson 95 % interval as a band; the table's budgets
+    are marked on the axis.
 
     Parameters
     ----------
@@ -984,7 +986,8 @@ def plot_planner_curves(curves: PlannerCurves) -> Figure:
     colours = {"cbirrt": "#0072b2", "ffg_rrt": "#8c8c8c", "ts_rrt": "#e69f00"}
     groups = [g for g in ("paper", "hard") if any(curves.group(r.scene) == g for r in curves.runs)]
     fig = _figure(len(groups), (5.2 * len(groups), 4.0))
-    budgets = np.asarray(curves.budgets)
+    budgets = np.geomspace(curves.budgets[0], curves.budgets[-1], 400)
+    styles = {"cbirrt": "-", "ffg_rrt": "--", "ts_rrt": "-."}
     for col, group in enumerate(groups):
         ax = fig.add_subplot(1, len(groups), col + 1)
         scenes = list(dict.fromkeys(r.scene for r in curves.runs if curves.group(r.scene) == group))
@@ -994,15 +997,17 @@ def plot_planner_curves(curves: PlannerCurves) -> Figure:
             if not runs:
                 continue
             n = len(runs)
-            counts = [sum(solved_within(r, b) for r in runs) for b in curves.budgets]
+            counts = [sum(solved_within(r, float(b)) for r in runs) for b in budgets]
             rate = np.array(counts) / n
             band = np.array([wilson_interval(k, n) for k in counts])
             colour = colours.get(planner)
             ax.step(budgets, rate, where="post", color=colour, lw=1.8,
-                    label=labels.get(planner, planner))  # fmt: skip
+                    ls=styles.get(planner, "-"), label=labels.get(planner, planner))  # fmt: skip
             ax.fill_between(budgets, band[:, 0], band[:, 1], step="post", color=colour,
                             alpha=0.15, lw=0)  # fmt: skip
         ax.set_xscale("log")
+        for b in curves.budgets:
+            ax.axvline(b, color="black", lw=0.5, alpha=0.3)
         ax.set_ylim(0.0, 1.05)
         ax.set_xlabel("time budget (s)")
         ax.set_ylabel("share of runs solved (Wilson 95 % band)")
