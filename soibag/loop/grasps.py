@@ -43,7 +43,7 @@ GRIPPERS: tuple[str, str] = ("left", "right")
 _DENSE_SPACING = 0.002  # m: the tracked ring is resampled this finely for its window
 #: Least share of the rim channel's window weight on keypoints the tracker saw for it to
 #: judge a gripper (:meth:`GraspMonitor.update`'s ``observed``).
-RIM_MIN_OBSERVED = 0.2
+RIM_MIN_OBSERVED = 0.5
 _NO_AXIS = 1e-6  # m: held points this close to the tool point give no hold axis
 
 
