@@ -302,35 +302,6 @@ def test_a_gripper_hidden_from_the_cloud_is_judged_from_the_tracked_rim() -> Non
     assert not reading.seen.any()  # an empty cloud shows nothing
 
 
-def test_an_unseen_tracked_rim_does_not_judge_its_gripper() -> None:
-    """A gripper the cloud does not see, whose tracked rim the tracker had no data for
-    either (its nodes hidden: the tracker's completion), is not judged: the same 15 mm
-    jump of those nodes that the rim channel catches when they are seen is no fault."""
-    offsets, _ = scene()
-    cfg = GraspConfig(enabled=True, baseline_frames=3, min_points=5)
-    rng = np.random.default_rng(0)
-    mon = GraspMonitor(cfg, held_offsets=offsets)
-    left = np.zeros(32, dtype=bool)
-    left[12:21] = True  # the nodes around the left gripper (at -x: angle pi, node 16)
-    for k in range(12):
-        nodes, cloud, pose = frame(rng, node_bias=0.015 if k >= 4 else 0.0, hide=(0,))
-        reading = mon.update(nodes, pose, cloud=cloud, observed=~left)
-        assert reading.sources[0] == "none"  # never judged: neither channel saw it
-        assert reading.sources[1] == ("cloud" if k >= 3 else "none")
-    # the window is a weighted share: one unseen node beside seen ones still judges
-    one = np.zeros(32, dtype=bool)
-    one[16] = True
-    mon = GraspMonitor(cfg, held_offsets=offsets)
-    for _ in range(4):
-        nodes, cloud, pose = frame(rng, hide=(0,))
-        reading = mon.update(nodes, pose, cloud=cloud, observed=~one)
-    assert reading.sources[0] == "rim"
-    with pytest.raises(ValueError, match=r"observed must be a bool array of shape \(32,\)"):
-        mon.update(nodes, pose, observed=np.ones(31, dtype=bool))
-    with pytest.raises(ValueError, match="observed must be a bool array"):
-        mon.update(nodes, pose, observed=np.ones(32))
-
-
 def test_a_tracker_jump_vouched_for_by_the_cloud_is_no_slip() -> None:
     """The tracked rim near a gripper jumps 15 mm down (the tracker catching up), the
     cloud shows no change: no fault; when the cloud then loses that rim, the tracked rim

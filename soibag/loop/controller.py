@@ -696,8 +696,7 @@ class BaggingController:
         if not self._workspace_checked:
             self.check_workspace(r)
         if self.grasps is not None:  # raises ControlFault on a slip
-            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim,
-                               observed=self.observed)  # fmt: skip
+            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()

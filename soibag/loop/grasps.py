@@ -29,7 +29,7 @@ from soibag.errors import ControlFault
 from soibag.frames import resample_ring, rotvec_matrices
 from soibag.loop.fields import config_field, validate_fields
 
-__all__ = ["GRIPPERS", "RIM_MIN_OBSERVED", "GraspConfig", "GraspMonitor", "GraspReading"]
+__all__ = ["GRIPPERS", "GraspConfig", "GraspMonitor", "GraspReading"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -41,9 +41,6 @@ logger = logging.getLogger(__name__)
 GRIPPERS: tuple[str, str] = ("left", "right")
 
 _DENSE_SPACING = 0.002  # m: the tracked ring is resampled this finely for its window
-#: Least share of the rim channel's window weight on keypoints the tracker saw for it to
-#: judge a gripper (:meth:`GraspMonitor.update`'s ``observed``).
-RIM_MIN_OBSERVED = 0.5
 _NO_AXIS = 1e-6  # m: held points this close to the tool point give no hold axis
 
 
@@ -249,12 +246,7 @@ class GraspMonitor:
 
     # -- the per-frame check -------------------------------------------------------------
     def update(
-        self,
-        rim: ArrayLike,
-        poses: ArrayLike,
-        *,
-        cloud: ArrayLike | None = None,
-        observed: ArrayLike | None = None,
+        self, rim: ArrayLike, poses: ArrayLike, *, cloud: ArrayLike | None = None
     ) -> GraspReading:
         """Measure the rim near each gripper, update the baselines, judge the drift.
 
@@ -267,12 +259,6 @@ class GraspMonitor:
         cloud : array_like, shape (N, 3), optional
             This frame's rim cloud (``rim_cloud``), m; ``N`` may be 0.  When given, each
             gripper whose rim it shows is judged from it (see the module docstring).
-        observed : array_like of bool, shape (n_x,), optional
-            Which keypoints of ``rim`` the tracker had data for (its ``~hidden``).  Where
-            the tracked rim near a gripper is mostly unseen (less than
-            :data:`RIM_MIN_OBSERVED` of its window's weight), it is the tracker's
-            completion, not a measurement: the rim channel does not judge that gripper
-            in that frame.  Default: every keypoint counts as seen.
 
         Returns
         -------
@@ -293,14 +279,6 @@ class GraspMonitor:
         x = check_ring(rim, "rim")
         if not np.any(np.ptp(x, axis=0) > 0.0):
             raise ValueError("rim has zero length (all its keypoints coincide)")
-        seen_nodes = None
-        if observed is not None:
-            seen_nodes = np.asarray(observed)
-            if seen_nodes.shape != (x.shape[0],) or seen_nodes.dtype != np.bool_:
-                raise ValueError(
-                    f"observed must be a bool array of shape ({x.shape[0]},), got "
-                    f"{seen_nodes.dtype} {seen_nodes.shape}"
-                )
         r = check_vector(poses, "poses", 12)
         pts = None if cloud is None else check_points(cloud, "cloud", min_points=0)
         if self._fault is not None:
@@ -316,8 +294,8 @@ class GraspMonitor:
         self.frames += 1
         rot = rotvec_matrices(np.stack([r[3:6], r[9:12]]))
         centres = np.stack([r[0:3], r[6:9]]) + np.einsum("gij,gj->gi", rot, self._centre)
-        rim_near, rim_seen = self._rim_near(x, centres, seen_nodes)
-        measured = {"rim": (self._offsets(rim_near, centres, rot), rim_seen)}
+        measured = {"rim": (self._offsets(self._rim_near(x, centres), centres, rot),
+                            np.ones(2, dtype=bool))}  # fmt: skip
         if pts is not None:
             near, seen = self._cloud_near(pts, centres)
             measured["cloud"] = (self._offsets(near, centres, rot), seen)
@@ -388,37 +366,24 @@ class GraspMonitor:
                 observed[g] = True
         return near, observed
 
-    def _rim_near(
-        self, x: FloatArray, centres: FloatArray, seen: BoolArray | None
-    ) -> tuple[FloatArray, BoolArray]:
+    def _rim_near(self, x: FloatArray, centres: FloatArray) -> FloatArray:
         """Gaussian-window centroid of the tracked ring around its point nearest each
-        centre (2, 3), m: a continuous function of the nodes (sliding does not matter);
-        and whether the tracker had data for that window (2,)."""
-        edges = np.linalg.norm(np.roll(x, -1, axis=0) - x, axis=1)
-        length = float(np.sum(edges))
+        centre (2, 3), m: a continuous function of the nodes (sliding does not matter)."""
+        length = float(np.sum(np.linalg.norm(np.roll(x, -1, axis=0) - x, axis=1)))
         m = max(3, math.ceil(length / _DENSE_SPACING))
         dense = resample_ring(x, m)
         step = length / m
         sigma = self.config.rim_window
         near = np.empty((2, 3))
-        judged = np.ones(2, dtype=bool)
         idx = np.arange(m)
-        node_of = None
-        if seen is not None and not bool(np.all(seen)):
-            # the node whose segment each dense point lies on (arc length from node 0)
-            cum = np.concatenate([[0.0], np.cumsum(edges)[:-1]])
-            node_of = np.searchsorted(cum, idx * step, side="right") - 1
         for g in range(2):
             d = dense - centres[g]
             i0 = int(np.argmin(np.einsum("ij,ij->i", d, d)))
             k = np.abs(idx - i0)
             s = np.minimum(k, m - k) * step  # arc length from the nearest point
             w = np.exp(-0.5 * (s / sigma) ** 2)
-            total = float(np.sum(w))
-            near[g] = (w @ dense) / total
-            if node_of is not None and seen is not None:
-                judged[g] = float(w @ seen[node_of]) >= RIM_MIN_OBSERVED * total
-        return near, judged
+            near[g] = (w @ dense) / float(np.sum(w))
+        return near
 
 
 def _mm(value: float) -> str:
