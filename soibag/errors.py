@@ -14,6 +14,7 @@ __all__ = [
     "InfeasibleError",
     "PerimeterWarning",
     "PlanningFailed",
+    "RecordingEnded",
     "RobotAlarm",
     "RobotBadCommand",
     "RobotBadParameter",
@@ -178,6 +179,10 @@ class RobotFault(RobotError):
 
 class CameraError(SoibagError, RuntimeError):
     """A camera failed: no frame within the timeout, or a frame set without depth or colour."""
+
+
+class RecordingEnded(CameraError):
+    """A camera playing back a recording has delivered its last frame."""
 
 
 class SoibagWarning(UserWarning):
