@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from soibag._format import summary_repr
 from soibag._validate import check_int
 from soibag.benchmarks.closed_loop import ground_truth_verdict
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.geometry import Box
 from soibag.hardware.protocols import DepthCamera
@@ -282,7 +283,8 @@ class ObstacleTrial:
     said_bagged : bool
         The loop's own verdict (from the cameras).
     outcome : str
-        :attr:`~soibag.loop.BaggingReport.outcome`'s value.
+        :attr:`~soibag.loop.BaggingReport.outcome`'s value, or ``"raised"``: the run
+        raised (``reason`` is the error).
     steps : int
         Control periods run.
     reason : str
@@ -329,10 +331,6 @@ def run_obstacle_trial(name: str, start: int, seed: int = 0) -> ObstacleTrial:
     rep = run_bagging(sim, obstacle_cameras(sim, name, s), task, config=config, rng=s)
     return ObstacleTrial(name, start, ground_truth_verdict(sim, kw["obj"], _GAMMA),
                          rep.success, str(rep.outcome.value), rep.steps, rep.reason)  # fmt: skip
-
-
-def _trial(args: tuple[str, int, int]) -> ObstacleTrial:
-    return run_obstacle_trial(*args)
 
 
 @dataclass(frozen=True, repr=False)
@@ -405,7 +403,9 @@ def run_obstacles(
     seed : int, optional
         The run's seed.
     executor : concurrent.futures.Executor, optional
-        Runs the trials (a process pool, say); default: one after another here.
+        Runs the trials (a process pool, a Dask cluster's
+        :func:`~soibag.benchmarks.executors.dask_executor`); default: one after another
+        here.  A trial that raises is a failed trial with outcome ``"raised"``.
     on_result : callable, optional
         Called with each trial as it finishes.
 
@@ -426,16 +426,14 @@ def run_obstacles(
     starts = check_int(starts, "starts", minimum=1)
     seed = check_int(seed, "seed", minimum=0)
     jobs = [(name, k, seed) for name in names for k in range(starts)]
-    trials: list[ObstacleTrial] = []
-    if executor is None:
-        for job in jobs:
-            trials.append(_trial(job))
-            if on_result is not None:
-                on_result(trials[-1])
-    else:
-        futures = [executor.submit(_trial, job) for job in jobs]
-        for fut in concurrent.futures.as_completed(futures):
-            if on_result is not None:
-                on_result(fut.result())
-        trials = [f.result() for f in futures]
-    return ObstacleBenchmark(tuple(trials), seed)
+
+    def raised(i: int, exc: BaseException, tb: str) -> ObstacleTrial:
+        name, k, _ = jobs[i]
+        return ObstacleTrial(name, k, False, False, RAISED, 0, error_text(exc))
+
+    results: dict[int, ObstacleTrial] = {}
+    for i, trial in run_jobs(run_obstacle_trial, jobs, executor, raised):
+        results[i] = trial
+        if on_result is not None:
+            on_result(trial)
+    return ObstacleBenchmark(tuple(results[i] for i in range(len(jobs))), seed)

@@ -16,23 +16,25 @@ The loop itself can be varied with loop options by dotted name
 control law", ``{"gate.enabled": False}`` turns the encircle gate off.
 
 Bags are independent and each is a pure function of its :class:`PopulationStart`, so a
-process pool (``workers``) or any :class:`concurrent.futures.Executor` gives the same counts
-as a serial run.
+process pool (``workers``) or any :class:`concurrent.futures.Executor` (a Dask cluster's:
+:func:`~soibag.benchmarks.executors.dask_executor`) gives the same counts as a serial run.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import json
+import math
 import statistics
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from soibag._format import summary_repr
 from soibag._validate import check_int
 from soibag.benchmarks.closed_loop import closed_loop_trial
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.loop import LoopConfig
@@ -94,7 +96,8 @@ class PopulationTrial:
         The loop's reason.
     outcome : str
         What the run came to: the value of its :class:`~soibag.loop.Outcome`
-        (``"bagged"``, ``"never_encircled"``, ``"out_of_steps"``, ...).
+        (``"bagged"``, ``"never_encircled"``, ``"out_of_steps"``, ...), or ``"raised"``:
+        the run raised (``reason`` is the error, ``time_s`` NaN).
     """
 
     start: PopulationStart
@@ -324,19 +327,25 @@ def run_population(
     first : int, optional
         Offset of the seeds (see :func:`population_starts`).
     executor : concurrent.futures.Executor, optional
-        Runs the bags (a process pool for ``workers > 1``); serial when None.
+        Runs the bags (a process pool, a Dask cluster's
+        :func:`~soibag.benchmarks.executors.dask_executor`); serial when None.
     on_result : callable, optional
         Called with each trial as it finishes (progress, incremental output).
 
     Returns
     -------
     Population
+        A bag whose run raised (here or in a worker) is a failed bag with outcome
+        ``"raised"`` and the error as its reason; the others run on.
 
     Raises
     ------
     ValueError, TypeError
         Bad ``n`` or ``first``, a controller that is not a name, or an unknown or bad loop
         option (all before any bag runs).
+    concurrent.futures.BrokenExecutor
+        The executor broke (a worker process died), after the finished bags were handed
+        to ``on_result``.
     """
     starts = population_starts(n, first=first)
     if not isinstance(controller, str):
@@ -345,13 +354,14 @@ def run_population(
     loop = check_loop_options(loop_options)
     t0 = time.perf_counter()
     results: dict[PopulationStart, PopulationTrial] = {}
-    it: Iterator[PopulationTrial]
-    if executor is None:
-        it = (run_start(s, controller, opts, loop) for s in starts)
-    else:
-        futures = [executor.submit(run_start, s, controller, opts, loop) for s in starts]
-        it = (f.result() for f in concurrent.futures.as_completed(futures))
-    for trial in it:
+
+    def raised(i: int, exc: BaseException, tb: str) -> PopulationTrial:
+        return PopulationTrial(
+            starts[i], controller, False, False, 0, math.nan, error_text(exc), RAISED
+        )
+
+    jobs = [(s, controller, opts, loop) for s in starts]
+    for _, trial in run_jobs(run_start, jobs, executor, raised):
         results[trial.start] = trial
         if on_result is not None:
             on_result(trial)

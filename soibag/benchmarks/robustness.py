@@ -51,7 +51,7 @@ import math
 import statistics
 import time
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from types import MappingProxyType
 from typing import Any, ClassVar
@@ -64,6 +64,7 @@ from scipy.spatial.transform import Rotation
 from soibag._format import summary_repr
 from soibag._validate import as_rng, check_int, check_points, check_positive, check_vector
 from soibag.benchmarks.closed_loop import ground_truth_verdict
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.ellipse_fit import LAMBDAS_EXPERIMENT, bagging_soi
@@ -1110,7 +1111,8 @@ class RobustnessTrial:
         Wall time of the run, s.
     outcome : str
         The value of the run's :class:`~soibag.loop.Outcome` (``"bagged"``,
-        ``"never_encircled"``, ``"plan_failed"``, ...).
+        ``"never_encircled"``, ``"plan_failed"``, ...), or ``"raised"``: the trial raised
+        (``reason`` is the error, ``time_s`` NaN).
     reason : str
         The loop's reason.
     truth_reason : str
@@ -1542,7 +1544,8 @@ def run_robustness(
     max_scale : float, optional
         The largest object size as a fraction of the feasibility limit, in (0, 1].
     executor : concurrent.futures.Executor, optional
-        Runs the trials (a process pool); serial when None.
+        Runs the trials (a process pool, a Dask cluster's
+        :func:`~soibag.benchmarks.executors.dask_executor`); serial when None.
     seed : int, optional
         The run's seed, at least 0 (objects, starts, noise, faults).
     on_result : callable, optional
@@ -1551,6 +1554,8 @@ def run_robustness(
     Returns
     -------
     Robustness
+        A trial that raised (here or in a worker) is a failed trial with outcome
+        ``"raised"`` and the error as its reason; the others run on.
 
     Raises
     ------
@@ -1559,6 +1564,9 @@ def run_robustness(
         not a name (all before any trial runs).
     NotImplementedError
         A fault that cannot be injected (:meth:`Fault.check`), before any trial runs.
+    concurrent.futures.BrokenExecutor
+        The executor broke (a worker process died), after the finished trials were
+        handed to ``on_result``.
     """
     if not isinstance(controller, str):
         raise TypeError(f"controller must be a name, got {type(controller).__name__}")
@@ -1570,16 +1578,27 @@ def run_robustness(
     opts = dict(options or {})
     t0 = time.perf_counter()
     results: dict[int, RobustnessTrial] = {}
-    it: Iterator[tuple[int, RobustnessTrial]]
-    if executor is None:
-        it = ((k, run_robustness_trial(s, controller, opts)) for k, s in enumerate(starts))
-    else:
-        futures = {
-            executor.submit(run_robustness_trial, s, controller, opts): k
-            for k, s in enumerate(starts)
-        }
-        it = ((futures[f], f.result()) for f in concurrent.futures.as_completed(futures))
-    for k, trial in it:
+
+    def raised(k: int, exc: BaseException, tb: str) -> RobustnessTrial:
+        s = starts[k]
+        return RobustnessTrial(
+            obj=s.obj,
+            start=s.start,
+            fault=s.fault.name,
+            detail="",
+            start_seed=s.start_seed,
+            seed=s.seed,
+            fault_seed=s.fault_seed,
+            success=False,
+            verdict=False,
+            steps=0,
+            time_s=math.nan,
+            outcome=RAISED,
+            reason=error_text(exc),
+        )
+
+    jobs = [(s, controller, opts) for s in starts]
+    for k, trial in run_jobs(run_robustness_trial, jobs, executor, raised):
         results[k] = trial
         if on_result is not None:
             on_result(trial)

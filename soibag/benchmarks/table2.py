@@ -17,8 +17,8 @@ method succeed on this task", times only as orders of magnitude.
 Trials are independent and each is a pure function of its :class:`TrialSpec` (its seed
 is derived from the table's seed and the trial's identity, never from the order in which
 trials run), so any :class:`concurrent.futures.Executor` — a process pool, a Dask
-cluster's ``Client.get_executor()``, Ray's executor — gives the same counts as a serial
-run.
+cluster's (:func:`~soibag.benchmarks.executors.dask_executor`) — gives the same counts as
+a serial run.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from __future__ import annotations
 import concurrent.futures
 import json
 import logging
+import math
 import statistics
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from soibag._format import summary_repr
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.report import format_table, progress_bar
 from soibag.benchmarks.table2_trials import (
     TrialKind,
@@ -263,6 +265,12 @@ class Table2:
             (t.spec.kind, t.spec.obj, t.spec.method, t.spec.index, t.success) for t in self.trials
         ]
 
+    @property
+    def raised(self) -> tuple[TrialResult, ...]:
+        """The trials that raised (here or in a worker) instead of running to a verdict;
+        each counts as a failure, its error as its reason."""
+        return tuple(t for t in self.trials if t.raised)
+
     def _rate(self, kind: TrialKind, obj: str, method: str | None) -> str:
         if method is None:
             return "-"
@@ -275,7 +283,8 @@ class Table2:
     def _time(self, obj: str, planner: str | None) -> str:
         if planner is None:
             return "-"
-        times = [t.time_s for t in self.cell("planning", obj, planner)]
+        # a trial that raised has no plan time
+        times = [t.time_s for t in self.cell("planning", obj, planner) if not t.raised]
         if not times:
             return "-"
         std = statistics.pstdev(times) if len(times) > 1 else 0.0
@@ -351,6 +360,16 @@ class Table2:
                 format_table(["scene", "planner", "planning success", "planning time (s)"], rows)
             )
             out.append("")
+        if self.raised:
+            out.append(
+                f"{len(self.raised)} trial(s) raised instead of running to a verdict "
+                "(each counted as a failure):"
+            )
+            out += [
+                f"- {t.spec.kind} {t.spec.obj} {t.spec.method} #{t.spec.index}: {t.reason}"
+                for t in self.raised
+            ]
+            out.append("")
         out.append(f"wall time {self.wall_time_s:.1f} s with {self.workers} worker(s)")
         return "\n".join(out) + "\n"
 
@@ -371,6 +390,17 @@ class Table2:
         )
 
 
+def _raised(spec: TrialSpec, exc: BaseException, tb: str) -> TrialResult:
+    """The result of a trial that raised (here or in a worker): failed, with its error."""
+    return TrialResult(
+        spec=spec,
+        success=False,
+        time_s=math.nan,
+        reason=error_text(exc),
+        details={"outcome": RAISED, "traceback": tb},
+    )
+
+
 def _collect(
     specs: Sequence[TrialSpec],
     executor: concurrent.futures.Executor | None,
@@ -379,32 +409,15 @@ def _collect(
 ) -> Iterator[TrialResult]:
     bar = progress_bar(len(specs), "trial", enabled=progress)
     try:
-        if executor is None:
-            for spec in specs:
-                result = run_trial(spec)
-                if on_result is not None:
-                    on_result(result)
-                if bar is not None:
-                    bar.update(1)
-                yield result
-            return
-        futures = {executor.submit(run_trial, spec): i for i, spec in enumerate(specs)}
-        error: BaseException | None = None
-        for fut in concurrent.futures.as_completed(futures):
-            exc = fut.exception()
-            if exc is not None:
-                # a dead worker (BrokenProcessPool) fails every pending trial: hand over
-                # all those that did finish first, then raise
-                error = error or exc
-                continue
-            result = fut.result()
+        jobs = [(spec,) for spec in specs]
+        for _, result in run_jobs(
+            run_trial, jobs, executor, lambda i, exc, tb: _raised(specs[i], exc, tb)
+        ):
             if on_result is not None:
                 on_result(result)
             if bar is not None:
                 bar.update(1)
             yield result
-        if error is not None:
-            raise error
     finally:
         if bar is not None:
             bar.close()
@@ -444,8 +457,9 @@ def run_table2(
     seed : int, optional
         The table's seed; each trial's stream is derived from it and the trial's identity.
     executor : concurrent.futures.Executor, optional
-        Runs the trials (any executor: a ``ProcessPoolExecutor``, a Dask
-        ``Client.get_executor()``, Ray's); ``None`` runs them serially in this process.
+        Runs the trials (any executor: a ``ProcessPoolExecutor``, a Dask cluster's,
+        :func:`~soibag.benchmarks.executors.dask_executor`); ``None`` runs them serially
+        in this process.
     workers : int, optional
         Recorded in the table (the executor's size); default 1 serially, else unknown (0).
     on_result : callable, optional
@@ -457,15 +471,17 @@ def run_table2(
     Returns
     -------
     Table2
-        Trials in the order of :func:`table2_specs`, whatever order they finished in.
+        Trials in the order of :func:`table2_specs`, whatever order they finished in.  A
+        trial that raised — here or in a worker — is a failed trial whose reason is the
+        error (:attr:`TrialResult.raised`, :attr:`Table2.raised`); the others run on.
 
     Raises
     ------
     ValueError
         An unknown object, planner or controller name, or no trials to run.
-    concurrent.futures.process.BrokenProcessPool
-        Or any other exception a future of ``executor`` holds (a worker that died): raised
-        after every trial that did finish was handed to ``on_result``.
+    concurrent.futures.BrokenExecutor
+        The executor broke (``BrokenProcessPool``: a worker process died): raised after
+        every trial that did finish was handed to ``on_result``.
     """
     check_names([*objects, *scenes], planners, controllers)
     specs = table2_specs(

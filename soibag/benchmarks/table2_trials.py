@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from soibag._format import summary_repr
+from soibag.benchmarks.executors import RAISED
 
 if TYPE_CHECKING:
     from soibag.scenarios import PlanningCase
@@ -108,7 +109,9 @@ class TrialResult:
     reason : str
         Why it failed, or ``""``.
     details : dict
-        Numbers worth keeping (steps, final error, waypoints …), JSON-serialisable.
+        Numbers worth keeping (steps, final error, waypoints …), JSON-serialisable; a
+        trial that raised has ``"outcome": "raised"`` and the traceback, and ``time_s``
+        NaN.
     """
 
     spec: TrialSpec
@@ -118,6 +121,11 @@ class TrialResult:
     details: Mapping[str, Any] = field(default_factory=dict)
 
     __repr__ = summary_repr
+
+    @property
+    def raised(self) -> bool:
+        """The trial raised instead of running to a verdict (its reason is the error)."""
+        return self.details.get("outcome") == RAISED
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable dictionary."""
@@ -151,8 +159,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     Returns
     -------
     TrialResult
-        A trial that raises is reported as a failure with the exception as its reason;
-        only errors of the harness itself (an unknown object or method) propagate.
+        A closed-loop run that raises is reported as a failure with the exception as its
+        reason; any other error propagates (:func:`~soibag.benchmarks.run_table2` reports
+        it as a trial that raised).
     """
     if spec.kind == "planning":
         return planning_trial(spec)
