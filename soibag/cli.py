@@ -14,10 +14,12 @@
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import contextlib
 import logging
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -225,8 +227,57 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_executor_args(parser: argparse.ArgumentParser) -> None:
+    """``--dask`` and ``--scheduler``: where a benchmark's trials run, beside ``--workers``."""
+    parser.add_argument(
+        "--dask",
+        action="store_true",
+        help="run the trials on a local Dask cluster of --workers processes on 127.0.0.1 "
+        "(extra: scale)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run the trials on a running Dask cluster, e.g. tcp://host:8786; its workers "
+        "need soibag installed (extra: scale)",
+    )
+
+
+def _executor_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``--workers`` / ``--dask`` / ``--scheduler``, or None."""
+    if args.workers < 1:
+        return f"--workers must be >= 1, got {args.workers}"
+    if args.dask and args.scheduler is not None:
+        return "--dask starts a local cluster, --scheduler uses a running one: give one"
+    if args.scheduler is not None and args.workers != 1:
+        return "--workers sizes a local pool or cluster; a running one (--scheduler) has its own"
+    if args.dask or args.scheduler is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            flag = "--dask" if args.dask else "--scheduler"
+            return f"{flag} needs dask.distributed: pip install 'soibag[scale]'"
+    return None
+
+
+@contextlib.contextmanager
+def _executor(args: argparse.Namespace) -> Iterator[concurrent.futures.Executor | None]:
+    """The executor of ``--workers`` / ``--dask`` / ``--scheduler`` (None: serial here)."""
+    if args.dask or args.scheduler is not None:
+        from soibag.benchmarks.executors import dask_executor
+
+        workers = None if args.scheduler is not None else args.workers
+        with dask_executor(args.scheduler, workers=workers) as executor:
+            yield executor
+    elif args.workers == 1:
+        yield None
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            yield pool
+
+
 def _table2(args: argparse.Namespace) -> int:
-    import concurrent.futures
     import json
     from pathlib import Path
 
@@ -246,8 +297,9 @@ def _table2(args: argparse.Namespace) -> int:
     if planning == 0 and manipulation == 0:
         print("soibag bench table2: --trials 0 leaves nothing to run", file=sys.stderr)
         return 2
-    if args.workers < 1:
-        print(f"soibag bench table2: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"soibag bench table2: {problem}", file=sys.stderr)
         return 2
     out: Path | None = None
     if args.out is not None:
@@ -278,21 +330,21 @@ def _table2(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "on_result": keep,
         "progress": None,
-        "workers": args.workers,
+        "workers": 0 if args.scheduler is not None else args.workers,  # 0: unknown
     }
     if args.planners:
         kwargs["planners"] = tuple(args.planners)
     if args.controllers:
         kwargs["controllers"] = tuple(args.controllers)
     try:
-        if args.workers == 1:
-            table = run_table2(objects, **kwargs)
-        else:
-            with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-                table = run_table2(objects, executor=pool, **kwargs)
-    except concurrent.futures.process.BrokenProcessPool as exc:
+        with _executor(args) as executor:
+            table = run_table2(objects, executor=executor, **kwargs)
+    except concurrent.futures.BrokenExecutor as exc:
         kept = f"; the {len(finished)} finished trials are in {out / 'trials'}" if out else ""
         print(f"soibag bench table2: a worker process died ({exc}){kept}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a Dask scheduler that does not answer
+        print(f"soibag bench table2: no Dask cluster at {args.scheduler}: {exc}", file=sys.stderr)
         return 1
     text = table.to_markdown()
     print(text, end="")
@@ -311,6 +363,13 @@ def _table2(args: argparse.Namespace) -> int:
             else:
                 fig.savefig(out / "table2.png", dpi=130)
         print(f"wrote {out / 'table2.md'}, table2.json, table2.png and {len(finished)} trials")
+    if table.raised:
+        print(
+            f"soibag bench table2: {len(table.raised)} trial(s) raised (listed under the "
+            "table, counted as failures)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -343,7 +402,6 @@ def _json_value(value: str) -> Any:
 
 
 def _population(args: argparse.Namespace) -> int:
-    import concurrent.futures
     from pathlib import Path
 
     from soibag.benchmarks.population import PopulationTrial, check_loop_options, run_population
@@ -356,6 +414,10 @@ def _population(args: argparse.Namespace) -> int:
         if value < low:
             print(f"soibag bench population: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"soibag bench population: {problem}", file=sys.stderr)
+        return 2
     out = None if args.out is None else Path(args.out)
     if out is not None and not out.parent.is_dir():
         print(f"soibag bench population: --out {out}: no such directory", file=sys.stderr)
@@ -384,11 +446,8 @@ def _population(args: argparse.Namespace) -> int:
         "first": args.first,
         "on_result": progress,
     }
-    if args.workers == 1:
-        pop = run_population(args.starts, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            pop = run_population(args.starts, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        pop = run_population(args.starts, executor=executor, **kwargs)
     print(pop.to_markdown(), end="")
     if out is not None:
         out.write_text(pop.to_json())
@@ -397,7 +456,6 @@ def _population(args: argparse.Namespace) -> int:
 
 
 def _robustness(args: argparse.Namespace) -> int:
-    import concurrent.futures
     from pathlib import Path
 
     from soibag.benchmarks.robustness import (
@@ -418,6 +476,10 @@ def _robustness(args: argparse.Namespace) -> int:
         if value < low:
             print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     if not 0.0 < args.max_scale <= 1.0:
         print(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}", file=sys.stderr)
         return 2
@@ -476,11 +538,8 @@ def _robustness(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "on_result": progress,
     }
-    if args.workers == 1:
-        result = run_robustness(args.objects, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_robustness(args.objects, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_robustness(args.objects, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -489,7 +548,6 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _obstacles(args: argparse.Namespace) -> int:
-    import concurrent.futures
     from pathlib import Path
 
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
@@ -500,6 +558,10 @@ def _obstacles(args: argparse.Namespace) -> int:
         if value < low:
             print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     unknown = [s for s in scenes if s not in OBSTACLE_SCENES]
     if not scenes or unknown:
@@ -519,11 +581,8 @@ def _obstacles(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
 
     kwargs: dict[str, Any] = {"seed": args.seed, "on_result": progress}
-    if args.workers == 1:
-        result = run_obstacles(scenes, args.starts, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_obstacles(scenes, args.starts, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_obstacles(scenes, args.starts, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -558,6 +617,7 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
         "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name (default mpc)"
     )
     rob.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    _add_executor_args(rob)
     rob.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
     rob.add_argument("--out", default=None, help="write every run and the summary as JSON")
     rob.set_defaults(func=_robustness)
@@ -629,6 +689,7 @@ def _parser() -> argparse.ArgumentParser:
     t2.add_argument("--manipulation-trials", type=int, default=None, help="overrides --trials")
     t2.add_argument("--seed", type=int, default=0, help="the table's seed")
     t2.add_argument("--workers", type=int, default=1, help="worker processes (a process pool)")
+    _add_executor_args(t2)
     t2.add_argument("--out", default=None, help="write every trial as JSON, the table, a figure")
     t2.add_argument(
         "--objects",
@@ -652,6 +713,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     pop.add_argument("--starts", type=int, default=160, help="number of bags (default 160)")
     pop.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    _add_executor_args(pop)
     pop.add_argument("--first", type=int, default=0, help="offset of the seeds (default 0)")
     pop.add_argument(
         "--controller",
@@ -690,6 +752,7 @@ def _parser() -> argparse.ArgumentParser:
         help="comma-separated scenes (default narrow_passage,cluttered_shelf,overhang)",
     )
     obs.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    _add_executor_args(obs)
     obs.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
     obs.add_argument("--out", default=None, help="write every run as JSON")
     obs.set_defaults(func=_obstacles)

@@ -6,7 +6,9 @@ puts this directory on ``sys.path``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import concurrent.futures
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -58,3 +60,16 @@ def grapefruit_soi(n_x: int = N_X) -> tuple[Scene, np.ndarray, np.ndarray]:
     obj = catalogue()["grapefruit"]
     soi = bagging_soi(obj.bottom_vertices(), OMEGA, n_x)
     return Scene(obj), soi.x_dagger, soi.x_star
+
+
+class Corrupting(concurrent.futures.Executor):
+    """Hands every job to ``inner``, one of them with an argument its worker refuses."""
+
+    def __init__(
+        self, inner: concurrent.futures.Executor, bad: Callable[[Any], Any | None]
+    ) -> None:
+        self.inner, self.bad = inner, bad
+
+    def submit(self, fn, /, *args, **kwargs):  # type: ignore[no-untyped-def, override]
+        first = self.bad(args[0])
+        return self.inner.submit(fn, *((first,) if first is not None else args[:1]), *args[1:])

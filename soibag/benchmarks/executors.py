@@ -128,7 +128,7 @@ def dask_executor(
     *,
     workers: int | None = None,
     processes: bool = True,
-    timeout: float = 60.0,
+    timeout: float = 30.0,
 ) -> Iterator[concurrent.futures.Executor]:
     """A Dask cluster's :class:`concurrent.futures.Executor` (the ``scale`` extra).
 
@@ -137,7 +137,8 @@ def dask_executor(
     scheduler : str, optional
         Address of a running Dask scheduler (``"tcp://host:8786"``); its workers must
         have soibag installed.  Default: start a :class:`distributed.LocalCluster` here,
-        listening on 127.0.0.1 only, without a dashboard, closed on exit.
+        listening on 127.0.0.1 only (TCP, free ports), without a dashboard, closed on
+        exit.
     workers : int, optional
         Workers of the local cluster, one thread each (default 2); not with
         ``scheduler`` (a running cluster has its own).
@@ -180,7 +181,10 @@ def dask_executor(
                     threads_per_worker=1,
                     processes=processes,
                     host="127.0.0.1",
+                    protocol="tcp://",  # also for threads (not Dask's in-process default)
                     dashboard_address=None,
+                    # no dashboard; Dask's own health page on a free loopback port
+                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                 )
             )
             logger.info(
