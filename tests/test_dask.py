@@ -163,3 +163,30 @@ def test_dask_executor_bad_input() -> None:
     with pytest.raises(OSError, match="Timed out"), \
             dask_executor(f"tcp://127.0.0.1:{port}", timeout=1.0):  # fmt: skip
         pass
+
+
+def test_the_docs_dask_block_runs_and_prints_what_it_says(
+    scheduler: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """docs/api/benchmarks.md's Python block, on the test's cluster (not a second one)."""
+    import re
+
+    import soibag.benchmarks.executors as executors
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "api" / "benchmarks.md"
+    text = page.read_text(encoding="utf-8")
+    section = text[text.index("### On a Dask cluster"):]
+    (block,) = re.findall(r"```python\n(.*?)```", section[: section.index("\n## ")], re.S)
+    real = executors.dask_executor
+    asked: list[object] = []
+
+    def on_the_fixture(*args: Any, **kwargs: Any) -> Any:
+        asked.append((args, kwargs))
+        return real(scheduler, timeout=30)
+
+    monkeypatch.setattr(executors, "dask_executor", on_the_fixture)
+    _within(TIMEOUT, lambda: exec(compile(block, "benchmarks.md", "exec"), {}))
+    assert asked == [((), {"workers": 2})]
+    printed = capsys.readouterr().out.strip()
+    stated = re.search(r"print\(.*\)\s+# (.*)", block).group(1)  # type: ignore[union-attr]
+    assert printed == stated == "(2, 2)"
