@@ -17,11 +17,13 @@
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import contextlib
 import logging
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -425,8 +427,57 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_executor_args(parser: argparse.ArgumentParser) -> None:
+    """``--dask`` and ``--scheduler``: where a benchmark's trials run, beside ``--workers``."""
+    parser.add_argument(
+        "--dask",
+        action="store_true",
+        help="run the trials on a local Dask cluster of --workers processes on 127.0.0.1 "
+        "(extra: scale)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run the trials on a running Dask cluster, e.g. tcp://host:8786; its workers "
+        "need soibag installed (extra: scale)",
+    )
+
+
+def _executor_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with ``--workers`` / ``--dask`` / ``--scheduler``, or None."""
+    if args.workers < 1:
+        return f"--workers must be >= 1, got {args.workers}"
+    if args.dask and args.scheduler is not None:
+        return "--dask starts a local cluster, --scheduler uses a running one: give one"
+    if args.scheduler is not None and args.workers != 1:
+        return "--workers sizes a local pool or cluster; a running one (--scheduler) has its own"
+    if args.dask or args.scheduler is not None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            flag = "--dask" if args.dask else "--scheduler"
+            return f"{flag} needs dask.distributed: pip install 'soibag[scale]'"
+    return None
+
+
+@contextlib.contextmanager
+def _executor(args: argparse.Namespace) -> Iterator[concurrent.futures.Executor | None]:
+    """The executor of ``--workers`` / ``--dask`` / ``--scheduler`` (None: serial here)."""
+    if args.dask or args.scheduler is not None:
+        from soibag.benchmarks.executors import dask_executor
+
+        workers = None if args.scheduler is not None else args.workers
+        with dask_executor(args.scheduler, workers=workers) as executor:
+            yield executor
+    elif args.workers == 1:
+        yield None
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
+            yield pool
+
+
 def _table2(args: argparse.Namespace) -> int:
-    import concurrent.futures
     import json
 
     from soibag.benchmarks.table2 import PAPER_OBJECTS, TrialResult, run_table2, table2_specs
@@ -445,8 +496,9 @@ def _table2(args: argparse.Namespace) -> int:
     if planning == 0 and manipulation == 0:
         print("soibag bench table2: --trials 0 leaves nothing to run", file=sys.stderr)
         return 2
-    if args.workers < 1:
-        print(f"soibag bench table2: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"soibag bench table2: {problem}", file=sys.stderr)
         return 2
     if args.seed < 0:
         print(f"soibag bench table2: --seed must be >= 0, got {args.seed}", file=sys.stderr)
@@ -501,16 +553,17 @@ def _table2(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    kwargs.update(on_result=keep, progress=bar, workers=args.workers)
+    workers = 0 if args.scheduler is not None else args.workers  # 0: unknown (a cluster)
+    kwargs.update(on_result=keep, progress=bar, workers=workers)
     try:
-        if args.workers == 1:
-            table = run_table2(objects, **kwargs)
-        else:
-            with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-                table = run_table2(objects, executor=pool, **kwargs)
-    except concurrent.futures.process.BrokenProcessPool as exc:
+        with _executor(args) as executor:
+            table = run_table2(objects, executor=executor, **kwargs)
+    except concurrent.futures.BrokenExecutor as exc:
         kept = f"; the {len(finished)} finished trials are in {out / 'trials'}" if out else ""
         print(f"soibag bench table2: a worker process died ({exc}){kept}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a Dask scheduler that does not answer
+        print(f"soibag bench table2: no Dask cluster at {args.scheduler}: {exc}", file=sys.stderr)
         return 1
     text = table.to_markdown()
     print(text, end="")
@@ -523,6 +576,13 @@ def _table2(args: argparse.Namespace) -> int:
             plot_table2(table).savefig(out / "table2.png", dpi=130)
         png = ", table2.png" if figure else ""
         print(f"wrote {out / 'table2.md'}, table2.json{png} and {len(finished)} trials")
+    if table.raised:
+        print(
+            f"soibag bench table2: {len(table.raised)} trial(s) raised (listed under the "
+            "table, counted as failures)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -566,7 +626,6 @@ def _json_value(value: str) -> Any:
 
 
 def _population(args: argparse.Namespace) -> int:
-    import concurrent.futures
 
     from soibag.benchmarks.population import PopulationTrial, check_loop_options, run_population
 
@@ -578,6 +637,10 @@ def _population(args: argparse.Namespace) -> int:
         if value < low:
             print(f"soibag bench population: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"soibag bench population: {problem}", file=sys.stderr)
+        return 2
     out = None if args.out is None else Path(args.out)
     problem = None if out is None else _cannot_write("--out", out)
     if problem is not None:
@@ -607,11 +670,8 @@ def _population(args: argparse.Namespace) -> int:
         "first": args.first,
         "on_result": progress,
     }
-    if args.workers == 1:
-        pop = run_population(args.starts, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            pop = run_population(args.starts, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        pop = run_population(args.starts, executor=executor, **kwargs)
     print(pop.to_markdown(), end="")
     if out is not None:
         out.write_text(pop.to_json())
@@ -620,7 +680,6 @@ def _population(args: argparse.Namespace) -> int:
 
 
 def _robustness(args: argparse.Namespace) -> int:
-    import concurrent.futures
 
     from soibag.benchmarks.robustness import (
         FAULTS,
@@ -640,6 +699,10 @@ def _robustness(args: argparse.Namespace) -> int:
         if value < low:
             print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     if not 0.0 < args.max_scale <= 1.0:
         print(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}", file=sys.stderr)
         return 2
@@ -699,11 +762,8 @@ def _robustness(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "on_result": progress,
     }
-    if args.workers == 1:
-        result = run_robustness(args.objects, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_robustness(args.objects, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_robustness(args.objects, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -712,8 +772,6 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _obstacles(args: argparse.Namespace) -> int:
-    import concurrent.futures
-
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
 
     name = "soibag bench obstacles"
@@ -722,6 +780,10 @@ def _obstacles(args: argparse.Namespace) -> int:
         if value < low:
             print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
     unknown = [s for s in scenes if s not in OBSTACLE_SCENES]
     if not scenes or unknown:
@@ -742,11 +804,8 @@ def _obstacles(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
 
     kwargs: dict[str, Any] = {"seed": args.seed, "on_result": progress}
-    if args.workers == 1:
-        result = run_obstacles(scenes, args.starts, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_obstacles(scenes, args.starts, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_obstacles(scenes, args.starts, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -755,16 +814,16 @@ def _obstacles(args: argparse.Namespace) -> int:
 
 
 def _planners(args: argparse.Namespace) -> int:
-    import concurrent.futures
-    from pathlib import Path
-
     from soibag.benchmarks.planner_curves import PlannerRun, check_budgets, run_planner_curves
 
     name = "soibag bench planners"
-    for flag, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1)):
-        if value < low:
-            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
-            return 2
+    if args.seeds < 1:
+        print(f"{name}: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
+        return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     try:
         budgets = check_budgets([b for b in args.budgets.split(",") if b.strip()])
     except ValueError as exc:
@@ -788,11 +847,8 @@ def _planners(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
 
     kwargs: dict[str, Any] = {"seeds": args.seeds, "scenes": scenes, "on_result": progress}
-    if args.workers == 1:
-        result = run_planner_curves(budgets, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_planner_curves(budgets, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_planner_curves(budgets, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -806,18 +862,18 @@ def _planners(args: argparse.Namespace) -> int:
 
 
 def _ablation(args: argparse.Namespace) -> int:
-    import concurrent.futures
-    from pathlib import Path
-
     from soibag.benchmarks.ablation import VARIANTS, run_ablation
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES
 
     name = "soibag bench ablation"
-    for flag, value, low in (("--starts", args.starts, 0), ("--scene-starts", args.scene_starts, 0),
-                             ("--workers", args.workers, 1)):  # fmt: skip
-        if value < low:
-            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
+    for flag, value in (("--starts", args.starts), ("--scene-starts", args.scene_starts)):
+        if value < 0:
+            print(f"{name}: {flag} must be >= 0, got {value}", file=sys.stderr)
             return 2
+    problem = _executor_problem(args)
+    if problem is not None:
+        print(f"{name}: {problem}", file=sys.stderr)
+        return 2
     if args.starts == 0 and args.scene_starts == 0:
         print(f"{name}: --starts and --scene-starts are both 0: nothing to run", file=sys.stderr)
         return 2
@@ -849,11 +905,8 @@ def _ablation(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
 
     kwargs: dict[str, Any] = {"variants": variants, "scenes": scenes, "on_result": progress}
-    if args.workers == 1:
-        result = run_ablation(args.starts, args.scene_starts, **kwargs)
-    else:
-        with concurrent.futures.ProcessPoolExecutor(max_workers=args.workers) as pool:
-            result = run_ablation(args.starts, args.scene_starts, executor=pool, **kwargs)
+    with _executor(args) as executor:
+        result = run_ablation(args.starts, args.scene_starts, executor=executor, **kwargs)
     print(result.to_markdown(), end="")
     if out is not None:
         out.write_text(result.to_json())
@@ -888,6 +941,7 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
         "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name"
     )
     rob.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_executor_args(rob)
     rob.add_argument("--seed", type=int, default=0, help="the run's seed")
     rob.add_argument("--out", default=None, help="write every run and the summary as JSON")
     rob.set_defaults(func=_robustness)
@@ -996,6 +1050,7 @@ def _parser() -> argparse.ArgumentParser:
     t2.add_argument("--manipulation-trials", type=int, default=None, help="overrides --trials")
     t2.add_argument("--seed", type=int, default=0, help="the table's seed")
     t2.add_argument("--workers", type=int, default=1, help="worker processes (a process pool)")
+    _add_executor_args(t2)
     t2.add_argument("--out", default=None, help="write every trial as JSON, the table, a figure")
     t2.add_argument(
         "--objects",
@@ -1020,6 +1075,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     pop.add_argument("--starts", type=int, default=160, help="number of bags")
     pop.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_executor_args(pop)
     pop.add_argument("--first", type=int, default=0, help="offset of the seeds")
     pop.add_argument(
         "--controller",
@@ -1059,6 +1115,7 @@ def _parser() -> argparse.ArgumentParser:
         help="comma-separated scenes",
     )
     obs.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_executor_args(obs)
     obs.add_argument("--seed", type=int, default=0, help="the run's seed")
     obs.add_argument("--out", default=None, help="write every run as JSON")
     obs.set_defaults(func=_obstacles)
@@ -1075,6 +1132,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="comma-separated planning scenes (none given: all seven)")
     pl.add_argument("--workers", type=int, default=1,
                     help="worker processes (plans are timed: one per free core)")
+    _add_executor_args(pl)
     pl.add_argument("--out", default=None, help="write every run as JSON")
     pl.add_argument("--plot", default=None, help="write the curves' figure (PNG; extra: plot)")
     pl.set_defaults(func=_planners)
@@ -1093,6 +1151,7 @@ def _parser() -> argparse.ArgumentParser:
     ab.add_argument("--scenes", default="narrow_passage,cluttered_shelf",
                     help="comma-separated obstacle scenes")
     ab.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_executor_args(ab)
     ab.add_argument("--out", default=None, help="write every run as JSON")
     ab.set_defaults(func=_ablation)
     return parser

@@ -112,6 +112,24 @@ def test_curves_on_one_scene(tmp_path: Path) -> None:
         plot_planner_curves("curves")  # type: ignore[arg-type]
 
 
+def test_a_plan_that_raises_is_a_failed_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    import soibag.benchmarks.planner_curves as pc
+
+    real = pc._plan
+
+    def flaky(args: tuple[str, str, int, float]) -> PlannerRun:
+        if args[2] == 1:
+            raise RuntimeError("disk on fire")
+        return real(args)
+
+    monkeypatch.setattr(pc, "_plan", flaky)
+    curves = run_planner_curves((0.5, 5.0), seeds=2, scenes=["coffee_box"], planners=["cbirrt"])
+    ok, bad = curves.runs
+    assert ok.success and ok.seed == 0
+    assert not bad.success and bad.seed == 1 and "disk on fire" in bad.message
+    assert curves.curve("cbirrt") == [0.5, 0.5]  # the failed run counts in the denominator
+
+
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "soibag", "bench", "planners", *args],
                           capture_output=True, text=True, timeout=300, check=False)  # fmt: skip

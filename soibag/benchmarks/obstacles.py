@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from soibag._format import summary_repr
 from soibag._validate import check_int
 from soibag.benchmarks.closed_loop import ground_truth_verdict
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.geometry import Box
 from soibag.hardware.protocols import DepthCamera
@@ -282,7 +283,8 @@ class ObstacleTrial:
     said_bagged : bool
         The loop's own verdict (from the cameras).
     outcome : str
-        :attr:`~soibag.loop.BaggingReport.outcome`'s value.
+        :attr:`~soibag.loop.BaggingReport.outcome`'s value, or ``"raised"``: the run
+        raised (``reason`` is the error).
     steps : int
         Control periods run.
     reason : str
@@ -346,8 +348,9 @@ def run_obstacle_trial(
                          rep.success, str(rep.outcome.value), rep.steps, rep.reason)  # fmt: skip
 
 
-def _trial(args: tuple[str, int, int, str, Mapping[str, Any] | None]) -> ObstacleTrial:
-    name, start, seed, controller, loop_options = args
+def _trial(
+    name: str, start: int, seed: int, controller: str, loop_options: Mapping[str, Any] | None
+) -> ObstacleTrial:
     return run_obstacle_trial(name, start, seed, controller=controller, loop_options=loop_options)
 
 
@@ -441,7 +444,9 @@ def run_obstacles(
         Loop settings by dotted name, as :func:`run_obstacle_trial`'s (checked before any
         trial runs).
     executor : concurrent.futures.Executor, optional
-        Runs the trials (a process pool, say); default: one after another here.
+        Runs the trials (a process pool, a Dask cluster's
+        :func:`~soibag.benchmarks.executors.dask_executor`); default: one after another
+        here.  A trial that raises is a failed trial with outcome ``"raised"``.
     on_result : callable, optional
         Called with each trial as it finishes.
 
@@ -466,16 +471,15 @@ def run_obstacles(
     opts = dict(loop_options or {})
     LoopConfig().with_options(opts)  # an unknown or bad option is refused before any run
     jobs = [(name, k, seed, controller, opts or None) for name in names for k in range(starts)]
-    trials: list[ObstacleTrial] = []
-    if executor is None:
-        for job in jobs:
-            trials.append(_trial(job))
-            if on_result is not None:
-                on_result(trials[-1])
-    else:
-        futures = [executor.submit(_trial, job) for job in jobs]
-        for fut in concurrent.futures.as_completed(futures):
-            if on_result is not None:
-                on_result(fut.result())
-        trials = [f.result() for f in futures]
-    return ObstacleBenchmark(tuple(trials), seed, controller, tuple(sorted(opts.items())))
+
+    def raised(i: int, exc: BaseException, tb: str) -> ObstacleTrial:
+        name, k = jobs[i][0], jobs[i][1]
+        return ObstacleTrial(name, k, False, False, RAISED, 0, error_text(exc))
+
+    results: dict[int, ObstacleTrial] = {}
+    for i, trial in run_jobs(_trial, jobs, executor, raised):
+        results[i] = trial
+        if on_result is not None:
+            on_result(trial)
+    return ObstacleBenchmark(tuple(results[i] for i in range(len(jobs))), seed, controller,
+                             tuple(sorted(opts.items())))  # fmt: skip

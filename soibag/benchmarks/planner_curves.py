@@ -32,8 +32,9 @@ from typing import Any
 
 from soibag._format import summary_repr
 from soibag._validate import check_int
+from soibag.benchmarks.executors import RAISED, error_text, run_jobs
 from soibag.benchmarks.table2 import wilson_interval
-from soibag.planning import PLANNERS, PlannerConfig, plan_soi_path
+from soibag.planning import PLANNERS, PlannerConfig, plan_soi_path, planner_names
 from soibag.scenarios import (
     HARD_SCENES,
     PERIMETER,
@@ -287,10 +288,13 @@ def run_planner_curves(
         Scene names of :func:`~soibag.scenarios.planning_cases` and
         :func:`~soibag.scenarios.hard_planning_cases` (default all seven).
     planners : sequence of str, optional
-        Registered planner names (default the three of Table 2).
+        Registered planner names (:func:`~soibag.planning.planner_names`; default the
+        three of Table 2).
     executor : concurrent.futures.Executor, optional
-        Runs the plans (a process pool, say).  Plans are timed, so a pool with more
-        workers than free cores slows each one; default: one after another here.
+        Runs the plans (a process pool, a Dask cluster's executor).  Plans are timed, so a
+        pool with more workers than free cores slows each one; default: one after another
+        here.  A plan that raises is a failed run whose message is the error; the others
+        run on.
     on_result : callable, optional
         Called with each run as it finishes.
 
@@ -315,20 +319,21 @@ def run_planner_curves(
     chosen = list(planners)
     if not chosen:
         raise ValueError("planners must name at least one planner")
+    registered = planner_names()
     for p in chosen:
-        if p not in PLANNERS:
-            raise ValueError(f"unknown planner {p!r}; known: {', '.join(PLANNERS)}")
+        if p not in registered:
+            raise ValueError(f"unknown planner {p!r}; known: {', '.join(registered)}")
     jobs = [(n, p, s, bud[-1]) for n in names for p in chosen for s in range(seeds)]
-    runs: list[PlannerRun] = []
-    if executor is None:
-        for job in jobs:
-            runs.append(_plan(job))
-            if on_result is not None:
-                on_result(runs[-1])
-    else:
-        futures = [executor.submit(_plan, job) for job in jobs]
-        for fut in concurrent.futures.as_completed(futures):
-            if on_result is not None:
-                on_result(fut.result())
-        runs = [f.result() for f in futures]
+
+    def raised(i: int, exc: BaseException, tb: str) -> PlannerRun:
+        n, p, s, _ = jobs[i]
+        return PlannerRun(n, p, s, False, math.nan, (math.nan, math.nan),
+                          PlannerConfig().stage1_share, f"{RAISED}: {error_text(exc)}")  # fmt: skip
+
+    results: dict[int, PlannerRun] = {}
+    for i, run in run_jobs(_plan, [(job,) for job in jobs], executor, raised):
+        results[i] = run
+        if on_result is not None:
+            on_result(run)
+    runs = [results[i] for i in range(len(jobs))]
     return PlannerCurves(tuple(runs), bud)
