@@ -477,6 +477,50 @@ def _executor(args: argparse.Namespace) -> Iterator[concurrent.futures.Executor 
             yield pool
 
 
+class _Refused(Exception):
+    """A command line refused before anything runs: ``main`` prints it, exit status 2."""
+
+
+def _at_least(name: str, *checks: tuple[str, int, int]) -> None:
+    """Refuse the first ``(flag, value, least)`` whose value is below its least."""
+    for flag, value, low in checks:
+        if value < low:
+            raise _Refused(f"{name}: {flag} must be >= {low}, got {value}")
+
+
+def _choose(name: str, flag: str, text: str, known: Sequence[str], what: str) -> list[str]:
+    """The comma-separated names of ``text``, each one of ``known`` (else refused)."""
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in items if t not in known]
+    if not items or unknown:
+        raise _Refused(f"{name}: {flag}: unknown {what}(s) {', '.join(unknown) or '(none given)'}; "
+                       f"known: {', '.join(known)}")  # fmt: skip
+    return items
+
+
+def _bench_setup(name: str, args: argparse.Namespace, *, plot: bool = False) -> Path | None:
+    """Refuse a bad ``--workers``/``--dask``/``--scheduler`` or an ``--out`` (and with
+    ``plot`` a ``--plot``) that cannot be written; the ``--out`` path."""
+    problem = _executor_problem(args)
+    out = None if args.out is None else Path(args.out)
+    if problem is None and out is not None:
+        problem = _cannot_write("--out", out)
+    if problem is None and plot and args.plot is not None:
+        problem = _cannot_plot("--plot", args.plot)
+    if problem is not None:
+        raise _Refused(f"{name}: {problem}")
+    return out
+
+
+def _bench_report(result: Any, out: Path | None) -> int:
+    """Print a benchmark's Markdown; write its JSON to ``out``."""
+    print(result.to_markdown(), end="")
+    if out is not None:
+        out.write_text(result.to_json())
+        print(f"wrote {out}")
+    return 0
+
+
 def _table2(args: argparse.Namespace) -> int:
     import json
 
@@ -626,31 +670,16 @@ def _json_value(value: str) -> Any:
 
 
 def _population(args: argparse.Namespace) -> int:
-
     from soibag.benchmarks.population import PopulationTrial, check_loop_options, run_population
 
-    for flag, value, low in (
-        ("--starts", args.starts, 1),
-        ("--workers", args.workers, 1),
-        ("--first", args.first, 0),
-    ):
-        if value < low:
-            print(f"soibag bench population: {flag} must be >= {low}, got {value}", file=sys.stderr)
-            return 2
-    problem = _executor_problem(args)
-    if problem is not None:
-        print(f"soibag bench population: {problem}", file=sys.stderr)
-        return 2
-    out = None if args.out is None else Path(args.out)
-    problem = None if out is None else _cannot_write("--out", out)
-    if problem is not None:
-        print(f"soibag bench population: {problem}", file=sys.stderr)
-        return 2
+    name = "soibag bench population"
+    _at_least(name, ("--starts", args.starts, 1), ("--workers", args.workers, 1),
+              ("--first", args.first, 0))  # fmt: skip
+    out = _bench_setup(name, args)
     try:  # an unknown setting is refused before any bag runs
         loop_options = check_loop_options(dict(args.loop))
     except (ValueError, TypeError) as exc:
-        print(f"soibag bench population: --loop: {exc}", file=sys.stderr)
-        return 2
+        raise _Refused(f"{name}: --loop: {exc}") from None
     done = [0]
 
     def progress(trial: PopulationTrial) -> None:
@@ -672,15 +701,9 @@ def _population(args: argparse.Namespace) -> int:
     }
     with _executor(args) as executor:
         pop = run_population(args.starts, executor=executor, **kwargs)
-    print(pop.to_markdown(), end="")
-    if out is not None:
-        out.write_text(pop.to_json())
-        print(f"wrote {out}")
-    return 0
-
+    return _bench_report(pop, out)
 
 def _robustness(args: argparse.Namespace) -> int:
-
     from soibag.benchmarks.robustness import (
         FAULTS,
         KINDS,
@@ -690,54 +713,23 @@ def _robustness(args: argparse.Namespace) -> int:
     )
 
     name = "soibag bench robustness"
-    for flag, value, low in (
-        ("--objects", args.objects, 1),
-        ("--starts", args.starts, 1),
-        ("--workers", args.workers, 1),
-        ("--seed", args.seed, 0),
-    ):
-        if value < low:
-            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
-            return 2
+    _at_least(name, ("--objects", args.objects, 1), ("--starts", args.starts, 1),
+              ("--workers", args.workers, 1), ("--seed", args.seed, 0))  # fmt: skip
     problem = _executor_problem(args)
     if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
+        raise _Refused(f"{name}: {problem}")
     if not 0.0 < args.max_scale <= 1.0:
-        print(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}", file=sys.stderr)
-        return 2
-    faults = [f.strip() for f in args.faults.split(",") if f.strip()]
-    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
-    unknown = [f for f in faults if f not in FAULTS]
-    if not faults or unknown:
-        print(
-            f"{name}: --faults: unknown fault(s) {', '.join(unknown) or '(none given)'}; "
-            f"known: {', '.join(FAULTS)}",
-            file=sys.stderr,
-        )
-        return 2
+        raise _Refused(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}")
+    faults = _choose(name, "--faults", args.faults, list(FAULTS), "fault")
     if len(set(faults)) != len(faults):
-        print(f"{name}: --faults: a fault is given twice: {args.faults}", file=sys.stderr)
-        return 2
-    bad_kinds = [k for k in kinds if k not in KINDS]
-    if not kinds or bad_kinds:
-        print(
-            f"{name}: --kinds: unknown kind(s) {', '.join(bad_kinds) or '(none given)'}; "
-            f"known: {', '.join(KINDS)}",
-            file=sys.stderr,
-        )
-        return 2
+        raise _Refused(f"{name}: --faults: a fault is given twice: {args.faults}")
+    kinds = _choose(name, "--kinds", args.kinds, KINDS, "kind")
     for f in faults:  # a fault the library cannot inject is refused before any run
         try:
             make_fault(f).check()
         except NotImplementedError as exc:
-            print(f"{name}: --faults: {f}: {exc}", file=sys.stderr)
-            return 2
-    out = None if args.out is None else Path(args.out)
-    problem = None if out is None else _cannot_write("--out", out)
-    if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
+            raise _Refused(f"{name}: --faults: {f}: {exc}") from None
+    out = _bench_setup(name, args)
     total = args.objects * args.starts * len(faults)
     done = [0]
 
@@ -764,37 +756,19 @@ def _robustness(args: argparse.Namespace) -> int:
     }
     with _executor(args) as executor:
         result = run_robustness(args.objects, executor=executor, **kwargs)
-    print(result.to_markdown(), end="")
-    if out is not None:
-        out.write_text(result.to_json())
-        print(f"wrote {out}")
-    return 0
-
+    return _bench_report(result, out)
 
 def _obstacles(args: argparse.Namespace) -> int:
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
 
     name = "soibag bench obstacles"
-    for flag, value, low in (("--starts", args.starts, 1), ("--workers", args.workers, 1),
-                             ("--seed", args.seed, 0)):  # fmt: skip
-        if value < low:
-            print(f"{name}: {flag} must be >= {low}, got {value}", file=sys.stderr)
-            return 2
+    _at_least(name, ("--starts", args.starts, 1), ("--workers", args.workers, 1),
+              ("--seed", args.seed, 0))  # fmt: skip
     problem = _executor_problem(args)
     if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
-    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
-    unknown = [s for s in scenes if s not in OBSTACLE_SCENES]
-    if not scenes or unknown:
-        print(f"{name}: --scenes: unknown scene(s) {', '.join(unknown) or '(none given)'}; "
-              f"known: {', '.join(OBSTACLE_SCENES)}", file=sys.stderr)  # fmt: skip
-        return 2
-    out = None if args.out is None else Path(args.out)
-    problem = None if out is None else _cannot_write("--out", out)
-    if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
+        raise _Refused(f"{name}: {problem}")
+    scenes = _choose(name, "--scenes", args.scenes, OBSTACLE_SCENES, "scene")
+    out = _bench_setup(name, args)
     total, done = len(scenes) * args.starts, [0]
 
     def progress(t: ObstacleTrial) -> None:
@@ -803,41 +777,22 @@ def _obstacles(args: argparse.Namespace) -> int:
         print(f"[{done[0]}/{total}] {t.scene} start {t.start}: {what}, {t.steps} steps",
               file=sys.stderr, flush=True)  # fmt: skip
 
-    kwargs: dict[str, Any] = {"seed": args.seed, "on_result": progress}
     with _executor(args) as executor:
-        result = run_obstacles(scenes, args.starts, executor=executor, **kwargs)
-    print(result.to_markdown(), end="")
-    if out is not None:
-        out.write_text(result.to_json())
-        print(f"wrote {out}")
-    return 0
-
+        result = run_obstacles(scenes, args.starts, seed=args.seed, executor=executor,
+                               on_result=progress)  # fmt: skip
+    return _bench_report(result, out)
 
 def _planners(args: argparse.Namespace) -> int:
     from soibag.benchmarks.planner_curves import PlannerRun, check_budgets, run_planner_curves
 
     name = "soibag bench planners"
-    if args.seeds < 1:
-        print(f"{name}: --seeds must be >= 1, got {args.seeds}", file=sys.stderr)
-        return 2
-    problem = _executor_problem(args)
-    if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
+    _at_least(name, ("--seeds", args.seeds, 1))
+    out = _bench_setup(name, args, plot=True)
     try:
         budgets = check_budgets([b for b in args.budgets.split(",") if b.strip()])
     except ValueError as exc:
-        print(f"{name}: --budgets: {exc}", file=sys.stderr)
-        return 2
+        raise _Refused(f"{name}: --budgets: {exc}") from None
     scenes = None if args.scenes is None else [s.strip() for s in args.scenes.split(",")]
-    out = None if args.out is None else Path(args.out)
-    plot = None if args.plot is None else Path(args.plot)
-    why = (None if out is None else _cannot_write("--out", out)) or (
-        None if plot is None else _cannot_plot("--plot", plot)
-    )
-    if why is not None:  # before any plan runs
-        print(f"{name}: {why}", file=sys.stderr)
-        return 2
     done = [0]
 
     def progress(run: PlannerRun) -> None:
@@ -846,57 +801,29 @@ def _planners(args: argparse.Namespace) -> int:
         print(f"[{done[0]}] {run.scene} {run.planner} seed {run.seed}: {what}",
               file=sys.stderr, flush=True)  # fmt: skip
 
-    kwargs: dict[str, Any] = {"seeds": args.seeds, "scenes": scenes, "on_result": progress}
     with _executor(args) as executor:
-        result = run_planner_curves(budgets, executor=executor, **kwargs)
-    print(result.to_markdown(), end="")
-    if out is not None:
-        out.write_text(result.to_json())
-        print(f"wrote {out}")
-    if plot is not None:
+        result = run_planner_curves(budgets, seeds=args.seeds, scenes=scenes, executor=executor,
+                                    on_result=progress)  # fmt: skip
+    _bench_report(result, out)
+    if args.plot is not None:
         from soibag.plot import plot_planner_curves
 
-        plot_planner_curves(result).savefig(plot, dpi=110)
-        print(f"wrote {plot}")
+        plot_planner_curves(result).savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
     return 0
-
 
 def _ablation(args: argparse.Namespace) -> int:
     from soibag.benchmarks.ablation import VARIANTS, run_ablation
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES
 
     name = "soibag bench ablation"
-    for flag, value in (("--starts", args.starts), ("--scene-starts", args.scene_starts)):
-        if value < 0:
-            print(f"{name}: {flag} must be >= 0, got {value}", file=sys.stderr)
-            return 2
-    problem = _executor_problem(args)
-    if problem is not None:
-        print(f"{name}: {problem}", file=sys.stderr)
-        return 2
+    _at_least(name, ("--starts", args.starts, 0), ("--scene-starts", args.scene_starts, 0))
     if args.starts == 0 and args.scene_starts == 0:
-        print(f"{name}: --starts and --scene-starts are both 0: nothing to run", file=sys.stderr)
-        return 2
-    known = [v.name for v in VARIANTS]
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variants if v not in known]
-    if not variants or unknown:
-        print(f"{name}: --variants: unknown variant(s) {', '.join(unknown) or '(none given)'}; "
-              f"known: {', '.join(known)}", file=sys.stderr)  # fmt: skip
-        return 2
-    scenes = [s.strip() for s in args.scenes.split(",") if s.strip()]
-    bad = [s for s in scenes if s not in OBSTACLE_SCENES]
-    if bad:
-        print(f"{name}: --scenes: unknown scene(s) {', '.join(bad)}; "
-              f"known: {', '.join(OBSTACLE_SCENES)}", file=sys.stderr)  # fmt: skip
-        return 2
-    out = None if args.out is None else Path(args.out)
-    why = None if out is None else _cannot_write("--out", out)
-    if why is not None:
-        print(f"{name}: {why}", file=sys.stderr)
-        return 2
-    per = args.starts + args.scene_starts * len(scenes)
-    total, done = per * len(variants), [0]
+        raise _Refused(f"{name}: --starts and --scene-starts are both 0: nothing to run")
+    variants = _choose(name, "--variants", args.variants, [v.name for v in VARIANTS], "variant")
+    scenes = _choose(name, "--scenes", args.scenes, OBSTACLE_SCENES, "scene")
+    out = _bench_setup(name, args)
+    total, done = (args.starts + args.scene_starts * len(scenes)) * len(variants), [0]
 
     def progress(variant: str, trial: Any) -> None:
         done[0] += 1
@@ -904,15 +831,10 @@ def _ablation(args: argparse.Namespace) -> int:
         print(f"[{done[0]}/{total}] {variant}: {what}, {trial.steps} steps",
               file=sys.stderr, flush=True)  # fmt: skip
 
-    kwargs: dict[str, Any] = {"variants": variants, "scenes": scenes, "on_result": progress}
     with _executor(args) as executor:
-        result = run_ablation(args.starts, args.scene_starts, executor=executor, **kwargs)
-    print(result.to_markdown(), end="")
-    if out is not None:
-        out.write_text(result.to_json())
-        print(f"wrote {out}")
-    return 0
-
+        result = run_ablation(args.starts, args.scene_starts, variants=variants, scenes=scenes,
+                              executor=executor, on_result=progress)  # fmt: skip
+    return _bench_report(result, out)
 
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
@@ -1183,6 +1105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:
             status: int = args.func(args)
+        except _Refused as exc:
+            print(exc, file=sys.stderr)
+            status = 2
         except (SoibagError, ValueError, FileNotFoundError) as exc:
             print(f"soibag: error: {exc}", file=sys.stderr)
             status = 1
