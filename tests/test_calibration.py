@@ -310,3 +310,21 @@ def test_determined_by_the_statistical_margin() -> None:
     assert not determined(loose, cfg)
     assert determined(loose, dataclasses.replace(cfg, max_uncertainty=0.013))
     assert not determined(dataclasses.replace(est, rotation_std=float("nan")), cfg)
+
+
+def test_keep_latest_bounds_the_frames_a_running_check_fits() -> None:
+    """The check while running fits only the most recent frames, so its work per estimate
+    stays bounded however long the run (CalibrationConfig.max_frames)."""
+    cal = CameraCalibrator(held_offsets=np.zeros((2, 1, 3)))
+    for k in range(50):
+        cal.add(np.zeros((0, 3)), np.full(12, 0.001 * k), np.eye(4))
+    cal.keep_latest(30)
+    assert cal.n_frames == 30
+    assert cal._frames[0][1][0] == pytest.approx(0.020)  # frames 20 … 49 are kept
+    cal.keep_latest(100)  # more than there are: nothing dropped
+    assert cal.n_frames == 30
+    with pytest.raises(ValueError, match="n must be"):
+        cal.keep_latest(0)
+    assert CalibrationConfig().max_frames == 30
+    with pytest.raises(ValueError, match=r"calibration\.max_frames"):
+        CalibrationConfig(max_frames=0)

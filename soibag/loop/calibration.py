@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
-from soibag._validate import check_array, check_points, check_vector
+from soibag._validate import check_array, check_int, check_points, check_vector
 from soibag.frames import PoseCorrection, estimate_camera_correction, rotvec_matrices
 from soibag.loop.fields import config_field, validate_fields
 
@@ -94,6 +94,11 @@ class CalibrationConfig:
         Fits, each with the windows re-placed by the previous one, passes.
     min_frames : int, optional
         Frames with both held points located needed for an estimate, frames.
+    max_frames : int, optional
+        While running, the check of a camera the probe could not check fits only the
+        most recent this many frames (at least ``min_frames``): each estimate locates
+        the held points in every frame it fits, so an unbounded history would make the
+        check slower the longer the run, frames.
     margin_sigmas : float, optional
         The success test's enclose margin grows by this many standard deviations of the
         corrected translation, plus the residual rotation's effect at the rim
@@ -132,6 +137,7 @@ class CalibrationConfig:
     rotation_stiffness: float = config_field(0.01, "m²", "nonneg")
     passes: int = config_field(3, "passes", "count")
     min_frames: int = config_field(5, "frames", "count")
+    max_frames: int = config_field(30, "frames", "count")
     margin_sigmas: float = config_field(3.0, "sigmas", "nonneg")
     residual_radius: float = config_field(0.12, "m", "nonneg")
     min_margin: float = config_field(0.0, "m", "nonneg")
@@ -337,6 +343,11 @@ class CameraCalibrator:
         r = check_vector(poses, "poses", 12)
         T = check_array(T_world_camera, "T_world_camera", shape=(4, 4))
         self._frames.append((pts, r.copy(), T.copy()))
+
+    def keep_latest(self, n: int) -> None:
+        """Forget all but the ``n`` most recent frames (``n >= 1``)."""
+        n = check_int(n, "n", minimum=1)
+        del self._frames[: max(len(self._frames) - n, 0)]
 
     def estimate(self) -> PoseCorrection | None:
         """The correction from the frames so far (``None``: too few sightings).

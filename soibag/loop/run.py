@@ -276,6 +276,8 @@ def run_bagging(
         for i in list(pending):
             cal = calibrators[i]
             cal.add(clouds[i], r_now, frames[i].T_world_camera)
+            # the most recent frames only: an estimate's work grows with the frames it fits
+            cal.keep_latest(max(cfg.calibration.max_frames, cfg.calibration.min_frames))
             if cal.n_frames < cfg.calibration.min_frames or k % _RECHECK_PERIOD:
                 continue
             est = cal.estimate()
