@@ -60,6 +60,20 @@ FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)
 
 
+#: One located held point: its world centre, where it is seen, its weight (3, 3).
+_Sighting = tuple[FloatArray, FloatArray, FloatArray]
+#: Window placements (the inverse corrections) closer than this, in translation (m) and
+#: in each rotation-matrix entry, locate a frame's held points alike: its sightings are
+#: reused (a shift of a fraction of a millimetre moves a 6 cm window's edge past few
+#: points).
+_SAME_PLACEMENT = (2e-4, 2e-4)
+
+
+def _same_placement(a: FloatArray, b: FloatArray) -> bool:
+    return bool(np.max(np.abs(a[:3, 3] - b[:3, 3])) < _SAME_PLACEMENT[0]
+                and np.max(np.abs(a[:3, :3] - b[:3, :3])) < _SAME_PLACEMENT[1])  # fmt: skip
+
+
 @dataclass(frozen=True, repr=False)
 class CalibrationConfig:
     """The camera-pose check of the loop (:class:`CameraCalibrator`).
@@ -321,6 +335,8 @@ class CameraCalibrator:
         self._centre: FloatArray = held.mean(axis=1)
         self._tangent: FloatArray = held_tangents(held)
         self._frames: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+        # per frame and pass: the window placement, the window and the sightings made
+        self._cache: list[dict[int, tuple[FloatArray, float, list[_Sighting]]]] = []
         self.last: PoseCorrection | None = None
         self.n_sightings = 0
 
@@ -343,11 +359,46 @@ class CameraCalibrator:
         r = check_vector(poses, "poses", 12)
         T = check_array(T_world_camera, "T_world_camera", shape=(4, 4))
         self._frames.append((pts, r.copy(), T.copy()))
+        self._cache.append({})
 
     def keep_latest(self, n: int) -> None:
         """Forget all but the ``n`` most recent frames (``n >= 1``)."""
         n = check_int(n, "n", minimum=1)
-        del self._frames[: max(len(self._frames) - n, 0)]
+        drop = max(len(self._frames) - n, 0)
+        del self._frames[:drop]
+        del self._cache[:drop]
+
+    def _sightings(self, idx: int, pas: int, pts: FloatArray, r: FloatArray, T: FloatArray,
+                   E: FloatArray, window: float) -> list[_Sighting]:  # fmt: skip
+        """The held points located in frame ``idx`` for pass ``pas``: (world centre, seen
+        point, weight (3, 3)) each.  A frame located before with the same window and a
+        window placement (``E``) within :data:`_SAME_PLACEMENT` keeps its sightings, so
+        a repeated estimate locates only new frames once the estimate has settled."""
+        cached = self._cache[idx].get(pas)
+        if cached is not None and cached[1] == window and _same_placement(cached[0], E):
+            return cached[2]
+        cfg = self.config
+        wn, wt = 1.0 / cfg.normal_sigma**2, 1.0 / cfg.tangent_sigma**2
+        centres, tangents = self.held(r)
+        eye = T[:3, 3]
+        out: list[_Sighting] = []
+        for g in range(2):
+            expected = E[:3, :3] @ centres[g] + E[:3, 3]
+            tg = E[:3, :3] @ tangents[g]
+            if abs(float(tg[2])) > 0.9 * float(np.linalg.norm(tg)):
+                continue
+            sg = locate_held_rim(pts, expected, tg, window=window, min_side=cfg.min_side,
+                                 eye=eye, occluder_height=cfg.occluder_height,
+                                 min_gap=cfg.min_gap)  # fmt: skip
+            if sg is None:
+                continue
+            t = sg.tangent
+            W = wn * (np.eye(3) - np.outer(t, t))
+            if sg.gap <= cfg.max_gap:
+                W = W + wt * np.outer(t, t)
+            out.append((centres[g], sg.point, W))
+        self._cache[idx][pas] = (E.copy(), window, out)
+        return out
 
     def estimate(self) -> PoseCorrection | None:
         """The correction from the frames so far (``None``: too few sightings).
@@ -370,36 +421,19 @@ class CameraCalibrator:
         inv_ref = np.linalg.inv(T_ref)
         E = np.eye(4)  # where a world point is seen: E @ p (the inverse of the correction)
         result: PoseCorrection | None = None
-        wn, wt = 1.0 / cfg.normal_sigma**2, 1.0 / cfg.tangent_sigma**2
         for pas in range(cfg.passes):
             window = cfg.coarse_window if pas == 0 else cfg.window
             world: list[FloatArray] = []
             seen: list[FloatArray] = []
             info: list[FloatArray] = []
             frames_seen = 0
-            for pts, r, T in self._frames:
-                centres, tangents = self.held(r)
-                eye = T[:3, 3]
-                got = False
-                for g in range(2):
-                    expected = E[:3, :3] @ centres[g] + E[:3, 3]
-                    tg = E[:3, :3] @ tangents[g]
-                    if abs(float(tg[2])) > 0.9 * float(np.linalg.norm(tg)):
-                        continue
-                    sg = locate_held_rim(pts, expected, tg, window=window, min_side=cfg.min_side,
-                                         eye=eye, occluder_height=cfg.occluder_height,
-                                         min_gap=cfg.min_gap)  # fmt: skip
-                    if sg is None:
-                        continue
-                    got = True
-                    t = sg.tangent
-                    W = wn * (np.eye(3) - np.outer(t, t))
-                    if sg.gap <= cfg.max_gap:
-                        W = W + wt * np.outer(t, t)
-                    world.append(centres[g])
-                    seen.append(sg.point)
+            for idx, (pts, r, T) in enumerate(self._frames):
+                got = self._sightings(idx, pas, pts, r, T, E, window)
+                for centre, point, W in got:
+                    world.append(centre)
+                    seen.append(point)
                     info.append(W)
-                frames_seen += int(got)
+                frames_seen += int(bool(got))
             self.n_sightings = len(world)
             if frames_seen < cfg.min_frames:
                 logger.info("camera check: held points seen in %d frames (needs %d)",
