@@ -328,3 +328,21 @@ def test_keep_latest_bounds_the_frames_a_running_check_fits() -> None:
     assert CalibrationConfig().max_frames == 30
     with pytest.raises(ValueError, match=r"calibration\.max_frames"):
         CalibrationConfig(max_frames=0)
+
+
+def test_an_undetermined_camera_is_rechecked_ever_less_often(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A camera whose pose stays undetermined is re-estimated after 5, then 10, 20, 40 …
+    (at most 80) periods, not every 5: each estimate costs tens of ms in the cycle."""
+    calls: list[int] = []
+
+    def never(self: CameraCalibrator) -> None:
+        calls.append(self.n_frames)
+        return None
+
+    monkeypatch.setattr(CameraCalibrator, "estimate", never)
+    rep, _ = _run([0.012, 0.0, 0.0], [0.0, 0.0, 0.0], options=_LATE)
+    steps = rep.steps  # type: ignore[attr-defined]
+    due = [5, 15, 35, 75, 155, 235]
+    assert len(calls) == 1 + sum(d < steps for d in due), (steps, calls)

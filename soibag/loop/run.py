@@ -52,8 +52,12 @@ from soibag.planning import SOIPlan
 
 __all__ = ["run_bagging"]
 
-#: Control periods between attempts to check a camera the probe could not check.
+#: Control periods before the first attempt to check a camera the probe could not check;
+#: each attempt that leaves its pose undetermined doubles the wait, up to
+#: :data:`_RECHECK_MAX` (an attempt fits up to ``calibration.max_frames`` frames: tens of
+#: ms that a camera which cannot see the held rim well would spend every few periods).
 _RECHECK_PERIOD = 5
+_RECHECK_MAX = 80
 
 FloatArray = NDArray[np.float64]
 
@@ -213,6 +217,7 @@ def run_bagging(
         logger.info("camera check skipped: guards.held_points is not configured")
     collecting = [bool(calibrators)]
     pending: list[int] = []  # cameras the probe could not check: checked while running
+    recheck: dict[int, list[int]] = {}  # per pending camera: [next step, wait]
     calibration: dict[str, Any] = {"checked": False}
 
     def observe_now() -> FloatArray:
@@ -247,6 +252,7 @@ def run_bagging(
                                "seen in too few frames); checking while running", name)  # fmt: skip
                 calibration.setdefault("unchecked", []).append(i)
                 pending.append(i)
+                recheck[i] = [_RECHECK_PERIOD, _RECHECK_PERIOD]
                 continue
             record_check(i, est)
             margin = check_correction(est, cfg.calibration, name=name)
@@ -278,11 +284,14 @@ def run_bagging(
             cal.add(clouds[i], r_now, frames[i].T_world_camera)
             # the most recent frames only: an estimate's work grows with the frames it fits
             cal.keep_latest(max(cfg.calibration.max_frames, cfg.calibration.min_frames))
-            if cal.n_frames < cfg.calibration.min_frames or k % _RECHECK_PERIOD:
+            due = recheck[i]
+            if cal.n_frames < cfg.calibration.min_frames or k < due[0]:
                 continue
             est = cal.estimate()
             if est is None or not determined(est, cfg.calibration):
-                continue  # more sightings may settle it
+                due[1] = min(2 * due[1], _RECHECK_MAX)  # more sightings may settle it
+                due[0] = k + due[1]
+                continue
             pending.remove(i)
             name = rig.readers[i].name
             margin = check_correction(est, cfg.calibration, name=name)  # raises beyond
