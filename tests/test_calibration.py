@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -337,12 +338,45 @@ def test_an_undetermined_camera_is_rechecked_ever_less_often(
     (at most 80) periods, not every 5: each estimate costs tens of ms in the cycle."""
     calls: list[int] = []
 
-    def never(self: CameraCalibrator) -> None:
+    def never(self: CameraCalibrator) -> Iterator[None]:
         calls.append(self.n_frames)
-        return None
+        return
+        yield  # a generator, as estimate_steps is
 
-    monkeypatch.setattr(CameraCalibrator, "estimate", never)
+    monkeypatch.setattr(CameraCalibrator, "estimate_steps", never)
     rep, _ = _run([0.012, 0.0, 0.0], [0.0, 0.0, 0.0], options=_LATE)
     steps = rep.steps  # type: ignore[attr-defined]
     due = [5, 15, 35, 75, 155, 235]
     assert len(calls) == 1 + sum(d < steps for d in due), (steps, calls)
+
+
+def test_estimate_steps_is_estimate_a_frame_at_a_time() -> None:
+    """The suspended estimate the loop runs a few frames per period gives the estimate."""
+    obj = catalogue()["coffee_box"]
+    sim = BagRimSim(**bagging_start(obj, 2))
+    cam = PoseErrorCamera(SimDepthCamera(sim, rng=2), [0.012, 0.0, 0.0], [0.0, 0.0, 0.0])
+    from soibag.perception import rim_cloud
+
+    cal = CameraCalibrator(held_offsets=sim.held_offsets())
+    for k in range(12):
+        sim.step(np.r_[0.0, 0.0, 0.002 * (k % 3 - 1), 0, 0, 0, 0.002 * (k % 2), 0, 0, 0, 0, 0])
+        frame = cam.capture()
+        cal.add(rim_cloud(frame), sim.poses(), frame.T_world_camera)
+    steps, n = cal.estimate_steps(), 0
+    while True:
+        try:
+            next(steps)
+            n += 1
+        except StopIteration as done:
+            stepped = done.value
+            break
+    assert n == 12 * CalibrationConfig().passes  # suspended after each frame it located
+    cal2 = CameraCalibrator(held_offsets=sim.held_offsets())
+    for f in cal._frames:
+        cal2.add(*f)
+    whole = cal2.estimate()
+    assert whole is not None and stepped is not None
+    np.testing.assert_allclose(stepped.correction, whole.correction, atol=1e-12)
+    again = cal.estimate_steps()
+    with pytest.raises(StopIteration):
+        next(again)  # every frame's sightings were kept from the first: none located anew

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -368,15 +368,17 @@ class CameraCalibrator:
         del self._frames[:drop]
         del self._cache[:drop]
 
-    def _sightings(self, idx: int, pas: int, pts: FloatArray, r: FloatArray, T: FloatArray,
-                   E: FloatArray, window: float) -> list[_Sighting]:  # fmt: skip
-        """The held points located in frame ``idx`` for pass ``pas``: (world centre, seen
-        point, weight (3, 3)) each.  A frame located before with the same window and a
-        window placement (``E``) within :data:`_SAME_PLACEMENT` keeps its sightings, so
-        a repeated estimate locates only new frames once the estimate has settled."""
-        cached = self._cache[idx].get(pas)
+    def _sightings(self, cache: dict[int, tuple[FloatArray, float, list[_Sighting]]],
+                   pas: int, pts: FloatArray, r: FloatArray, T: FloatArray, E: FloatArray,
+                   window: float) -> tuple[list[_Sighting], bool]:  # fmt: skip
+        """The held points located in one frame for pass ``pas``: (world centre, seen
+        point, weight (3, 3)) each, and whether they were located now.  A frame located
+        before (its ``cache``) with the same window and a window placement (``E``) within
+        :data:`_SAME_PLACEMENT` keeps its sightings, so a repeated estimate locates only
+        new frames once the estimate has settled."""
+        cached = cache.get(pas)
         if cached is not None and cached[1] == window and _same_placement(cached[0], E):
-            return cached[2]
+            return cached[2], False
         cfg = self.config
         wn, wt = 1.0 / cfg.normal_sigma**2, 1.0 / cfg.tangent_sigma**2
         centres, tangents = self.held(r)
@@ -397,8 +399,8 @@ class CameraCalibrator:
             if sg.gap <= cfg.max_gap:
                 W = W + wt * np.outer(t, t)
             out.append((centres[g], sg.point, W))
-        self._cache[idx][pas] = (E.copy(), window, out)
-        return out
+        cache[pas] = (E.copy(), window, out)
+        return out, True
 
     def estimate(self) -> PoseCorrection | None:
         """The correction from the frames so far (``None``: too few sightings).
@@ -406,7 +408,8 @@ class CameraCalibrator:
         Each pass locates every held point in every frame (:func:`locate_held_rim`) in a
         window centred where the previous pass's estimate says it is seen, and fits
         :func:`~soibag.frames.estimate_camera_correction` (weights: ``normal_sigma``
-        across the held segment, ``tangent_sigma`` along it).
+        across the held segment, ``tangent_sigma`` along it).  :meth:`estimate_steps`
+        is the same computation a frame at a time.
 
         Returns
         -------
@@ -414,10 +417,26 @@ class CameraCalibrator:
             Also :attr:`last`.  ``None`` when fewer than ``min_frames`` frames gave a
             sighting of some held point.
         """
+        steps = self.estimate_steps()
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                result: PoseCorrection | None = done.value
+                return result
+
+    def estimate_steps(self) -> Generator[None, None, PoseCorrection | None]:
+        """:meth:`estimate`, suspended after each frame whose held points it located.
+
+        A caller with a time budget per period (the loop's check while running) advances
+        it a few frames at a time; its return value (``StopIteration.value``) is
+        :meth:`estimate`'s.  It works on the frames as they were when it started.
+        """
         cfg = self.config
-        if not self._frames:
+        frames = list(zip(self._frames, self._cache, strict=True))
+        if not frames:
             return None
-        T_ref = self._frames[0][2]
+        T_ref = frames[0][0][2]
         inv_ref = np.linalg.inv(T_ref)
         E = np.eye(4)  # where a world point is seen: E @ p (the inverse of the correction)
         result: PoseCorrection | None = None
@@ -427,13 +446,15 @@ class CameraCalibrator:
             seen: list[FloatArray] = []
             info: list[FloatArray] = []
             frames_seen = 0
-            for idx, (pts, r, T) in enumerate(self._frames):
-                got = self._sightings(idx, pas, pts, r, T, E, window)
+            for (pts, r, T), cache in frames:
+                got, fresh = self._sightings(cache, pas, pts, r, T, E, window)
                 for centre, point, W in got:
                     world.append(centre)
                     seen.append(point)
                     info.append(W)
                 frames_seen += int(bool(got))
+                if fresh:
+                    yield
             self.n_sightings = len(world)
             if frames_seen < cfg.min_frames:
                 logger.info("camera check: held points seen in %d frames (needs %d)",

@@ -16,7 +16,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -58,6 +58,10 @@ __all__ = ["run_bagging"]
 #: ms that a camera which cannot see the held rim well would spend every few periods).
 _RECHECK_PERIOD = 5
 _RECHECK_MAX = 80
+#: Frames whose held points one control period locates for such a check (the estimate
+#: runs a few frames per period, :meth:`CameraCalibrator.estimate_steps`, so no period
+#: carries a whole estimate).
+_SIGHTINGS_PER_PERIOD = 4
 
 FloatArray = NDArray[np.float64]
 
@@ -68,6 +72,19 @@ def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
     """The record as a replay will read it."""
     out: dict[str, Any] = json.loads(json.dumps(jsonable(record)))
     return out
+
+
+def _advance(
+    steps: Generator[None, None, PoseCorrection | None], n: int
+) -> tuple[bool, PoseCorrection | None]:
+    """Advance a suspended estimate by up to ``n`` frames: (finished, its result)."""
+    for _ in range(n):
+        try:
+            next(steps)
+        except StopIteration as done:
+            result: PoseCorrection | None = done.value
+            return True, result
+    return False, None
 
 
 def run_bagging(
@@ -218,6 +235,7 @@ def run_bagging(
     collecting = [bool(calibrators)]
     pending: list[int] = []  # cameras the probe could not check: checked while running
     recheck: dict[int, list[int]] = {}  # per pending camera: [next step, wait]
+    estimating: dict[int, Generator[None, None, PoseCorrection | None]] = {}
     calibration: dict[str, Any] = {"checked": False}
 
     def observe_now() -> FloatArray:
@@ -285,9 +303,15 @@ def run_bagging(
             # the most recent frames only: an estimate's work grows with the frames it fits
             cal.keep_latest(max(cfg.calibration.max_frames, cfg.calibration.min_frames))
             due = recheck[i]
-            if cal.n_frames < cfg.calibration.min_frames or k < due[0]:
-                continue
-            est = cal.estimate()
+            steps = estimating.get(i)
+            if steps is None:
+                if cal.n_frames < cfg.calibration.min_frames or k < due[0]:
+                    continue
+                steps = estimating[i] = cal.estimate_steps()
+            finished, est = _advance(steps, _SIGHTINGS_PER_PERIOD)
+            if not finished:
+                continue  # the estimate goes on next period
+            del estimating[i]
             if est is None or not determined(est, cfg.calibration):
                 due[1] = min(2 * due[1], _RECHECK_MAX)  # more sightings may settle it
                 due[0] = k + due[1]
