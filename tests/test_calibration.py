@@ -311,6 +311,12 @@ def test_determined_by_the_statistical_margin() -> None:
     assert not determined(loose, cfg)
     assert determined(loose, dataclasses.replace(cfg, max_uncertainty=0.013))
     assert not determined(dataclasses.replace(est, rotation_std=float("nan")), cfg)
+    # a fit whose residuals are 4 normal_sigma (held points located on the wrong feature)
+    # is 4 times less certain than its standard deviations say: 3 sigma of 1 mm passes
+    # alone (3 mm), not with that factor (12 mm)
+    tight = dataclasses.replace(est, translation_std=0.001, rotation_std=0.0, rms=0.0015)
+    assert determined(tight, cfg)
+    assert not determined(dataclasses.replace(tight, rms=4.0 * cfg.normal_sigma), cfg)
 
 
 def test_keep_latest_bounds_the_frames_a_running_check_fits() -> None:

@@ -662,10 +662,15 @@ def determined(est: PoseCorrection, config: CalibrationConfig) -> bool:
     Returns
     -------
     bool
-        ``margin_sigmas · translation_std + residual_radius · rotation_std`` is at most
-        ``max_uncertainty`` (and finite).
+        ``margin_sigmas · translation_std + residual_radius · rotation_std``, scaled by
+        the fit's a-posteriori noise factor ``max(1, rms / normal_sigma)``, is at most
+        ``max_uncertainty`` (and finite).  The standard deviations assume located held
+        points scattered by ``normal_sigma``; a fit whose residuals are several times
+        that (held points located on the wrong feature, from a poor view) is that much
+        less certain than they say.
     """
     stat = config.margin_sigmas * est.translation_std + config.residual_radius * est.rotation_std
+    stat *= max(1.0, est.rms / config.normal_sigma)
     return bool(math.isfinite(stat) and stat <= config.max_uncertainty)
 
 
