@@ -715,9 +715,7 @@ def _robustness(args: argparse.Namespace) -> int:
     name = "soibag bench robustness"
     _at_least(name, ("--objects", args.objects, 1), ("--starts", args.starts, 1),
               ("--workers", args.workers, 1), ("--seed", args.seed, 0))  # fmt: skip
-    problem = _executor_problem(args)
-    if problem is not None:
-        raise _Refused(f"{name}: {problem}")
+    out = _bench_setup(name, args)
     if not 0.0 < args.max_scale <= 1.0:
         raise _Refused(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}")
     faults = _choose(name, "--faults", args.faults, list(FAULTS), "fault")
@@ -729,7 +727,6 @@ def _robustness(args: argparse.Namespace) -> int:
             make_fault(f).check()
         except NotImplementedError as exc:
             raise _Refused(f"{name}: --faults: {f}: {exc}") from None
-    out = _bench_setup(name, args)
     total = args.objects * args.starts * len(faults)
     done = [0]
 
@@ -764,11 +761,8 @@ def _obstacles(args: argparse.Namespace) -> int:
     name = "soibag bench obstacles"
     _at_least(name, ("--starts", args.starts, 1), ("--workers", args.workers, 1),
               ("--seed", args.seed, 0))  # fmt: skip
-    problem = _executor_problem(args)
-    if problem is not None:
-        raise _Refused(f"{name}: {problem}")
-    scenes = _choose(name, "--scenes", args.scenes, OBSTACLE_SCENES, "scene")
     out = _bench_setup(name, args)
+    scenes = _choose(name, "--scenes", args.scenes, OBSTACLE_SCENES, "scene")
     total, done = len(scenes) * args.starts, [0]
 
     def progress(t: ObstacleTrial) -> None:

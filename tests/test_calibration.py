@@ -364,10 +364,12 @@ def test_estimate_steps_is_estimate_a_frame_at_a_time() -> None:
     from soibag.perception import rim_cloud
 
     cal = CameraCalibrator(held_offsets=sim.held_offsets())
+    added = []
     for k in range(12):
         sim.step(np.r_[0.0, 0.0, 0.002 * (k % 3 - 1), 0, 0, 0, 0.002 * (k % 2), 0, 0, 0, 0, 0])
         frame = cam.capture()
-        cal.add(rim_cloud(frame), sim.poses(), frame.T_world_camera)
+        added.append((rim_cloud(frame), sim.poses(), frame.T_world_camera))
+        cal.add(*added[-1])
     steps, n = cal.estimate_steps(), 0
     while True:
         try:
@@ -378,7 +380,7 @@ def test_estimate_steps_is_estimate_a_frame_at_a_time() -> None:
             break
     assert n == 12 * CalibrationConfig().passes  # suspended after each frame it located
     cal2 = CameraCalibrator(held_offsets=sim.held_offsets())
-    for f in cal._frames:
+    for f in added:
         cal2.add(*f)
     whole = cal2.estimate()
     assert whole is not None and stepped is not None

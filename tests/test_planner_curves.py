@@ -117,10 +117,10 @@ def test_a_plan_that_raises_is_a_failed_run(monkeypatch: pytest.MonkeyPatch) -> 
 
     real = pc._plan
 
-    def flaky(args: tuple[str, str, int, float]) -> PlannerRun:
-        if args[2] == 1:
+    def flaky(name: str, planner: str, seed: int, limit: float) -> PlannerRun:
+        if seed == 1:
             raise RuntimeError("disk on fire")
-        return real(args)
+        return real(name, planner, seed, limit)
 
     monkeypatch.setattr(pc, "_plan", flaky)
     curves = run_planner_curves((0.5, 5.0), seeds=2, scenes=["coffee_box"], planners=["cbirrt"])

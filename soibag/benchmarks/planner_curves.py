@@ -33,6 +33,7 @@ from typing import Any
 from soibag._format import summary_repr
 from soibag._validate import check_int
 from soibag.benchmarks.executors import RAISED, error_text, run_jobs
+from soibag.benchmarks.report import format_table
 from soibag.benchmarks.table2 import wilson_interval
 from soibag.planning import PLANNERS, PlannerConfig, plan_soi_path, planner_names
 from soibag.scenarios import (
@@ -158,8 +159,7 @@ def _cases() -> dict[str, PlanningCase]:
     return {c.name: c for c in planning_cases() + hard_planning_cases()}
 
 
-def _plan(args: tuple[str, str, int, float]) -> PlannerRun:
-    name, planner, seed, limit = args
+def _plan(name: str, planner: str, seed: int, limit: float) -> PlannerRun:
     case = _cases()[name]
     config = PlannerConfig(time_limit=limit, max_iters=_NO_ITERATION_CAP)
     plan = plan_soi_path(case.start(seed), case.x_dagger, case.x_star, perimeter=PERIMETER,
@@ -229,8 +229,6 @@ class PlannerCurves:
                 runs = self.select(planner, scene)
                 counts = [sum(solved_within(r, b) for r in runs) for b in self.budgets]
                 per_scene.append([scene, planner, len(runs), *(f"{c}/{len(runs)}" for c in counts)])
-        from soibag.benchmarks.report import format_table
-
         n_seeds = len({r.seed for r in self.runs})
         return (
             "planners against a time budget (Planner Arena): share of runs solved within "
@@ -331,7 +329,7 @@ def run_planner_curves(
                           PlannerConfig().stage1_share, f"{RAISED}: {error_text(exc)}")  # fmt: skip
 
     results: dict[int, PlannerRun] = {}
-    for i, run in run_jobs(_plan, [(job,) for job in jobs], executor, raised):
+    for i, run in run_jobs(_plan, jobs, executor, raised):
         results[i] = run
         if on_result is not None:
             on_result(run)
