@@ -136,7 +136,17 @@ def test_locate_held_rim_on_the_simulator() -> None:
         err = sg.point - truth[g]
         n = np.cross([0.0, 0.0, 1.0], sg.tangent)
         assert abs(err @ n) < 0.002 and abs(err[2]) < 0.004 and abs(err @ sg.tangent) < 0.004
+        # the calibrator's unchecked path finds the same sighting
+        fast = locate_held_rim(cloud, centres[g], tangents[g], window=cfg.window,
+                               eye=frame.T_world_camera[:3, 3],
+                               occluder_height=cfg.occluder_height, min_gap=cfg.min_gap,
+                               check=False)  # fmt: skip
+        assert fast is not None
+        np.testing.assert_allclose(fast.point, sg.point, atol=1e-12)
+        assert (fast.gap, fast.n_points) == (sg.gap, sg.n_points)
     assert locate_held_rim(np.zeros((0, 3)), centres[0], tangents[0]) is None
+    with pytest.raises(ValueError, match="cloud"):
+        locate_held_rim(np.full((4, 3), np.nan), centres[0], tangents[0])
     with pytest.raises(ValueError, match="vertical"):
         locate_held_rim(cloud, centres[0], [0.0, 0.0, 1.0])
 
@@ -344,10 +354,10 @@ def test_an_undetermined_camera_is_rechecked_ever_less_often(
     (at most 80) periods, not every 5: each estimate costs tens of ms in the cycle."""
     calls: list[int] = []
 
-    def never(self: CameraCalibrator) -> Iterator[None]:
+    def never(self: CameraCalibrator) -> Iterator[bool]:
         calls.append(self.n_frames)
         return
-        yield  # a generator, as estimate_steps is
+        yield False  # a generator, as estimate_steps is
 
     monkeypatch.setattr(CameraCalibrator, "estimate_steps", never)
     rep, _ = _run([0.012, 0.0, 0.0], [0.0, 0.0, 0.0], options=_LATE)
@@ -370,21 +380,26 @@ def test_estimate_steps_is_estimate_a_frame_at_a_time() -> None:
         frame = cam.capture()
         added.append((rim_cloud(frame), sim.poses(), frame.T_world_camera))
         cal.add(*added[-1])
-    steps, n = cal.estimate_steps(), 0
+    steps, ends = cal.estimate_steps(), []
     while True:
         try:
-            next(steps)
-            n += 1
+            ends.append(next(steps))
         except StopIteration as done:
             stepped = done.value
             break
-    assert n == 12 * CalibrationConfig().passes  # suspended after each frame it located
+    passes = CalibrationConfig().passes
+    # suspended after each frame it located (False), and before and after each fit (True:
+    # a fit ends the caller's period): one to three fits per pass
+    assert ends.count(False) == 12 * passes
+    assert 2 * passes <= ends.count(True) <= 4 * passes  # a pre-fit step, 1-3 fits
+    first_fit = ends.index(True)
+    assert first_fit == 12 and ends[first_fit + 1] is True  # the pass's frames, then its fits
     cal2 = CameraCalibrator(held_offsets=sim.held_offsets())
     for f in added:
         cal2.add(*f)
     whole = cal2.estimate()
     assert whole is not None and stepped is not None
     np.testing.assert_allclose(stepped.correction, whole.correction, atol=1e-12)
-    again = cal.estimate_steps()
-    with pytest.raises(StopIteration):
-        next(again)  # every frame's sightings were kept from the first: none located anew
+    # every frame's sightings were kept from the first: none is located anew, only fitted
+    again = list(cal.estimate_steps())
+    assert again and all(again)

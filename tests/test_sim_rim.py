@@ -374,7 +374,9 @@ def test_energy_gradient_matches_finite_differences_in_contact() -> None:
 
 def test_odd_node_count_and_single_node_clamps() -> None:
     for kw in ({"n_nodes": 25}, {"n_nodes": 16, "clamp_nodes": 1}):
-        sim = BagRimSim(**kw)  # type: ignore[arg-type]
+        # a generous wall-clock budget: the test is of the node counts, not of the speed
+        # (the default 0.5 s per step can run out on a loaded machine)
+        sim = BagRimSim(**kw, time_budget=10.0)  # type: ignore[arg-type]
         for u in typical_commands(9, 3):
             sim.step(u)
             assert sim.last_step is not None and sim.last_step.success

@@ -200,6 +200,7 @@ def locate_held_rim(
     eye: ArrayLike | None = None,
     occluder_height: float = 0.0,
     min_gap: float = 0.0,
+    check: bool = True,
 ) -> HeldRimSighting | None:
     """Locate a held rim point in a cloud: the gripper's gap and the rim through it.
 
@@ -224,6 +225,9 @@ def locate_held_rim(
         the held point's height, not on the held point.
     min_gap : float, optional
         Gaps shorter than this are not what the gripper hides (``None`` if no other), m.
+    check : bool, optional
+        Validate the arrays (``False``: a finite float ``(N, 3)`` cloud and float
+        ``(3,)`` vectors, as :class:`CameraCalibrator` passes its own).
 
     Returns
     -------
@@ -238,16 +242,20 @@ def locate_held_rim(
     together) gives the held point's horizontal normal and vertical coordinates at the
     gap's middle (see the module docstring).
     """
-    pts = check_points(cloud, "cloud", min_points=0)
-    c = check_vector(expected, "expected", 3)
-    t = check_vector(tangent, "tangent", 3).copy()
+    if check:
+        pts = check_points(cloud, "cloud", min_points=0)
+        c = check_vector(expected, "expected", 3)
+        t = check_vector(tangent, "tangent", 3).copy()
+    else:
+        pts, c = np.asarray(cloud), np.asarray(expected)
+        t = np.array(tangent, dtype=np.float64)
     t[2] = 0.0
-    nt = float(np.linalg.norm(t))
+    nt = math.hypot(float(t[0]), float(t[1]))
     if nt < 1e-9:
         raise ValueError("tangent must not be vertical")
     t /= nt
     z = np.array([0.0, 0.0, 1.0])
-    nrm = np.cross(z, t)
+    nrm = np.array([-t[1], t[0], 0.0])  # z × t
     d = pts - c
     inside = np.einsum("ij,ij->i", d, d) < window * window
     if int(np.count_nonzero(inside)) < 2 * min_side:
@@ -268,7 +276,7 @@ def locate_held_rim(
     u = s - s_mid
     shift = 0.0
     if eye is not None and occluder_height > 0.0:
-        e = check_vector(eye, "eye", 3)
+        e = check_vector(eye, "eye", 3) if check else np.asarray(eye)
         rise = float(e[2] - c[2])
         if rise > occluder_height:
             lam = rise / (rise - occluder_height)
@@ -347,7 +355,9 @@ class CameraCalibrator:
 
     def held(self, poses: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """The held centres (2, 3), m, and segment directions (2, 3) in the world at ``r``."""
-        r = check_vector(poses, "poses", 12)
+        return self._held(check_vector(poses, "poses", 12))
+
+    def _held(self, r: FloatArray) -> tuple[FloatArray, FloatArray]:
         rot = rotvec_matrices(np.stack([r[3:6], r[9:12]]))
         centres = np.stack([r[0:3], r[6:9]]) + np.einsum("gij,gj->gi", rot, self._centre)
         return centres, np.einsum("gij,gj->gi", rot, self._tangent)
@@ -381,7 +391,7 @@ class CameraCalibrator:
             return cached[2], False
         cfg = self.config
         wn, wt = 1.0 / cfg.normal_sigma**2, 1.0 / cfg.tangent_sigma**2
-        centres, tangents = self.held(r)
+        centres, tangents = self._held(r)
         eye = T[:3, 3]
         out: list[_Sighting] = []
         for g in range(2):
@@ -391,7 +401,7 @@ class CameraCalibrator:
                 continue
             sg = locate_held_rim(pts, expected, tg, window=window, min_side=cfg.min_side,
                                  eye=eye, occluder_height=cfg.occluder_height,
-                                 min_gap=cfg.min_gap)  # fmt: skip
+                                 min_gap=cfg.min_gap, check=False)  # fmt: skip
             if sg is None:
                 continue
             t = sg.tangent
@@ -425,12 +435,16 @@ class CameraCalibrator:
                 result: PoseCorrection | None = done.value
                 return result
 
-    def estimate_steps(self) -> Generator[None, None, PoseCorrection | None]:
-        """:meth:`estimate`, suspended after each frame whose held points it located.
+    def estimate_steps(self) -> Generator[bool, None, PoseCorrection | None]:
+        """:meth:`estimate`, suspended after each frame whose held points it located and
+        before and after each fit of a pass.
 
         A caller with a time budget per period (the loop's check while running) advances
-        it a few frames at a time; its return value (``StopIteration.value``) is
-        :meth:`estimate`'s.  It works on the frames as they were when it started.
+        it a few frames at a time.  Each step yields whether it should end the caller's
+        period: ``False`` after a frame, ``True`` before a pass's first fit and after each
+        fit (the costlier steps, one per period).  The return value
+        (``StopIteration.value``) is :meth:`estimate`'s.  It works on the frames as they
+        were when it started.
         """
         cfg = self.config
         frames = list(zip(self._frames, self._cache, strict=True))
@@ -454,13 +468,14 @@ class CameraCalibrator:
                     info.append(W)
                 frames_seen += int(bool(got))
                 if fresh:
-                    yield
+                    yield False
             self.n_sightings = len(world)
             if frames_seen < cfg.min_frames:
                 logger.info("camera check: held points seen in %d frames (needs %d)",
                             frames_seen, cfg.min_frames)  # fmt: skip
                 self.last = None
                 return None
+            yield True  # the pass's fits start in a period of their own
             p_seen = np.asarray(seen)
             # the seen points in the (first) reported camera frame
             q = p_seen @ inv_ref[:3, :3].T + inv_ref[:3, 3]
@@ -480,6 +495,7 @@ class CameraCalibrator:
                     scale = max(float(np.median(chi[keep])), 0.5 * cfg.normal_sigma)
                     new_keep = chi <= 4.0 * scale + cfg.normal_sigma
                     few = np.count_nonzero(new_keep) < cfg.min_frames
+                    yield True  # one fit per period
                     if np.array_equal(new_keep, keep) or few:
                         break
                     keep = new_keep

@@ -75,12 +75,14 @@ def _round_trip(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def _advance(
-    steps: Generator[None, None, PoseCorrection | None], n: int
+    steps: Generator[bool, None, PoseCorrection | None], n: int
 ) -> tuple[bool, PoseCorrection | None]:
-    """Advance a suspended estimate by up to ``n`` frames: (finished, its result)."""
+    """Advance a suspended estimate by up to ``n`` frames, or to a step that ends the
+    period (a fit): (finished, its result)."""
     for _ in range(n):
         try:
-            next(steps)
+            if next(steps):
+                break
         except StopIteration as done:
             result: PoseCorrection | None = done.value
             return True, result
@@ -235,7 +237,7 @@ def run_bagging(
     collecting = [bool(calibrators)]
     pending: list[int] = []  # cameras the probe could not check: checked while running
     recheck: dict[int, list[int]] = {}  # per pending camera: [next step, wait]
-    estimating: dict[int, Generator[None, None, PoseCorrection | None]] = {}
+    estimating: dict[int, Generator[bool, None, PoseCorrection | None]] = {}
     calibration: dict[str, Any] = {"checked": False}
 
     def observe_now() -> FloatArray:
