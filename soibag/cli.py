@@ -755,6 +755,26 @@ def _robustness(args: argparse.Namespace) -> int:
         result = run_robustness(args.objects, executor=executor, **kwargs)
     return _bench_report(result, out)
 
+def _reach(args: argparse.Namespace) -> int:
+    from soibag.benchmarks.reach import run_reach
+    from soibag.benchmarks.robustness import KINDS, generate_object_specs
+
+    name = "soibag bench reach"
+    _at_least(name, ("--objects", args.objects, 1), ("--starts", args.starts, 1),
+              ("--shapes", args.shapes, 1), ("--workers", args.workers, 1),
+              ("--seed", args.seed, 0))  # fmt: skip
+    out = _bench_setup(name, args)
+    if not 0.0 < args.max_scale <= 1.0:
+        raise _Refused(f"{name}: --max-scale must be in (0, 1], got {args.max_scale}")
+    kinds = _choose(name, "--kinds", args.kinds, KINDS, "kind")
+    objects = generate_object_specs(args.objects, rng=args.seed, kinds=kinds,
+                                    max_scale=args.max_scale)  # fmt: skip
+    with _executor(args) as executor:
+        result = run_reach(objects, args.starts, n_shapes=args.shapes, seed=args.seed,
+                           executor=executor)  # fmt: skip
+    return _bench_report(result, out)
+
+
 def _obstacles(args: argparse.Namespace) -> int:
     from soibag.benchmarks.obstacles import OBSTACLE_SCENES, ObstacleTrial, run_obstacles
 
@@ -830,6 +850,21 @@ def _ablation(args: argparse.Namespace) -> int:
                               executor=executor, on_result=progress)  # fmt: skip
     return _bench_report(result, out)
 
+def _add_object_args(parser: argparse.ArgumentParser, starts: str) -> None:
+    """The generated objects' flags (``generate_object_specs``) and their starts."""
+    parser.add_argument("--objects", type=int, default=8, help="generated objects")
+    parser.add_argument("--starts", type=int, default=2, help=starts)
+    parser.add_argument(
+        "--kinds", default="box,cylinder,prism", help="comma-separated object kinds"
+    )
+    parser.add_argument(
+        "--max-scale",
+        type=float,
+        default=1.0,
+        help="largest object size as a fraction of the feasibility limit",
+    )
+
+
 def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> None:
     rob = bench_sub.add_parser(
         "robustness",
@@ -837,21 +872,11 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
         parents=[verbose],
         help="the closed loop on generated objects under injected faults (ground truth)",
     )
-    rob.add_argument("--objects", type=int, default=8, help="generated objects")
-    rob.add_argument("--starts", type=int, default=2, help="hard starts per object")
+    _add_object_args(rob, "hard starts per object")
     rob.add_argument(
         "--faults",
         default="none,camera,perimeter",
         help="comma-separated faults: none, camera, perimeter, slip, side_camera",
-    )
-    rob.add_argument(
-        "--kinds", default="box,cylinder,prism", help="comma-separated object kinds"
-    )
-    rob.add_argument(
-        "--max-scale",
-        type=float,
-        default=1.0,
-        help="largest object size as a fraction of the feasibility limit",
     )
     rob.add_argument(
         "--controller", default="mpc", help="mpc, ibvs, ssvs or a registered name"
@@ -861,6 +886,19 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
     rob.add_argument("--seed", type=int, default=0, help="the run's seed")
     rob.add_argument("--out", default=None, help="write every run and the summary as JSON")
     rob.set_defaults(func=_robustness)
+    reach = bench_sub.add_parser(
+        "reach",
+        parents=[verbose],
+        formatter_class=_HelpFormatter,
+        help="how wide each robustness trial's bag opens when held at two grasps",
+    )
+    _add_object_args(reach, "starts (bags) per object")
+    reach.add_argument("--shapes", type=int, default=150, help="held rims sampled per bag")
+    reach.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_executor_args(reach)
+    reach.add_argument("--seed", type=int, default=0, help="the robustness run's seed")
+    reach.add_argument("--out", default=None, help="write every bag's reach as JSON")
+    reach.set_defaults(func=_reach)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -59,6 +59,7 @@ __all__ = [
     "polygon_distance",
     "ring_length",
     "signed_clearance",
+    "signed_distances",
     "spacing_cv",
     "winding_normal",
 ]
@@ -347,6 +348,46 @@ def polygon_distance(points: ArrayLike, polygon: ArrayLike, *, check: bool = Tru
     return float(np.min(_edge_distances(p, q)))
 
 
+def signed_distances(points: ArrayLike, polygon: ArrayLike, *, check: bool = True) -> FloatArray:
+    """Signed distance of each 2-D point to a closed polygon, positive inside.
+
+    Parameters
+    ----------
+    points : array_like, shape (..., 2)
+        Query points, m (any leading shape, at least one point).
+    polygon : array_like, shape (M, 2)
+        Polygon vertices in order (closed implicitly), M ≥ 3, m.
+    check : bool, optional
+        Validate both (``False``: finite float arrays of those shapes).
+
+    Returns
+    -------
+    ndarray, shape (...)
+        The distance of each point to the polygon's edges, with the sign of
+        :func:`points_in_polygon` (even–odd rule), m.
+
+    Raises
+    ------
+    ValueError
+        Wrong shapes, too few points or vertices, or non-finite values.
+
+    Notes
+    -----
+    Memory is ``N × M`` for ``N`` points.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    shape = p.shape[:-1]
+    if check:
+        if p.ndim < 1 or p.shape[-1] != 2:
+            raise ValueError(f"points must have shape (..., 2), got {p.shape}")
+        flat, q = _polygon_args(p.reshape(-1, 2), polygon)
+    else:
+        flat, q = p.reshape(-1, 2), np.asarray(polygon)
+    d = _edge_distances(flat, q)
+    out: FloatArray = np.where(points_in_polygon(flat, q, check=False), d, -d).reshape(shape)
+    return out
+
+
 def signed_clearance(points: ArrayLike, polygon: ArrayLike, *, check: bool = True) -> float:
     """Smallest signed distance of 2-D points inside a closed polygon.
 
@@ -371,8 +412,7 @@ def signed_clearance(points: ArrayLike, polygon: ArrayLike, *, check: bool = Tru
         Wrong shapes, too few points or vertices, or non-finite values.
     """
     p, q = _polygon_args(points, polygon) if check else (np.asarray(points), np.asarray(polygon))
-    d = _edge_distances(p, q)
-    return float(np.min(np.where(points_in_polygon(p, q, check=False), d, -d)))
+    return float(np.min(signed_distances(p, q, check=False)))
 
 
 def encircle_placement(
