@@ -34,6 +34,15 @@ fixed) and finally by the template moved rigidly onto the visible arc, plus the 
 nodes' deformation across the ring blended along the hidden run — so they keep their shape
 instead of collapsing onto the visible points.
 
+**Anchors.**  Points the rim is known to pass through whatever the camera sees — the rim
+points the grippers hold, placed by the arms' poses — may be given as *anchors*: each
+belongs to the node nearest it (posterior 1, no outlier term) and adds a known mass to
+that node's data term, so a node at a gripper the camera does not see follows the
+gripper instead of the template's rigid motion (which, frame after frame, lets a hidden
+arc wander by centimetres).  Since the anchors assume the grasp holds, the result also
+carries :attr:`SPRResult.cloud_nodes`, the ring with those nodes placed from the cloud
+alone: the camera's own evidence, which a grasp-slip check compares with the grippers.
+
 **Spacing and identity.**  Nodes are finally redistributed evenly in arc length along
 their smooth (Catmull–Rom) interpolant — the equidistant keypoints the paper relies on —
 with the phase (where node 0 goes) taken from a point-to-line rigid fit of the template
@@ -238,7 +247,8 @@ class SPRResult:
     time_s : float
         Wall-clock time, seconds.
     hidden : ndarray of bool, shape (M,)
-        Nodes without a data term in the last iteration (occluded or prior-hidden).
+        Nodes the cloud gave no data term in the last iteration (occluded or
+        prior-hidden); the data of anchors (:func:`spr_register`) does not count.
     inlier_fraction : float
         Share of the cloud's mass explained by the Gaussians (1 − outlier share).
     n_points : int
@@ -251,6 +261,13 @@ class SPRResult:
         within :data:`VISIBLE_RADIUS` = 2 cm nearest to them), in ``[0, 1]``.  A lost frame
         reports it for the last estimate (0 before any estimate; for a view refused at the
         start, the share of the completed rim, :func:`complete_ring`).
+    cloud_nodes : ndarray, shape (M, 3)
+        The ring as the cloud alone places it, metres: when an anchored node is one the
+        cloud does not see, every node it does not see is placed as without anchors
+        (the template moved rigidly onto the seen nodes, not re-spaced); otherwise
+        ``nodes`` itself.  The anchors assume the rim is where the grippers hold it;
+        this is the camera's own evidence, which a grasp-slip check compares with the
+        grippers.
     lost : bool
         (Tracker) this frame could not be tracked; ``nodes`` is the last estimate.
     reinitialised : bool
@@ -272,6 +289,7 @@ class SPRResult:
     n_points: int
     spacing_cv: float
     visible_fraction: float
+    cloud_nodes: FloatArray
     lost: bool = False
     reinitialised: bool = False
     reason: str = ""
@@ -682,6 +700,8 @@ def spr_register(
     *,
     weights: ArrayLike | None = None,
     visibility: ArrayLike | None = None,
+    anchors: ArrayLike | None = None,
+    anchor_weight: float = 1.0,
 ) -> SPRResult:
     """Register an ordered keypoint ring to a point cloud by SPR EM (eq48, eq10).
 
@@ -699,6 +719,18 @@ def spr_register(
     visibility : array_like of bool, shape (M,), optional
         Prior visibility of each node (e.g. :func:`soibag.perception.node_visibility`):
         False removes the node's data term, so it follows the ring's structure.
+    anchors : array_like, shape (K, 3), optional
+        Points the rim is known to pass through whether or not the camera sees them —
+        the rim points the grippers hold, from the arms' poses — m, in the cloud's frame.
+        Each is a point known to belong to the node of ``nodes`` nearest it (posterior 1,
+        no outlier term) with a mass of ``anchor_weight`` times the mean node mass (the
+        cloud's mass over ``M``), added to the M-step's data term; that node always has
+        a data term.  So the rim at a gripper the camera does not see follows the
+        gripper instead of the template's rigid motion.  ``σ²`` and the result's
+        ``hidden``, ``n_points`` and ``visible_fraction`` describe the cloud alone.
+        ``K`` may be 0.
+    anchor_weight : float, optional
+        Each anchor's weight in mean node masses, >= 0 (0: the anchors are ignored).
 
     Returns
     -------
@@ -709,7 +741,8 @@ def spr_register(
     ------
     ValueError
         Empty cloud, NaN/inf, fewer points than nodes, wrong shapes, negative or all-zero
-        weights, or a degenerate (zero-size) node ring.
+        weights, non-finite anchors or a negative anchor weight, or a degenerate
+        (zero-size) node ring.
     """
     t0 = time.perf_counter()
     cfg = SPRConfig() if config is None else config
@@ -720,9 +753,38 @@ def spr_register(
     x = _check_cloud(cloud, m)
     wts = check_weights(weights, x.shape[0], nonzero=True)
     prior_vis = _check_visibility(visibility, m)
+    anc, aw = _check_anchors(anchors, anchor_weight)
     warn_length_scale(np.ptp(x, axis=0), "the extent of cloud")
     warn_length_scale(np.ptp(y0, axis=0), "the extent of nodes")
-    return _register(x, y0, cfg, wts, prior_vis, t0)
+    return _register(x, y0, cfg, wts, prior_vis, t0, anc, aw)
+
+
+def _check_anchors(anchors: ArrayLike | None, weight: float) -> tuple[FloatArray | None, float]:
+    """The anchors as a finite (K, 3) array (None when None) and their weight (>= 0)."""
+    w = check_positive(weight, "anchor_weight", allow_zero=True)
+    if anchors is None:
+        return None, w
+    return check_array(anchors, "anchors", shape=(None, 3)), w
+
+
+def _anchor_terms(
+    anchors: FloatArray | None, weight: float, y0s: FloatArray, centre: FloatArray, scale: float
+) -> tuple[FloatArray, FloatArray, BoolArray] | None:
+    """The anchors' M-step terms in normalised coordinates, or None without anchors.
+
+    Each anchor belongs to the template node nearest it, with posterior 1 and mass
+    ``weight``: returns that mass per node ``(M,)``, the mass-weighted anchor sum per
+    node ``(M, 3)``, and which nodes have an anchor ``(M,)``.
+    """
+    if anchors is None or anchors.shape[0] == 0 or not weight > 0.0:
+        return None
+    a = (anchors - centre) / scale
+    m = y0s.shape[0]
+    idx = _nearest(a, y0s)
+    p1: FloatArray = np.bincount(idx, minlength=m).astype(np.float64) * weight
+    px = np.zeros((m, _D))
+    np.add.at(px, idx, weight * a)
+    return p1, px, p1 > 0.0
 
 
 def _check_visibility(visibility: ArrayLike | None, m: int) -> BoolArray:
@@ -745,6 +807,8 @@ def _register(
     wts: FloatArray | None,
     prior_vis: BoolArray,
     t0: float,
+    anchors: FloatArray | None = None,
+    anchor_weight: float = 1.0,
 ) -> SPRResult:
     """:func:`spr_register` on validated input (no argument is modified)."""
     m = y0.shape[0]
@@ -804,10 +868,12 @@ def _register(
     vis_r2 = None if cfg.visibility_radius is None else (cfg.visibility_radius * edge) ** 2
     vis_min = np.float32(cfg.visibility_fraction * mass / m)
     prior_hidden = ~prior_vis
+    held = _anchor_terms(anchors, anchor_weight * mass / m, y0s, centre, scale)
 
     y = y0s.copy()
     yy = np.einsum("md,md->m", y, y)  # |y_m|², kept from the σ² update
     hidden = prior_hidden
+    seen_hidden = prior_hidden  # without the anchors' nodes made visible: reported
     converged = False
     it = 0
     n_p = 0.0
@@ -823,6 +889,9 @@ def _register(
             # point mass within max(r, 2.5σ) of each node (exponent > −radius²/2σ²)
             np.greater(e, np.float32(-inv2s * max(vis_r2, 6.25 * sigma2)), out=near)
             hidden = hidden | (np.dot(near, cw32) < vis_min)
+        seen_hidden = hidden
+        if held is not None:
+            hidden = hidden & ~held[2]  # an anchored node has data: its anchor
         n_hidden = int(np.count_nonzero(hidden))
         if n_hidden == m:
             logger.debug("spr_register: no node has data near it (iteration %d)", it)
@@ -852,6 +921,10 @@ def _register(
         np.multiply(data_op, p1[:, None], out=ab)
         ab += reg_scale * reg_op
         ab[:, m:] += px
+        if held is not None:
+            # an anchor is a point known to belong to its node (posterior 1)
+            ab[:, :m] += data_op[:, :m] * held[0][:, None]
+            ab[:, m:] += data_op[:, m:] * held[0][:, None] + held[1]
         y_new = np.dot(g, _solve(ab[:, :m], ab[:, m:]))
         y_new += y0s
         if n_hidden:
@@ -890,6 +963,14 @@ def _register(
         logger.warning("spr_register: non-finite nodes, returning the template")
         y = y0s
         converged = False
+    cloud_y = None
+    anchored_unseen = held is not None and bool(np.any(seen_hidden & held[2]))
+    if anchored_unseen and np.count_nonzero(seen_hidden) <= m - 3:
+        # where the cloud alone puts the nodes it does not see: the template moved
+        # rigidly onto the nodes it does (the anchors assume the grasp holds; this is
+        # the camera's own word on it)
+        r2, t2 = _rigid_fit(y, (~seen_hidden).nonzero()[0], y0s)
+        cloud_y = _rigid_completion(y, seen_hidden, np.dot(y0s, r2.T) + t2)
     if cfg.even_spacing:
         if np.count_nonzero(hidden) <= m - 3:
             rot, trans = _rigid_fit(y, (~hidden).nonzero()[0], y0s)
@@ -903,11 +984,12 @@ def _register(
     out = y * scale + centre
     return SPRResult(
         nodes=out,
+        cloud_nodes=out.copy() if cloud_y is None else cloud_y * scale + centre,
         sigma2=float(sigma2 * scale**2),
         iterations=it,
         converged=converged,
         time_s=time.perf_counter() - t0,
-        hidden=hidden.copy(),
+        hidden=seen_hidden.copy(),
         inlier_fraction=min(1.0, n_p / mass) if mass > 0.0 else 0.0,
         n_points=n_pts,
         spacing_cv=spacing_cv(out, check=False),
@@ -1409,6 +1491,25 @@ class SPRTracker:
         """Forget the estimate (the next update reinitialises)."""
         self._nodes = None
 
+    def set_estimate(self, nodes: ArrayLike) -> None:
+        """Replace the current estimate: the next update warm-starts from ``nodes``.
+
+        For an estimate the caller knows better than the tracker's own — the nodes moved
+        into a corrected world frame, or the cloud's own ring
+        (:attr:`SPRResult.cloud_nodes`) once an anchor is withdrawn.
+
+        Parameters
+        ----------
+        nodes : array_like, shape (n_nodes, 3)
+            The ring, in the tracker's node order, metres.
+
+        Raises
+        ------
+        ValueError
+            Not a finite ring of ``n_nodes`` keypoints.
+        """
+        self._nodes = check_ring(nodes, "nodes", n=self.n_nodes).copy()
+
     def _lost(
         self,
         t0: float,
@@ -1434,6 +1535,7 @@ class SPRTracker:
             n_points=0,
             spacing_cv=spacing_cv(nodes, check=False) if nodes.shape[0] else 0.0,
             visible_fraction=visible,
+            cloud_nodes=nodes.copy(),
             lost=True,
             reason=reason,
         )
@@ -1459,7 +1561,11 @@ class SPRTracker:
         return ""
 
     def _reinitialise(
-        self, x: FloatArray, weights: FloatArray | None
+        self,
+        x: FloatArray,
+        weights: FloatArray | None,
+        anchors: FloatArray | None = None,
+        anchor_weight: float = 1.0,
     ) -> tuple[SPRResult | None, str, float | None]:
         """A new estimate from ``x`` alone, or None, why and (for a view refused by
         :func:`complete_ring`) the share of the rim it shows."""
@@ -1481,7 +1587,8 @@ class SPRTracker:
             return None, f"no ring could be built from the cloud ({exc})", None
         if self._nodes is not None:
             ring = align_ring(ring, self._nodes)
-        res = spr_register(x, ring, self.config, weights=weights)
+        res = spr_register(x, ring, self.config, weights=weights, anchors=anchors,
+                           anchor_weight=anchor_weight)  # fmt: skip
         why = self._failure(res)
         if why:
             return None, why, None
@@ -1510,6 +1617,8 @@ class SPRTracker:
         *,
         weights: ArrayLike | None = None,
         visibility: ArrayLike | None = None,
+        anchors: ArrayLike | None = None,
+        anchor_weight: float = 1.0,
     ) -> SPRResult:
         """Track the rim in one new cloud.
 
@@ -1521,6 +1630,12 @@ class SPRTracker:
             Point weights, as in :func:`spr_register`.
         visibility : array_like of bool, shape (n_nodes,), optional
             Visibility prior of the current nodes.
+        anchors : array_like, shape (K, 3), optional
+            Points the rim is known to pass through (the held rim points, from the arms'
+            poses), m: :func:`spr_register`'s ``anchors``, in the registration of a
+            tracked frame and of a reinitialised ring (not in building that ring).
+        anchor_weight : float, optional
+            Each anchor's weight in mean node masses, >= 0.
 
         Returns
         -------
@@ -1531,11 +1646,13 @@ class SPRTracker:
         Raises
         ------
         ValueError
-            A cloud with NaN/inf or of the wrong shape (bad input, not a lost frame).
+            A cloud with NaN/inf or of the wrong shape, anchors not finite of shape
+            (K, 3), or a negative anchor weight (bad input, not a lost frame).
         """
         t0 = time.perf_counter()
         x = check_array(cloud, "cloud", shape=(None, 3))
         wts = check_weights(weights, x.shape[0])
+        anc, aw = _check_anchors(anchors, anchor_weight)
         if x.shape[0] < self.n_nodes:
             return self._lost(
                 t0,
@@ -1552,14 +1669,15 @@ class SPRTracker:
         if self._nodes is not None:
             # the cloud and weights are validated above, the nodes are our own estimate
             prior_vis = _check_visibility(visibility, self.n_nodes)
-            res = _register(x, self._nodes, self._warm, wts, prior_vis, time.perf_counter())
+            res = _register(x, self._nodes, self._warm, wts, prior_vis, time.perf_counter(),
+                            anc, aw)  # fmt: skip
             track_why = self._failure(res)
             if track_why:
                 logger.info("SPRTracker: tracking lost (%s), reinitialising", track_why)
-                res, why, view = self._reinitialise(x, wts)
+                res, why, view = self._reinitialise(x, wts, anc, aw)
                 why = f"{track_why}; reinitialisation failed too: {why}"
         else:
-            res, why, view = self._reinitialise(x, wts)
+            res, why, view = self._reinitialise(x, wts, anc, aw)
             if view is None:  # a refused view says so itself ("the first frame shows ...")
                 why = f"the first estimate could not be built: {why}"
         if res is None:

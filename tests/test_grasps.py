@@ -30,7 +30,8 @@ GRASP_ANGLES = (math.pi, 0.0)  # left at -x, right at +x
 HELD_SPREAD = 0.1  # rad either side of the grasp: three held points about 1 cm apart
 OCCLUDED = 0.025  # m: cloud points this close to a held centre are hidden by the gripper
 
-#: The monitor is off by default (its false alarms on the population): these tests turn it on.
+#: The monitor is off by default (false alarms when the rim deforms near a gripper in a
+#: hard placement): these tests turn it on.
 ON = GraspConfig(enabled=True)
 
 
@@ -486,3 +487,73 @@ def test_the_loop_stops_on_a_slip_when_the_monitor_is_on() -> None:
     assert rep.outcome is Outcome.FAULT and "grasp slipped: the right gripper" in rep.reason
     assert 22 <= rep.steps <= 25  # stopped within a few periods of the slip
     assert LoopConfig().grasps.enabled is False  # off by default
+
+
+def test_the_controller_anchors_its_tracker_at_the_held_points(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With held points configured and the pose given, each tracked frame carries the
+    held points at that pose (scipy's rotation, here) as anchors of weight
+    ``perception.grasp_anchors``; without the pose, or with the weight 0, none."""
+    from soibag.loop import BaggingController, BaggingTask, GuardConfig, LoopConfig
+    from soibag.loop.config import PerceptionConfig
+
+    box = catalogue()["coffee_box"]
+    sim = BagRimSim(**bagging_start(box, 1000))
+    cloud = rim_cloud(SimDepthCamera(sim, rng=0).capture())
+    pose = sim.poses()
+    offsets = sim.held_offsets()
+    turn = [Rotation.from_rotvec(pose[6 * g + 3 : 6 * g + 6]) for g in range(2)]
+    want = np.concatenate([pose[6 * g : 6 * g + 3] + turn[g].apply(offsets[g]) for g in range(2)])
+    seen: list[tuple[np.ndarray | None, float]] = []
+    original = SPRTracker.update
+
+    def spy(self: SPRTracker, cloud: np.ndarray, **kwargs: object) -> object:
+        if "anchor_weight" in kwargs:  # the tracked frame (not a first frame's retry)
+            anchors = kwargs.get("anchors")
+            weight = float(kwargs["anchor_weight"])  # type: ignore[arg-type]
+            seen.append((None if anchors is None else np.asarray(anchors), weight))
+        return original(self, cloud, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(SPRTracker, "update", spy)
+    for weight in (1.0, 0.0):
+        cfg = LoopConfig(guards=GuardConfig(held_points=offsets),
+                         perception=PerceptionConfig(grasp_anchors=weight))  # fmt: skip
+        bc = BaggingController(BaggingTask(box, 0.68), config=cfg)
+        bc.observe(cloud, pose)
+        bc.observe(cloud)
+        (with_pose, w1), (without, _) = seen[-2:]
+        assert without is None and w1 == weight
+        if weight:
+            assert with_pose is not None
+            np.testing.assert_allclose(with_pose, want, atol=1e-12)
+        else:
+            assert with_pose is None
+    assert LoopConfig().perception.grasp_anchors == 1.0
+    with pytest.raises(ValueError, match=r"perception\.grasp_anchors"):
+        PerceptionConfig(grasp_anchors=-0.5)
+
+
+def test_a_gripper_whose_rim_drifts_past_half_the_bound_is_no_longer_trusted() -> None:
+    """``trusted`` (where the loop anchors its tracker) is True before any judged frame
+    and with the monitor off; a drift over half the bound withdraws it for that gripper
+    only, and a drift back below restores it."""
+    offsets, _ = scene()
+    cfg = GraspConfig(enabled=True, baseline_frames=3, confirm_frames=5)
+    mon = GraspMonitor(cfg, held_offsets=offsets)
+    assert mon.trusted.tolist() == [True, True]
+    rng = np.random.default_rng(1)
+    history = []
+    for k in range(10):
+        slip = 0.0045 if 4 <= k < 7 else 0.0  # 4.5 mm: over half the 6 mm bound, not over it
+        nodes, cloud, pose = frame(rng, slip=slip)
+        reading = mon.update(nodes, pose, cloud=cloud)
+        history.append((mon.trusted.tolist(), float(reading.drift[0])))
+    for k, (trusted, drift) in enumerate(history):
+        assert trusted[1]
+        assert trusted[0] == (drift <= 0.5 * cfg.bound), (k, drift)
+    assert [t[0] for t, _ in history[4:7]] == [False] * 3 and history[8][0][0]
+    off = GraspMonitor(GraspConfig(enabled=False), held_offsets=offsets)
+    nodes, cloud, pose = frame(rng, slip=0.02)
+    off.update(nodes, pose, cloud=cloud)
+    assert off.trusted.tolist() == [True, True]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -564,3 +565,170 @@ def test_hidden_completion_reproduces_a_rigid_motion() -> None:
         y[h] = 0.0
         complete(y, h)
         np.testing.assert_allclose(y, moved, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- anchors
+def _hidden_arc_scene(kw: dict[str, float], start: float) -> tuple[RimCurve, RimCurve, object]:
+    prev = RimCurve()
+    now = prev.moved(translation=(0.005, -0.003, 0.002), **kw)
+    cloud = sample_rim_cloud(now, 5000, n_outliers=500, noise=0.002, occlusion=(start, 0.3), rng=5)
+    return prev, now, cloud
+
+
+@pytest.mark.parametrize(
+    ("kw", "start"),
+    [({"aspect": 0.5, "saddle": 0.03}, 0.1), ({"aspect": 0.45, "sag": 0.05}, 0.55),
+     ({"saddle": 0.04}, 0.1)],
+)  # fmt: skip
+def test_anchors_place_a_hidden_arc_that_deformed(kw: dict[str, float], start: float) -> None:
+    """A hidden arc that bent away from the template's rigid motion: three true rim
+    points where the tracked arc is worst (as grippers hold the rim there) bring the
+    hidden nodes to the true curve; the visible nodes stay where the cloud puts them."""
+    prev, now, cloud = _hidden_arc_scene(kw, start)
+    hid = ~cloud.node_visible
+    plain = spr_register(cloud.points, prev.nodes(M), WARM)
+    err = _dist_to(plain.nodes, cloud.dense)
+    j = np.flatnonzero(hid)[np.argmax(err[hid])]
+    anchors = now.nodes(M)[[j - 1, j, (j + 1) % M]]
+    held = spr_register(cloud.points, prev.nodes(M), WARM, anchors=anchors)
+    d = _dist_to(held.nodes, cloud.dense)
+    assert err[hid].max() > 0.02  # the template's rigid motion misplaces the arc
+    assert d[hid].max() < 0.008
+    assert np.sqrt(np.mean(d[~hid] ** 2)) < 2e-3
+    # what is reported describes the cloud: the anchored node is still hidden from it
+    assert held.hidden[j] and held.n_points == plain.n_points
+    assert held.spacing_cv < 0.05
+
+
+def test_no_anchors_zero_weight_and_an_empty_set_are_the_plain_registration(
+    scene: tuple[RimCurve, RimCurve],
+) -> None:
+    prev, now = scene
+    cloud = sample_rim_cloud(now, 3000, n_outliers=200, noise=0.002, occlusion=(0.3, 0.2), rng=7)
+    plain = spr_register(cloud.points, prev.nodes(M), WARM)
+    for kwargs in ({"anchors": now.nodes(M)[:3], "anchor_weight": 0.0},
+                   {"anchors": np.zeros((0, 3))}):  # fmt: skip
+        other = spr_register(cloud.points, prev.nodes(M), WARM, **kwargs)  # type: ignore[arg-type]
+        np.testing.assert_array_equal(other.nodes, plain.nodes)
+        np.testing.assert_array_equal(other.hidden, plain.hidden)
+
+
+def test_a_heavier_anchor_pulls_its_node_closer() -> None:
+    """One anchor 1 cm outside a fully visible rim: the fitted curve comes closer to it
+    as its weight grows against the cloud's pull, and passes through it when the anchor
+    outweighs the cloud near it."""
+    from soibag.frames import resample_ring
+
+    curve = RimCurve()
+    nodes = curve.nodes(M)
+    cloud = sample_rim_cloud(curve, 3000, n_outliers=0, noise=0.001, rng=8)
+    radial = nodes[5] - nodes.mean(axis=0)
+    anchor = nodes[5] + 0.01 * radial / np.linalg.norm(radial)
+    gaps = []
+    for w in (0.0, 0.5, 2.0, 20.0, 200.0):
+        res = spr_register(cloud.points, nodes, WARM, anchors=anchor[None], anchor_weight=w)
+        ring = resample_ring(res.nodes, 2000)
+        gaps.append(float(np.min(np.linalg.norm(ring - anchor, axis=1))))
+    assert gaps[0] > 0.008 and all(a > b for a, b in itertools.pairwise(gaps))
+    assert gaps[-1] < 0.0015
+
+
+def test_the_tracker_follows_a_hidden_gripper_with_its_held_points() -> None:
+    """On the simulator: the right grasp's rim is cut from every cloud (as a gripper or
+    the object hides it) while that arm moves 8 cm out and 4 cm down.  Without anchors
+    the hidden arc keeps the template's shape and falls behind; with the held points as
+    anchors it follows the gripper."""
+    from soibag.frames import resample_ring
+    from soibag.loop.grasps import GraspMonitor
+    from soibag.objects import catalogue
+    from soibag.perception import rim_cloud
+    from soibag.scenarios import bagging_start
+    from soibag.sim import BagRimSim, SimDepthCamera
+
+    def worst_error(anchored: bool) -> float:
+        start = bagging_start(catalogue()["coffee_box"], 1000)
+        start["center"] = start["center"] - np.array([0.0, 0.0, 0.2])  # clear of the box
+        sim = BagRimSim(**start)
+        camera = SimDepthCamera(sim, rng=1000)
+        held_at = GraspMonitor(held_offsets=sim.held_offsets()).held_points
+        tracker = SPRTracker(32, perimeter=0.68)
+        u = np.zeros(12)
+        u[6], u[8] = 0.002, -0.001
+        worst = 0.0
+        for k in range(41):
+            held = held_at(sim.poses())
+            centre = held[1].mean(axis=0)
+            cloud = rim_cloud(camera.capture())
+            cloud = cloud[np.linalg.norm(cloud - centre, axis=1) > 0.08]
+            res = tracker.update(cloud, anchors=held.reshape(-1, 3) if anchored else None)
+            assert not res.lost
+            ring = resample_ring(res.nodes, 600)
+            truth = sim.rim()
+            near = truth[np.linalg.norm(truth - centre, axis=1) < 0.08]
+            if k:
+                worst = max(worst, float(_dist_to(near, ring).max()))
+                sim.step(u) if k < 40 else None
+            else:
+                sim.step(u)
+        return worst
+
+    assert worst_error(False) > 0.02
+    assert worst_error(True) < 0.012
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"anchors": np.full((2, 3), np.nan)}, "anchors"),
+     ({"anchors": np.zeros((2, 2))}, "anchors"),
+     ({"anchors": np.zeros(3)}, "anchors"),
+     ({"anchors": np.zeros((1, 3)), "anchor_weight": -1.0}, "anchor_weight"),
+     ({"anchors": np.zeros((1, 3)), "anchor_weight": float("nan")}, "anchor_weight")],
+)  # fmt: skip
+def test_bad_anchors_raise(kwargs: dict[str, object], match: str) -> None:
+    curve = RimCurve()
+    cloud = sample_rim_cloud(curve, 500, n_outliers=0, rng=9).points
+    with pytest.raises(ValueError, match=match):
+        spr_register(cloud, curve.nodes(M), WARM, **kwargs)  # type: ignore[arg-type]
+    tracker = SPRTracker(M, initial=curve.nodes(M))
+    with pytest.raises(ValueError, match=match):
+        tracker.update(cloud, **kwargs)  # type: ignore[arg-type]
+
+
+def test_cloud_nodes_keep_the_cameras_word_against_a_wrong_anchor(
+    scene: tuple[RimCurve, RimCurve],
+) -> None:
+    """Anchors 12 mm off the true rim, in a hidden arc (a grasp that slipped while the
+    gripper still believes it holds the rim there): ``nodes`` are pulled toward them,
+    ``cloud_nodes`` stay where the cloud alone puts the arc (as the plain registration
+    does) — and where the cloud shows the rim both are on it."""
+    prev, now = scene
+    cloud = sample_rim_cloud(now, 5000, n_outliers=300, noise=0.002, occlusion=(0.55, 0.25), rng=3)
+    hid = ~cloud.node_visible
+    plain = spr_register(cloud.points, prev.nodes(M), WARM)
+    np.testing.assert_array_equal(plain.cloud_nodes, plain.nodes)  # no anchors: the same
+    j = np.flatnonzero(hid)[np.flatnonzero(hid).size // 2]
+    true = now.nodes(M)
+    off = true[[j - 1, j, j + 1]] + np.array([0.0, 0.0, 0.012])
+    res = spr_register(cloud.points, prev.nodes(M), WARM, anchors=off)
+    pulled = np.min(np.linalg.norm(res.nodes - off[1], axis=1))
+    kept = np.min(np.linalg.norm(res.cloud_nodes - off[1], axis=1))
+    free = np.min(np.linalg.norm(plain.nodes - off[1], axis=1))
+    assert pulled < 0.5 * free and abs(kept - free) < 0.003
+    seen = ~res.hidden  # where the cloud shows the rim, both rings are on it
+    for ring in (res.nodes, res.cloud_nodes):
+        assert float(_dist_to(ring[seen], cloud.dense).max()) < 0.004
+
+
+def test_set_estimate_replaces_the_warm_start() -> None:
+    curve = RimCurve()
+    moved = curve.moved(translation=(0.03, 0.0, 0.0))
+    cloud = sample_rim_cloud(moved, 3000, n_outliers=0, noise=0.001, rng=4).points
+    tracker = SPRTracker(M, initial=curve.nodes(M))
+    tracker.set_estimate(moved.nodes(M))
+    np.testing.assert_array_equal(tracker.nodes, moved.nodes(M))
+    res = tracker.update(cloud)
+    assert not res.lost and not res.reinitialised
+    assert float(_dist_to(res.nodes, moved.points()).max()) < 0.004
+    for bad, match in ((np.zeros((M - 1, 3)), "nodes"), (np.full((M, 3), np.nan), "nodes")):
+        with pytest.raises(ValueError, match=match):
+            tracker.set_estimate(bad)

@@ -240,10 +240,17 @@ class PerceptionConfig:
     stale_frames : int, optional
         Consecutive reads without a new frame stamp after which the camera counts as
         stopped (a fault), frames.
+    grasp_anchors : float, optional
+        With ``guards.held_points``: the held rim points, placed by the arms' poses, join
+        each tracked frame as anchors (:func:`~soibag.spr_gmm.spr_register`), each of this
+        weight in mean node masses, so the rim at a gripper the camera does not see
+        follows the gripper (not at a gripper :attr:`~soibag.loop.GraspMonitor.trusted`
+        withdraws: a slip the camera shows); 0 tracks from the cloud alone.
     """
 
     depth_offset: float = config_field(math.pi * DEFAULT_TUBE_RADIUS / 4.0, "m", "nonneg")
     stale_frames: int = config_field(15, "frames", "count")
+    grasp_anchors: float = config_field(1.0, "node masses", "nonneg")
 
     __repr__ = summary_repr
 

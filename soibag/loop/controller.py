@@ -171,6 +171,7 @@ class BaggingController:
         self._idle = 0
         self._poses: FloatArray | None = None
         self._workspace_checked = False
+        self._anchored = np.zeros(2, dtype=bool)  # grippers the last frame was anchored at
 
     def _build_guard(self, perimeter: float) -> None:
         guards = self.config.guards
@@ -439,13 +440,17 @@ class BaggingController:
         return float("inf") if self.state is None else self.state.goal_error
 
     # -- set-up --------------------------------------------------------------------------
-    def observe(self, cloud: ArrayLike) -> FloatArray:
+    def observe(self, cloud: ArrayLike, poses: ArrayLike | None = None) -> FloatArray:
         """Track the rim in one cloud and return the estimate, shape (n_x, 3), m.
 
         Parameters
         ----------
         cloud : array_like, shape (N, 3)
             One frame's rim points (``rim_cloud``), m.
+        poses : array_like, shape (12,), optional
+            The arms' pose when the frame was taken.  With ``guards.held_points``, the
+            held rim points there anchor the tracked rim
+            (``perception.grasp_anchors``).
 
         Raises
         ------
@@ -457,8 +462,22 @@ class BaggingController:
         first = not self._first_measured and self.tracker.nodes is None
         if first:
             self._first_frame_perimeter(cloud)
+        weight = self.config.perception.grasp_anchors
+        anchors = None
+        anchored = np.zeros(2, dtype=bool)
+        if poses is not None and self.grasps is not None and weight > 0.0:
+            r = self._checked(poses, "poses", (12,))
+            # not at a gripper the camera saw drifting (a slip may be starting) ...
+            anchored = self.grasps.trusted
+            anchors = self.grasps.held_points(r)[anchored].reshape(-1, 3)
+            last = self.last_track
+            if last is not None and np.any(self._anchored & ~anchored):
+                # ... and the rim there followed from where the camera puts it, not from
+                # where the withdrawn anchor held it
+                self.tracker.set_estimate(last.cloud_nodes)
+        self._anchored = anchored
         try:
-            res = self.tracker.update(cloud)
+            res = self.tracker.update(cloud, anchors=anchors, anchor_weight=weight)
             if first:
                 res = self._first_frame_retry(cloud, res)
         except ValueError as exc:
@@ -510,10 +529,7 @@ class BaggingController:
             raise ValueError("correct_frame is for the set-up: the run has started")
         nodes = self.tracker.nodes
         if nodes is not None:
-            cfg = self.config
-            self.tracker = SPRTracker(self.task.n_x, cfg.tracker_config,
-                                      perimeter=self.task.perimeter,
-                                      initial=nodes @ C[:3, :3].T + C[:3, 3])  # fmt: skip
+            self.tracker.set_estimate(nodes @ C[:3, :3].T + C[:3, 3])
         if margin > 0.0:
             self.widen_margin(margin)
 
@@ -690,13 +706,15 @@ class BaggingController:
             x = self._checked(cloud_or_rim, "the rim estimate")
             self.observed = None  # the caller's estimate: every keypoint taken as seen
         else:
-            x = self.observe(cloud_or_rim)
+            x = self.observe(cloud_or_rim, r)
         if self.guard is None or self.perimeter is None:
             raise ControlFault("the perimeter is unknown: observe a first frame before step()")
         if not self._workspace_checked:
             self.check_workspace(r)
         if self.grasps is not None:  # raises ControlFault on a slip
-            self.grasps.update(x, r, cloud=None if estimated else cloud_or_rim)
+            # the camera's own ring: the anchors assume the grasps hold
+            seen = x if self.last_track is None else self.last_track.cloud_nodes
+            self.grasps.update(seen, r, cloud=None if estimated else cloud_or_rim)
         t1 = time.perf_counter()
         J = self.model.update(x, r)
         t2 = time.perf_counter()

@@ -51,10 +51,10 @@ class GraspConfig:
     Parameters
     ----------
     enabled : bool, optional
-        Turn the monitor on (off by default: over the 160 hard starts of
-        ``soibag bench population`` it stopped 4 runs without a slip, at drifts of
-        6–8 mm, against 6–11 mm measured for a 1 cm slip; a bound that separates the two
-        needs a better witness of the held rim than these channels).
+        Turn the monitor on (it needs ``guards.held_points``).  Off by default: in the
+        placement around a generated object the rim near a gripper can deform by 5 mm
+        and more without slipping, which reads as drift (the loop's page, "Grasp
+        slip", has the numbers).
     bound : float, optional
         Outward drift of the rim from its baseline, along the hold axis, that counts as a
         slip, m.
@@ -84,8 +84,9 @@ class GraspConfig:
     Notes
     -----
     The defaults come from simulator runs (no false alarm in 54 runs without a slip, all
-    96 slips of 1 cm found, 94 of them in the second frame that shows the slip); the
-    numbers are on the loop's documentation page ("Grasp slip").
+    96 slips of 1 cm found, 94 of them in the second frame that shows the slip; with the
+    tracker anchored at the grippers, none in the 160 runs of ``soibag bench
+    population``); the numbers are on the loop's documentation page ("Grasp slip").
     """
 
     enabled: bool = config_field(False, "flag", "flag")
@@ -228,6 +229,25 @@ class GraspMonitor:
     def faulted(self) -> bool:
         """A slip has been declared (until :meth:`reset`)."""
         return self._fault is not None
+
+    @property
+    def trusted(self) -> BoolArray:
+        """Which grippers the last frame did not contradict, shape (2,) bool (left, right).
+
+        False for a gripper whose judged drift exceeded half of
+        :attr:`GraspConfig.bound` in the last :meth:`update` (a slip may be starting),
+        True otherwise: before any judged frame and with the monitor disabled.  The loop
+        anchors the tracked rim only at trusted grippers
+        (:attr:`~soibag.loop.PerceptionConfig.grasp_anchors`), so that a slip, once
+        the camera shows it, is followed by the tracker instead of being held back by
+        where the gripper believes the rim is.
+        """
+        last = self.last
+        if last is None:
+            return np.ones(2, dtype=bool)
+        judged = np.array([s not in ("none", "off") for s in last.sources])
+        out: BoolArray = ~(judged & (last.drift > 0.5 * self.config.bound))
+        return out
 
     def held_points(self, poses: ArrayLike) -> FloatArray:
         """The held points in the world at pose ``r``, shape (2, k, 3), m.

@@ -243,11 +243,11 @@ def run_bagging(
     def observe_now() -> FloatArray:
         frames = rig.capture()
         clouds = rig.clouds(frames)
+        r_now = np.asarray(arm.poses(), dtype=np.float64)
         if collecting[0]:
-            r_now = np.asarray(arm.poses(), dtype=np.float64)
             for cal, f, c in zip(calibrators, frames, clouds, strict=True):
                 cal.add(c, r_now, f.T_world_camera)
-        return bc.observe(rig.fuse(clouds))
+        return bc.observe(rig.fuse(clouds), r_now)
 
     def record_check(i: int, est: PoseCorrection, **extra: Any) -> None:
         """Camera ``i``'s measured pose error in the end record's ``calibration``
