@@ -475,6 +475,11 @@ def test_benchmark_smoke() -> None:
         assert _metric(report, name) == "0", name
     mean_rms, max_node = (float(v) for v in _metric(report, "node-to-rim RMS").split("/"))
     assert mean_rms < 2.0 and max_node < 10.0
+    # the anchored tracker keeps the hidden grasp's rim closer than the cloud alone does
+    rows = {r.split("|")[1].strip(): r.split("|")[2:-1] for r in report.splitlines()
+            if r.startswith(("| anchored ", "| cloud only "))}  # fmt: skip
+    assert float(rows["anchored"][0]) < 0.5 * float(rows["cloud only"][0])
+    assert rows["anchored"][3].strip() == rows["cloud only"][3].strip() == "0"
 
 
 def test_benchmark_against_pycpd() -> None:

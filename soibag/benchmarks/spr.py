@@ -7,7 +7,12 @@ Cases (the same clouds for both methods, warm-started from the previous frame's 
 * ``occl``  — 5.5k points with a quarter of the rim hidden (errors on the hidden nodes);
 * a 100-frame tracking sequence of a moving, deforming rim rendered as 640×480 RGB-D
   frames by :class:`soibag.sim.SimDepthCamera` (noise-free, an arm-like box passing over
-  the rim in frames 40–59): perception (:func:`soibag.perception.rim_cloud`) + :class:`SPRTracker`.
+  the rim in frames 40–59): perception (:func:`soibag.perception.rim_cloud`) + :class:`SPRTracker`;
+* anchored at the grippers: a simulated bag (:class:`soibag.sim.BagRimSim`) whose right
+  arm moves 8 cm out and 4 cm down while the rim near it is cut from every cloud (as the
+  object or the gripper hides it), tracked from the same clouds with and without the held
+  points as anchors, in turn in one process: how far the true rim near the hidden
+  gripper is from each tracked ring, and the time of each update.
 
 pycpd's ``DeformableRegistration`` (an optional ``bench`` extra) is run with the same
 outlier weight, initial σ² and kernel width, once to convergence and once stopped at our
@@ -24,10 +29,14 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from soibag.benchmarks.report import format_table, median_time
-from soibag.frames import ring_alignment
+from soibag.frames import resample_ring, ring_alignment
 from soibag.geometry import Box, nearest_both, spacing_cv
 from soibag.hardware.protocols import CameraIntrinsics
+from soibag.loop.grasps import GraspMonitor
+from soibag.objects import catalogue
 from soibag.perception import rim_cloud
+from soibag.scenarios import bagging_start
+from soibag.sim import BagRimSim
 from soibag.sim.camera import SimDepthCamera, StaticRim, look_at
 from soibag.spr_gmm import SPRConfig, SPRTracker, spr_register
 from soibag.synthetic import RimCurve, sample_rim_cloud
@@ -278,6 +287,47 @@ def _tracking(quick: bool) -> tuple[list[list[str]], list[str]]:
     return rows, []
 
 
+def _anchored(quick: bool) -> list[list[str]]:
+    """The rim next to a hidden gripper, tracked with and without the held points."""
+    steps = 10 if quick else 40
+    start = bagging_start(catalogue()["coffee_box"], 1000)
+    start["center"] = start["center"] - np.array([0.0, 0.0, 0.2])  # clear of the box
+    sim = BagRimSim(**start)
+    camera = SimDepthCamera(sim, rng=1000)
+    held_at = GraspMonitor(held_offsets=sim.held_offsets()).held_points
+    u = np.zeros(12)
+    u[6], u[8] = 0.08 / steps, -0.04 / steps  # the right arm out and down
+    trackers = {name: SPRTracker(32, perimeter=0.68) for name in ("anchored", "cloud only")}
+    times: dict[str, list[float]] = {name: [] for name in trackers}
+    worst = dict.fromkeys(trackers, 0.0)
+    lost = dict.fromkeys(trackers, 0)
+    for k in range(steps + 1):
+        held = held_at(sim.poses())
+        centre = held[1].mean(axis=0)
+        cloud = rim_cloud(camera.capture())
+        cloud = cloud[np.linalg.norm(cloud - centre, axis=1) > 0.08]  # the right grasp hidden
+        truth = sim.rim()
+        near = truth[np.linalg.norm(truth - centre, axis=1) < 0.08]
+        for name, tracker in trackers.items():
+            anchors = held.reshape(-1, 3) if name == "anchored" else None
+            t0 = time.perf_counter()
+            res = tracker.update(cloud, anchors=anchors)
+            dt = time.perf_counter() - t0
+            lost[name] += int(res.lost)
+            if k:  # frame 0 builds the ring
+                times[name].append(dt)
+                ring = resample_ring(res.nodes, 600)
+                worst[name] = max(worst[name], float(nearest_both(near, ring)[0].max()))
+        if k < steps:
+            sim.step(u)
+    base = float(np.median(times["cloud only"]))
+    return [
+        [name, f"{1e3 * worst[name]:.1f}", f"{1e3 * np.median(times[name]):.2f}",
+         f"{float(np.median(times[name])) / base:.2f}", str(lost[name])]
+        for name in trackers
+    ]  # fmt: skip
+
+
 def run(quick: bool = False) -> str:
     """Run the SPR benchmark and return the printed report.
 
@@ -316,4 +366,10 @@ def run(quick: bool = False) -> str:
         f"{10 if quick else 100} iterations); "
         "'hidden max' is the largest distance of a truly hidden node to the true rim"
     )
+    out += ["", "## spr: anchored at the grippers (a simulated bag, the right grasp hidden)", ""]
+    out.append(format_table(["tracker", "worst rim error at the hidden grasp mm",
+                             "update median ms", "time ratio", "lost frames"],
+                            _anchored(quick)))  # fmt: skip
+    out.append("the same clouds tracked in turn in one process; the error: the largest "
+               "distance of the true rim within 8 cm of the hidden grasp to the tracked ring")
     return "\n".join(out)
