@@ -918,13 +918,14 @@ def _register(
         # ---- M-step: (d(P1) G + μσ²(λI + τΦG)) W = PX − d(P1)Y0 − μσ²τ Φ Y0 ----
         # both regularisers carry μσ² and the same annealing factor: one scalar
         reg_scale = cfg.anneal ** (it - 1) * (n_p / m) * sigma2
-        np.multiply(data_op, p1[:, None], out=ab)
+        # an anchor is a point known to belong to its node (posterior 1): its mass joins
+        # P1 and its position PX in the data term (not in σ², which is the cloud's)
+        mass_m = p1 if held is None else p1 + held[0]
+        np.multiply(data_op, mass_m[:, None], out=ab)
         ab += reg_scale * reg_op
         ab[:, m:] += px
         if held is not None:
-            # an anchor is a point known to belong to its node (posterior 1)
-            ab[:, :m] += data_op[:, :m] * held[0][:, None]
-            ab[:, m:] += data_op[:, m:] * held[0][:, None] + held[1]
+            ab[:, m:] += held[1]
         y_new = np.dot(g, _solve(ab[:, :m], ab[:, m:]))
         y_new += y0s
         if n_hidden:

@@ -87,13 +87,12 @@ def _area2(xy: FloatArray) -> float:
 
 def _centred_ccw(xy: FloatArray) -> FloatArray:
     """The polygon counter-clockwise, moved so that its area centroid is the origin."""
-    if _area2(xy) < 0.0:
-        xy = xy[::-1]
     x, y = xy[:, 0], xy[:, 1]
-    cross = x * np.roll(y, -1) - np.roll(x, -1) * y  # sums to twice the area
+    cross = x * np.roll(y, -1) - np.roll(x, -1) * y  # sums to twice the signed area
     c = np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()])
+    # the centroid does not depend on the orientation (both sums change sign)
     out: FloatArray = xy - c / (3.0 * float(cross.sum()))
-    return out
+    return out if cross.sum() > 0.0 else out[::-1]
 
 
 @dataclass(frozen=True, repr=False)
