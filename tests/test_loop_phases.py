@@ -341,3 +341,56 @@ def test_at_goal_lifts_when_only_an_unseen_arc_could_hang_below_gamma_half() -> 
     assert state.verdict.clearance < state.clearance_goal
     assert state.lift == pytest.approx(state.config.goal.lift_step)
     assert step.next is Phase.AT_GOAL and state.outcome is None
+
+
+def _at_goal_sagging(margin_over: float) -> tuple[LoopState, PhaseStep]:
+    """One AtGoal step at ``x*`` with γ raised so its lowest point sags below γ/2 + the
+    clearance margin, and the judge's enclosure margin ``margin_over`` beyond how far
+    ``x*`` encloses the outline (a negative value: x* meets the margin)."""
+    from dataclasses import replace
+
+    from soibag.geometry import signed_clearance
+
+    s = signed_clearance(OBJ.bottom_vertices()[:, :2], XS[:, :2])
+    assert s > 0.0  # x* encircles the outline
+    base = LoopConfig()
+    cfg = replace(base, judge=replace(base.judge, enclose_margin=s + margin_over))
+    z_bottom = float(OBJ.bottom_vertices()[:, 2].min())
+    gamma = 2.0 * (float(XS[:, 2].min()) - z_bottom) + 0.01  # the lowest point 5 mm short
+    state = LoopState.start(cfg, OBJ.bottom_vertices(), gamma, 10, SOI, perimeter=0.68,
+                            surface=OBJ.signed_distance)  # fmt: skip
+    state.new_plan(hand_plan())
+    state.observe(XS, no_replan)
+    state.index = state.path.shape[0] - 1  # type: ignore[union-attr]
+    goal = AtGoal()
+    goal.enter(state)
+    return state, goal.update(state, XS)
+
+
+def test_at_goal_lifts_a_rim_around_the_outline_by_less_than_the_margin() -> None:
+    # every vertex inside the rim, by 2 mm less than the verdict's margin, and the rim
+    # sags below γ/2: the lift is tried (the margin is asked of the verdict, not of the
+    # lift) and the run goes on under the raised goal
+    state, step = _at_goal_sagging(0.002)
+    assert state.verdict is not None and not state.verdict.enclosed
+    assert state.verdict.enclose_clearance > 0.0
+    assert state.lift == pytest.approx(state.config.goal.lift_step)
+    assert step.next is Phase.AT_GOAL and state.outcome is None
+
+
+def test_at_goal_does_not_lift_a_rim_with_a_vertex_outside() -> None:
+    # the same rim seen shifted sideways until a vertex is outside: no lift (raising a rim
+    # that does not go around the outline would catch it)
+    from soibag.geometry import signed_clearance
+
+    outline = OBJ.bottom_vertices()[:, :2]
+    state, _ = _at_goal_sagging(-0.001)
+    # the rim's narrowest way round the box is across it (y): shifted that way past it
+    moved = XS + np.array([0.0, signed_clearance(outline, XS[:, :2]) + 0.005, 0.0])
+    assert signed_clearance(outline, moved[:, :2]) < 0.0
+    state.lift = 0.0
+    state.observe(moved, no_replan)
+    goal = AtGoal()
+    goal.enter(state)
+    step = goal.update(state, moved)
+    assert state.lift == 0.0 and step.next is not Phase.DONE

@@ -168,8 +168,8 @@ class GoalConfig:
         The run ends bagged once the rim's lowest point is this much above the ``γ/2``
         of the success test (the estimate carries a few mm of noise), m.
     lift_step : float, optional
-        A rim at the goal that fails the test only by sagging below ``γ/2`` gets its goal
-        raised by this, m ...
+        A rim at the goal around the outline (every vertex inside, by any clearance)
+        that sags below ``γ/2`` gets its goal raised by this, m ...
     max_extra_lift : float, optional
         ... up to this in all (per plan), m.
     max_recentres : int, optional

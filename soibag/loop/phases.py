@@ -285,13 +285,14 @@ class AtGoal:
         return PhaseStep(self.phase, targets)
 
     def _lift(self, state: LoopState, stalled: bool) -> bool:
-        # only the sag below γ/2 fails the test (on the best estimate: a lift is safe to
-        # try while an unseen arc keeps the verdict from being sure): raise the goal a step
+        # the rim around the outline (by any clearance: the verdict's margin is for what
+        # the estimate may be off by) sags below γ/2, on the best estimate (a lift is safe
+        # to try while an unseen arc keeps the verdict from being sure): raise the goal
         g, v, sure = state.config.goal, state.estimate_verdict, state.verdict
         low = min(v.clearance, sure.clearance) if v is not None and sure is not None else 0.0
         if (
             v is not None
-            and v.enclosed
+            and v.enclose_clearance > 0.0
             and v.penetration <= state.config.judge.penetration_tol
             and low < state.clearance_goal
             and (stalled or state.goal_error < g.tol)
