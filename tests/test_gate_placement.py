@@ -286,31 +286,45 @@ def test_a_lens_stalled_under_the_gate_is_placed_for_clearance() -> None:
     assert place.update(state, there) == PhaseStep(Phase.FOLLOW_PATH, None)
 
 
-def test_no_placement_when_no_shift_of_the_shape_encircles() -> None:
-    # a lens too narrow for the outline must widen: the target stays the lowered x†
+def test_a_lens_no_shift_encircles_widens_from_where_it_comes_nearest() -> None:
+    # a lens too narrow for the outline, held 2 cm to the side: it must widen, and the
+    # target is the lowered x† centred where the lens's own shape comes nearest to
+    # encircling the outline (a brute-force grid of shifts), not at x†'s own place
     cfg = LoopConfig()
     plan = _gate_plan(ZB)
     state = state_on(plan, config=cfg)
-    x = ellipse(0.11, 0.04, z=ZB - 0.06)
-    _, _, best = encircle_placement(
-        x[:, :2], V[:, :2], max_shift=cfg.gate.placement_shift, max_angle=0.0
-    )
-    assert best <= 0.0  # no shift of this shape has the outline inside
+    x = ellipse(0.11, 0.04, z=ZB - 0.06) + np.array([0.0, 0.02, 0.0])
+    v = V[:, :2]
+    step_m = 0.0005
+    shifts = np.array(list(itertools.product(np.arange(-0.05, 0.05 + 1e-12, step_m),
+                                             repeat=2)))  # fmt: skip
+    clear = _clearances(v, x[:, :2], shifts)
+    assert float(clear.max()) < 0.0  # no shift of this shape has the outline inside
+    nearest = x[:, :2].mean(axis=0) + shifts[int(np.argmax(clear))]
     phase: HoldGate | Place = HoldGate()
     phase.enter(state)
     first = held(state, x, phase)
     assert first.targets is not None
     for _ in range(cfg.gate.stall_steps + 3):
         step = held(state, x, phase)
-        if step.targets is None:  # the hold hands over to the placement ...
+        if step.targets is None:  # the hold hands over to the placement
             assert step.next is Phase.PLACE
             phase = Place()
             phase.enter(state)
             step = phase.update(state, x)
         assert step.targets is not None
-        np.testing.assert_allclose(step.targets, first.targets)  # ... which keeps x†
     assert isinstance(phase, Place)
-    np.testing.assert_array_equal(state.offset, np.zeros(3))
+    placed = step.targets[0]
+    # x†'s shape, moved horizontally ...
+    move = placed - first.targets[0]
+    np.testing.assert_allclose(move, np.broadcast_to(move[0], move.shape), atol=1e-12)
+    assert move[0, 2] == pytest.approx(0.0, abs=1e-12)
+    # ... its centre where the lens comes nearest (to the grid's step and the search's
+    # tolerance), 2 cm from x†'s own
+    assert np.linalg.norm(placed[:, :2].mean(axis=0) - nearest) <= 2e-3
+    assert np.linalg.norm(move[0, :2]) > 0.01
+    # the rest of G rises from there
+    np.testing.assert_allclose(state.offset, np.r_[move[0, :2], 0.0], atol=1e-12)
 
 
 def test_the_held_target_is_x_dagger_lowered_under_the_ceiling() -> None:

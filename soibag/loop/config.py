@@ -105,8 +105,8 @@ class GateConfig:
     below the object (its highest point ``clearance`` under the bottom) and asked for
     ``x†`` there.  Once open, the gate shuts again only when a vertex is outside the rim
     (hysteresis).  A held rim that stops improving is placed (its target moved to where
-    its own shape would clear the outline most); a placed rim that stops improving ends
-    the run.
+    its own shape would clear the outline most, or, when no shift of it encircles the
+    outline, come nearest to); a placed rim that stops improving ends the run.
 
     Parameters
     ----------

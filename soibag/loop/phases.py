@@ -230,16 +230,15 @@ class Place:
         low = state.low_goal
         assert low is not None  # held_by_gate
         xd_c = low[:, :2].mean(axis=0) - state.offset[:2]
-        # the centre comes from the shape the rim holds; the shape asked for stays x†'s,
-        # so the rim keeps widening toward it on the way
-        shift, _, clearance = encircle_placement(
+        # the centre comes from the shape the rim holds — where it clears the outline
+        # most, or, when no shift of it encircles the outline, comes nearest to — and the
+        # shape asked for stays x†'s, so the rim widens toward it from there
+        shift, _, _ = encircle_placement(
             x[:, :2], state.bottom[:, :2], max_shift=g.placement_shift, max_angle=0.0,
             initial_step=g.placement_step,
         )  # fmt: skip
-        goal = low
-        if clearance > 0.0:  # else no shift of this shape encircles the outline: widen
-            goal = low.copy()
-            goal[:, :2] += x[:, :2].mean(axis=0) + shift - low[:, :2].mean(axis=0)
+        goal = low.copy()
+        goal[:, :2] += x[:, :2].mean(axis=0) + shift - low[:, :2].mean(axis=0)
         # the rest of G rises from where the rim was placed, not from x†
         state.offset = np.r_[goal[:, :2].mean(axis=0) - xd_c, 0.0]
         if g.plan_view:
