@@ -394,3 +394,73 @@ def test_at_goal_does_not_lift_a_rim_with_a_vertex_outside() -> None:
     goal.enter(state)
     step = goal.update(state, moved)
     assert state.lift == 0.0 and step.next is not Phase.DONE
+
+
+def _counting_judge(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Count the calls of the success test made through LoopState."""
+    import soibag.loop.state as state_module
+
+    calls: list[int] = []
+    real = state_module.judge_bagging
+
+    def counted(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(state_module, "judge_bagging", counted)
+    return calls
+
+
+def test_a_judgement_asked_for_later_is_the_one_judge_makes_now(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    state = LoopState.start(LoopConfig(), OBJ.bottom_vertices(), TASK.gamma, 10, SOI,
+                            perimeter=0.68, surface=OBJ.signed_distance)  # fmt: skip
+    seen = np.ones(32, dtype=bool)
+    seen[[31, 0, 1, 15, 16, 17]] = False
+    state.observed = seen
+    state.max_penetration = 0.0
+    now = state.judge(XS)
+    eager = (state.verdict, state.estimate_verdict)
+    assert not eager[0].success and eager[1] is not None and eager[1].success  # type: ignore[union-attr]
+    calls = _counting_judge(monkeypatch)
+    state.judge_later(XS)
+    # the inputs are taken when asked: what changes after does not enter the judgement
+    state.max_penetration = 0.05
+    state.observed = None
+    assert not calls
+    assert state.verdict == now and state.estimate_verdict == eager[1]
+    assert len(calls) == 2  # both tests, once
+    assert state.verdict == now and len(calls) == 2  # kept
+    # a new request replaces it, with the inputs of then
+    state.judge_later(XS)
+    assert state.verdict is not None and "entered the object" in state.verdict.reason
+
+
+def test_at_goal_does_not_judge_a_rim_still_rising_to_the_height(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # at x* lowered 4 cm, not stalled, farther than goal.tol from the goal: nothing at
+    # this step depends on the success test, which is not computed; once stalled it is
+    state = LoopState.start(LoopConfig(), OBJ.bottom_vertices(), TASK.gamma, 10, SOI,
+                            perimeter=0.68, surface=OBJ.signed_distance)  # fmt: skip
+    state.new_plan(hand_plan())
+    low = XS - np.array([0.0, 0.0, 0.04])
+    state.observe(low, no_replan)
+    state.index = state.path.shape[0] - 1  # type: ignore[union-attr]
+    assert state.goal_error > state.config.goal.tol
+    calls = _counting_judge(monkeypatch)
+    goal = AtGoal()
+    goal.enter(state)
+    step = goal.update(state, low)
+    assert step.next is Phase.AT_GOAL and not calls
+    # read, it is the one judge() makes
+    v = state.verdict
+    assert v is not None and len(calls) == 1 and not v.success
+    assert v.clearance < state.clearance_goal
+    calls.clear()
+    for _ in range(state.config.goal.stall_steps + 1):
+        step = goal.update(state, low)
+        if calls:
+            break
+    assert calls  # stalled: the lift's decision needs the test

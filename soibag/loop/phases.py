@@ -265,7 +265,7 @@ class AtGoal:
         if state.held_by_gate:
             return PhaseStep(_gate_phase(state), None)
         g = state.config.goal
-        state.judge(x)
+        state.judge_later(x)  # computed only if a decision below needs it
         stalled = self.stall.update(state.goal_error)
         # a goal just raised or re-centred is pursued: the run does not end on this step
         moved = self._lift(state, stalled) or self._centre(state, x, stalled)
@@ -287,15 +287,18 @@ class AtGoal:
         # the rim around the outline (by any clearance: the verdict's margin is for what
         # the estimate may be off by) sags below γ/2, on the best estimate (a lift is safe
         # to try while an unseen arc keeps the verdict from being sure): raise the goal
-        g, v, sure = state.config.goal, state.estimate_verdict, state.verdict
+        g = state.config.goal
+        if not (stalled or state.goal_error < g.tol):
+            return False  # (tested first: the verdicts are computed only when read)
+        if state.lift + g.lift_step > g.max_extra_lift + 1e-12:
+            return False
+        v, sure = state.estimate_verdict, state.verdict
         low = min(v.clearance, sure.clearance) if v is not None and sure is not None else 0.0
         if (
             v is not None
             and v.enclose_clearance > 0.0
             and v.penetration <= state.config.judge.penetration_tol
             and low < state.clearance_goal
-            and (stalled or state.goal_error < g.tol)
-            and state.lift + g.lift_step <= g.max_extra_lift + 1e-12
         ):
             state.lift += g.lift_step
             logger.info("rim sags below gamma/2 at the goal: raising it to +%.3f m", state.lift)
@@ -305,14 +308,11 @@ class AtGoal:
     def _centre(self, state: LoopState, x: FloatArray, stalled: bool) -> bool:
         # every vertex inside but one by less than the margin: re-centre the goal on the
         # rim's own shape, moved to where it clears the outline most
-        g, v = state.config.goal, state.estimate_verdict
-        if (
-            v is None
-            or v.enclosed
-            or v.penetration > state.config.judge.penetration_tol
-            or state.n_centred >= g.max_recentres
-            or not (stalled or state.goal_error < g.tol)
-        ):
+        g = state.config.goal
+        if state.n_centred >= g.max_recentres or not (stalled or state.goal_error < g.tol):
+            return False  # (tested first: the verdicts are computed only when read)
+        v = state.estimate_verdict
+        if v is None or v.enclosed or v.penetration > state.config.judge.penetration_tol:
             return False
         outline = state.bottom[:, :2]
         now = signed_clearance(outline, x[:, :2], check=False)

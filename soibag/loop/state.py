@@ -14,7 +14,7 @@ from soibag.ellipse_fit import BaggingSOI
 from soibag.errors import ControlFault
 from soibag.geometry import points_in_polygon, polygon_distance
 from soibag.loop.config import LoopConfig
-from soibag.loop.judge import BaggingVerdict, Outcome, judge_bagging
+from soibag.loop.judge import BaggingVerdict, JudgeConfig, Outcome, judge_bagging
 from soibag.loop.targets import gate_ceiling, mean_distance, realigned, vertical_rise
 from soibag.planning import SOIPlan
 
@@ -23,6 +23,18 @@ __all__ = ["LoopState"]
 FloatArray = NDArray[np.float64]
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Judgement:
+    """The inputs of one success test asked for by :meth:`LoopState.judge_later`."""
+
+    x: FloatArray
+    seen: NDArray[np.bool_] | None
+    penetration: float
+    stretch: float
+    judge: JudgeConfig
+    perimeter: float | None
 
 
 @dataclass
@@ -73,12 +85,13 @@ class LoopState:
     goal_error : float
         Mean keypoint distance to the goal, m.
     verdict : BaggingVerdict or None
-        The success test's last judgement at the goal.
+        The success test's last judgement at the goal (a property: a judgement asked
+        for with :meth:`judge_later` is computed when first read).
     estimate_verdict : BaggingVerdict or None
         The same test on the tracked rim taken whole (its unseen keypoints where the
         tracker put them): the best estimate, which decides the goal's lift and
         re-centring — motions that are safe to try — while only :attr:`verdict` can end
-        the run bagged.
+        the run bagged (a property, as :attr:`verdict`).
     max_penetration : float
         Deepest a rim was inside the object so far, m.
     max_stretch : float
@@ -119,8 +132,8 @@ class LoopState:
     centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
     error: float = math.inf  # to the current target, m
     goal_error: float = math.inf  # to the goal, m
-    verdict: BaggingVerdict | None = None
-    estimate_verdict: BaggingVerdict | None = None
+    _verdicts: tuple[BaggingVerdict, BaggingVerdict] | None = field(default=None, repr=False)
+    _pending: _Judgement | None = field(default=None, repr=False)
     max_penetration: float = 0.0
     max_stretch: float = -math.inf
     n_skips: int = 0
@@ -170,24 +183,61 @@ class LoopState:
     def judge(self, x: FloatArray) -> BaggingVerdict:
         """The success test on ``x`` with the run's worst penetration and stretch, its
         unseen keypoints (:attr:`observed`) judged by where their arcs could be."""
-        j = self.config.judge
+        self.judge_later(x)
+        verdict = self.verdict
+        assert verdict is not None  # just asked for
+        return verdict
+
+    def judge_later(self, x: FloatArray) -> None:
+        """Ask for :meth:`judge` on ``x``, computed when :attr:`verdict`,
+        :attr:`estimate_verdict` or :meth:`bagged_with_margin` first needs it.
+
+        The test's inputs (the rim, the seen keypoints, the worst penetration and
+        stretch, the margins) are taken now, so the judgement is the one :meth:`judge`
+        would make now, whenever it is computed; a later call replaces it.  At the goal
+        most steps need none: the rim is still rising to the height the test asks for
+        (:meth:`bagged_with_margin` knows that from the seen keypoints' lowest point).
+        """
         seen = self.observed
         if seen is not None and (self.perimeter is None or seen.shape != (x.shape[0],)):
             seen = None
-        self.verdict = judge_bagging(
-            x, self.bottom, gamma=self.gamma, penetration=self.max_penetration,
-            stretch=self.max_stretch, penetration_tol=j.penetration_tol,
-            max_stretch=j.max_stretch, enclose_margin=j.enclose_margin, observed=seen,
-            perimeter=self.perimeter, length_tol=j.length_tol, surface=self.surface,
+        self._pending = _Judgement(
+            x.copy(), None if seen is None else seen.copy(), self.max_penetration,
+            self.max_stretch, self.config.judge, self.perimeter,
         )  # fmt: skip
-        self.estimate_verdict = self.verdict
-        if seen is not None and not bool(np.all(seen)):
-            self.estimate_verdict = judge_bagging(
-                x, self.bottom, gamma=self.gamma, penetration=self.max_penetration,
-                stretch=self.max_stretch, penetration_tol=j.penetration_tol,
-                max_stretch=j.max_stretch, enclose_margin=j.enclose_margin,
+        self._verdicts = None
+
+    def _judged(self) -> tuple[BaggingVerdict, BaggingVerdict] | None:
+        p = self._pending
+        if p is not None:
+            j = p.judge
+            sure = judge_bagging(
+                p.x, self.bottom, gamma=self.gamma, penetration=p.penetration,
+                stretch=p.stretch, penetration_tol=j.penetration_tol,
+                max_stretch=j.max_stretch, enclose_margin=j.enclose_margin, observed=p.seen,
+                perimeter=p.perimeter, length_tol=j.length_tol, surface=self.surface,
             )  # fmt: skip
-        return self.verdict
+            best = sure
+            if p.seen is not None and not bool(np.all(p.seen)):
+                best = judge_bagging(
+                    p.x, self.bottom, gamma=self.gamma, penetration=p.penetration,
+                    stretch=p.stretch, penetration_tol=j.penetration_tol,
+                    max_stretch=j.max_stretch, enclose_margin=j.enclose_margin,
+                )  # fmt: skip
+            self._verdicts, self._pending = (sure, best), None
+        return self._verdicts
+
+    @property
+    def verdict(self) -> BaggingVerdict | None:
+        """The success test's last judgement at the goal (None: none asked for yet)."""
+        both = self._judged()
+        return None if both is None else both[0]
+
+    @property
+    def estimate_verdict(self) -> BaggingVerdict | None:
+        """The same test on the tracked rim taken whole (None: none asked for yet)."""
+        both = self._judged()
+        return None if both is None else both[1]
 
     @property
     def clearance_goal(self) -> float:
@@ -196,6 +246,14 @@ class LoopState:
 
     def bagged_with_margin(self) -> bool:
         """The last verdict holds and its lowest point is ``clearance_goal`` up."""
+        p = self._pending
+        if p is not None:
+            # the verdict's lowest point is at most the lowest seen keypoint (an unseen
+            # arc can only hang lower): below the goal there, it is not bagged, and the
+            # test need not be computed
+            z = p.x[:, 2] if p.seen is None or not p.seen.any() else p.x[p.seen, 2]
+            if float(z.min()) - float(self.bottom[:, 2].min()) < self.clearance_goal:
+                return False
         v = self.verdict
         return v is not None and v.success and v.clearance >= self.clearance_goal
 
