@@ -756,7 +756,9 @@ def _robustness(args: argparse.Namespace) -> int:
     return _bench_report(result, out)
 
 def _reach(args: argparse.Namespace) -> int:
-    from soibag.benchmarks.reach import run_reach
+    import json
+
+    from soibag.benchmarks.reach import run_reach, split_by_reach
     from soibag.benchmarks.robustness import KINDS, generate_object_specs
 
     name = "soibag bench reach"
@@ -769,10 +771,26 @@ def _reach(args: argparse.Namespace) -> int:
     kinds = _choose(name, "--kinds", args.kinds, KINDS, "kind")
     objects = generate_object_specs(args.objects, rng=args.seed, kinds=kinds,
                                     max_scale=args.max_scale)  # fmt: skip
+    robustness = None
+    if args.robustness is not None:
+        try:
+            robustness = json.loads(Path(args.robustness).read_text())
+        except (OSError, ValueError) as exc:
+            raise _Refused(f"{name}: --robustness: cannot read {args.robustness}: {exc}") from exc
+        if not isinstance(robustness, dict) or robustness.get("seed") != args.seed:
+            seed = robustness.get("seed") if isinstance(robustness, dict) else None
+            raise _Refused(f"{name}: --robustness {args.robustness}: the robustness run's seed "
+                           f"{seed} is not --seed {args.seed}")  # fmt: skip
     with _executor(args) as executor:
         result = run_reach(objects, args.starts, n_shapes=args.shapes, seed=args.seed,
                            executor=executor)  # fmt: skip
-    return _bench_report(result, out)
+    code = _bench_report(result, out)
+    if robustness is not None:
+        try:
+            print("\n" + split_by_reach(result, robustness), end="")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise _Refused(f"{name}: --robustness {args.robustness}: {exc}") from exc
+    return code
 
 
 def _obstacles(args: argparse.Namespace) -> int:
@@ -898,6 +916,13 @@ def _add_robustness_parser(bench_sub: Any, verbose: argparse.ArgumentParser) -> 
     _add_executor_args(reach)
     reach.add_argument("--seed", type=int, default=0, help="the robustness run's seed")
     reach.add_argument("--out", default=None, help="write every bag's reach as JSON")
+    reach.add_argument(
+        "--robustness",
+        default=None,
+        metavar="JSON",
+        help="a soibag bench robustness --out file of the same objects and seed: its runs "
+        "counted apart within and beyond their bag's reach",
+    )
     reach.set_defaults(func=_reach)
 
 

@@ -15,6 +15,7 @@ from soibag.benchmarks.reach import (
     enclosure_margin,
     held_rims,
     run_reach,
+    split_by_reach,
 )
 from soibag.benchmarks.robustness import generate_object_specs, robustness_starts
 from soibag.geometry import signed_clearance, signed_distances
@@ -176,3 +177,73 @@ def test_cli_bench_reach(tmp_path) -> None:  # type: ignore[no-untyped-def]
     assert "reach margin mm" in done.stdout and len(json.loads(out.read_text())["trials"]) == 1
     bad = subprocess.run([*cmd[:-2], "--shapes", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--shapes" in bad.stderr
+    # a robustness run of the same objects and seed, counted by reach
+    name = generate_object_specs(1, rng=0)[0].name
+    rob = tmp_path / "robustness.json"
+    rob.write_text(json.dumps({"seed": 0, "runs": [
+        {"obj": {"name": name}, "start": 0, "fault": "none", "success": True, "verdict": True}
+    ]}))  # fmt: skip
+    done = subprocess.run([*cmd, "--robustness", str(rob)], capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "by their bag's reach" in done.stdout and "| none " in done.stdout
+    rob.write_text(json.dumps({"seed": 5, "runs": []}))
+    other = subprocess.run([*cmd, "--robustness", str(rob)], capture_output=True, text=True,
+                           timeout=300)  # fmt: skip
+    assert other.returncode == 2 and "seed 5" in other.stderr
+    missing = subprocess.run([*cmd, "--robustness", str(tmp_path / "none.json")],
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert missing.returncode == 2 and "cannot read" in missing.stderr
+
+
+def _robustness(specs: object, reach: object, faults: dict[str, list[tuple[bool, bool]]],
+                seed: int = 3) -> dict[str, object]:  # fmt: skip
+    """A robustness --out record: per fault, (success, verdict) of each trial in order."""
+    runs = []
+    for fault, outcomes in faults.items():
+        for trial, (ok, said) in zip(reach.trials, outcomes, strict=True):  # type: ignore[attr-defined]
+            runs.append({"obj": {"name": trial.obj.name}, "start": trial.start,
+                         "fault": fault, "success": ok, "verdict": said})  # fmt: skip
+    return {"seed": seed, "runs": runs}
+
+
+def test_split_by_reach_counts_runs_within_and_beyond_their_bags_reach() -> None:
+    specs = generate_object_specs(1, rng=3)
+    rep = run_reach(specs, 2, n_shapes=2, seed=3)
+    margins = [t.margin.margin for t in rep.trials]
+    # a threshold between the two bags' margins puts one trial on each side
+    lo, hi = sorted(margins)
+    assert lo < hi
+    cut = 0.5 * (lo + hi)
+    within = [m >= cut for m in margins]
+    rob = _robustness(specs, rep, {"none": [(True, True), (False, False)],
+                                   "camera": [(False, True), (True, True)]})  # fmt: skip
+    md = split_by_reach(rep, rob, margin=cut)
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.split("|")[2:-1]]
+            for ln in md.splitlines() if ln.startswith("| ") and "fault" not in ln}  # fmt: skip
+    # none: trial 0 bagged, trial 1 not; camera: trial 0 a false success, trial 1 bagged
+    first_in = within[0]
+    assert rows["none"][0] == ("1/1" if first_in else "0/1")
+    assert rows["none"][2] == ("0/1" if first_in else "1/1")
+    assert rows["camera"][0] == ("0/1" if first_in else "1/1")
+    assert rows["camera"][4] == "1" and rows["none"][4] == "0"
+    beyond = rep.trials[0 if not first_in else 1]
+    assert f"{beyond.obj.name} start {beyond.start}" in md.splitlines()[-1]
+    # every run counted once, in one of the two
+    assert "[" in rows["none"][1] and "[" in rows["none"][3]
+
+
+def test_split_by_reach_bad_input() -> None:
+    specs = generate_object_specs(1, rng=3)
+    rep = run_reach(specs, 1, n_shapes=2, seed=3)
+    rob = _robustness(specs, rep, {"none": [(True, True)]})
+    with pytest.raises(ValueError, match="seed 4 is not the reach run's 3"):
+        split_by_reach(rep, {**rob, "seed": 4})
+    stray = {"seed": 3, "runs": [{"obj": {"name": "99-box"}, "start": 0, "fault": "none",
+                                  "success": True, "verdict": True}]}  # fmt: skip
+    with pytest.raises(ValueError, match="no reach trial for 99-box start 0"):
+        split_by_reach(rep, stray)
+    with pytest.raises(KeyError):
+        split_by_reach(rep, {"seed": 3, "runs": [{"start": 0}]})
+    with pytest.raises(ValueError, match="margin"):
+        split_by_reach(rep, rob, margin=float("nan"))

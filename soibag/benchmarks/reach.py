@@ -30,8 +30,9 @@ import concurrent.futures
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -41,7 +42,9 @@ from soibag._validate import as_rng, check_int, check_positive
 from soibag.benchmarks.executors import error_text, run_jobs
 from soibag.benchmarks.report import format_table
 from soibag.benchmarks.robustness import ObjectSpec, robustness_starts
+from soibag.benchmarks.table2 import wilson_interval
 from soibag.geometry import signed_distances
+from soibag.loop.judge import JudgeConfig
 from soibag.scenarios import bagging_start
 from soibag.sim import BagRimSim
 
@@ -49,6 +52,7 @@ __all__ = [
     "HELD_ROTATION",
     "HELD_SEPARATION",
     "HELD_TILT",
+    "WITHIN_REACH",
     "HeldRims",
     "Reach",
     "ReachMargin",
@@ -57,6 +61,7 @@ __all__ = [
     "held_rims",
     "reach_trial",
     "run_reach",
+    "split_by_reach",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -67,6 +72,10 @@ HELD_SEPARATION = (0.5, 1.2)
 HELD_TILT = 0.05
 #: Largest component of each gripper's rotation vector from its start, rad.
 HELD_ROTATION = 0.8
+#: A trial whose bag, held at two grasps, was found to enclose its object by less than
+#: this is beyond the bag's reach (:func:`split_by_reach`): the success test's margin
+#: (``JudgeConfig.enclose_margin``), m.
+WITHIN_REACH = JudgeConfig().enclose_margin
 # The translation search of enclosure_margin: steps of the three 5 × 5 grids, m.
 _SEARCH_STEPS = (0.006, 0.002, 0.0007)
 # Placement angles of the screening pass (every rim), and the outline rotations checked
@@ -549,3 +558,91 @@ def run_reach(
     results = dict(run_jobs(reach_trial, jobs, executor, failed))
     trials = tuple(results[i] for i in range(len(jobs)))
     return Reach(trials, n, s, time.perf_counter() - t0)
+
+
+def split_by_reach(
+    reach: Reach, robustness: Mapping[str, Any], *, margin: float = WITHIN_REACH
+) -> str:
+    """The robustness runs counted apart for the trials within and beyond their bag's reach.
+
+    A trial is within reach when its bag held at two grasps was found to enclose the
+    object by at least ``margin`` (:attr:`ReachMargin.margin`); beyond it, no controller
+    that first opens the rim around the outline below the object can be expected to bag
+    it (a found margin is a lower bound, so "beyond" means none was found).  Each run of
+    ``robustness`` is matched to the reach trial of the same object and start.
+
+    Parameters
+    ----------
+    reach : Reach
+        :func:`run_reach` of the robustness run's objects and seed.
+    robustness : mapping
+        What ``soibag bench robustness --out`` wrote, parsed (``json.load``): its
+        ``"seed"`` and ``"runs"`` (each with ``"obj"`` (its ``"name"``), ``"start"``,
+        ``"fault"``, ``"success"`` by the ground truth and ``"verdict"``, the loop's).
+    margin : float, optional
+        The reach margin a trial needs to count as within reach, m.
+
+    Returns
+    -------
+    str
+        A Markdown table, fault by fault: the runs within reach and those beyond, each
+        bagged of all with its Wilson 95 % interval, the false successes; then the trials
+        beyond reach with their margins.
+
+    Raises
+    ------
+    ValueError
+        A robustness run of another seed, a run no reach trial matches, or a margin that
+        is not finite.
+    KeyError
+        A run without one of the fields above.
+    """
+    if not math.isfinite(margin):
+        raise ValueError(f"margin must be finite (m), got {margin}")
+    seed = robustness.get("seed")
+    if seed != reach.seed:
+        raise ValueError(
+            f"the robustness run's seed {seed} is not the reach run's {reach.seed}: their "
+            "objects and bags differ"
+        )
+    by_trial = {(t.obj.name, t.start): t for t in reach.trials}
+    counts: dict[str, list[int]] = {}  # fault: [within, bagged within, beyond, bagged, false]
+    for run in robustness["runs"]:
+        key = (str(run["obj"]["name"]), int(run["start"]))
+        trial = by_trial.get(key)
+        if trial is None:
+            raise ValueError(f"no reach trial for {key[0]} start {key[1]} (run reach with the "
+                             "robustness run's --objects, --starts and --kinds)")  # fmt: skip
+        c = counts.setdefault(str(run["fault"]), [0, 0, 0, 0, 0])
+        within = trial.margin.margin >= margin
+        ok = bool(run["success"])
+        c[0 if within else 2] += 1
+        c[1 if within else 3] += int(ok)
+        c[4] += int(bool(run["verdict"]) and not ok)
+
+    def rate(k: int, n: int) -> tuple[str, str]:
+        if n == 0:
+            return "0/0", ""
+        lo, hi = wilson_interval(k, n)
+        return f"{k}/{n}", f"[{lo:.2f}, {hi:.2f}]"
+
+    rows = []
+    for fault, (n_in, k_in, n_out, k_out, false) in counts.items():
+        rows.append([fault, *rate(k_in, n_in), *rate(k_out, n_out), str(false)])
+    head = (
+        f"the robustness runs by their bag's reach: within reach, the bag held at two grasps "
+        f"was found to enclose the object by at least {1e3 * margin:.1f} mm (the success "
+        "test's margin); success by the simulator's ground truth, Wilson 95 % interval; "
+        "false: the loop said bagged, the ground truth not"
+    )
+    table = format_table(
+        ["fault", "within reach", "95 % interval", "beyond reach", "95 % interval", "false"],
+        rows,
+    )
+    beyond = [t for t in reach.trials if t.margin.margin < margin]
+    tail = "beyond reach: " + (
+        ", ".join(f"{t.obj.name} start {t.start} ({1e3 * t.margin.margin:.1f} mm)" for t in beyond)
+        if beyond
+        else "none"
+    )
+    return f"{head}\n{table}\n{tail}\n"
