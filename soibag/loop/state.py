@@ -132,8 +132,10 @@ class LoopState:
     centred: tuple[FloatArray, float] | None = None  # (goal, lift then)
     error: float = math.inf  # to the current target, m
     goal_error: float = math.inf  # to the goal, m
-    _verdicts: tuple[BaggingVerdict, BaggingVerdict] | None = field(default=None, repr=False)
-    _pending: _Judgement | None = field(default=None, repr=False)
+    _verdicts: tuple[BaggingVerdict, BaggingVerdict] | None = field(
+        default=None, init=False, repr=False
+    )
+    _pending: _Judgement | None = field(default=None, init=False, repr=False)
     max_penetration: float = 0.0
     max_stretch: float = -math.inf
     n_skips: int = 0
