@@ -151,6 +151,36 @@ def test_locate_held_rim_on_the_simulator() -> None:
         locate_held_rim(cloud, centres[0], [0.0, 0.0, 1.0])
 
 
+
+def test_locate_held_rim_fits_the_quadratic_a_reference_fit_does() -> None:
+    # a rim curving in both the horizontal normal and the height, with a 2 cm gap (what
+    # the gripper hides) about a point 3 mm off the expected one: the located point is
+    # the quadratic through both sides at the gap's middle, as numpy.polyfit fits it
+    rng = np.random.default_rng(4)
+    t = np.array([0.6, 0.8, 0.0])
+    n = np.array([-0.8, 0.6, 0.0])
+    expected = np.array([0.1, -0.05, 0.3])
+    s = np.concatenate([np.linspace(-0.028, -0.01, 9), np.linspace(0.01, 0.026, 8)]) + 0.003
+    across = 0.002 + 0.4 * s**2 + rng.normal(0.0, 3e-4, s.size)
+    up = -0.001 + 1.5 * s**2 + rng.normal(0.0, 3e-4, s.size)
+    cloud = expected + s[:, None] * t + across[:, None] * n + up[:, None] * np.array([0, 0, 1.0])
+    sg = locate_held_rim(cloud, expected, t, window=0.06)
+    assert sg is not None
+    mid = 0.003  # the gap's middle along t (its two sides are symmetric about it)
+    assert sg.gap == pytest.approx(0.02, abs=1e-12)
+    ref_n = np.polyval(np.polyfit(s - mid, across, 2), 0.0)
+    ref_z = np.polyval(np.polyfit(s - mid, up, 2), 0.0)
+    d = sg.point - expected
+    assert d @ t == pytest.approx(mid, abs=1e-12)
+    assert d @ n == pytest.approx(ref_n, abs=1e-12)
+    assert d[2] == pytest.approx(ref_z, abs=1e-12)
+    # both sides at only two positions along the segment: the quadratic is not
+    # determined, and the minimum-norm least squares answers (no exception, no NaN)
+    two = np.repeat(cloud[[0, -1]], 3, axis=0)
+    flat = locate_held_rim(two, expected, t, window=0.06)
+    assert flat is not None and np.all(np.isfinite(flat.point))
+
+
 # -- calibrate_camera on the simulator -----------------------------------------------------
 @pytest.mark.parametrize(
     ("name", "seed", "t_err", "r_err"),
