@@ -198,3 +198,53 @@ def test_too_few_seen_keypoints_prove_nothing_and_bad_input() -> None:
     # every keypoint seen: the same verdict as without ``observed``
     full = judge_bagging(x, v, gamma=0.05, observed=np.ones(32, dtype=bool), perimeter=0.68)
     assert full == judge_bagging(x, v, gamma=0.05)
+
+
+def test_clearance_bound_bounds_the_verdicts_clearance() -> None:
+    # rims around the coffee box at several heights, tilted, with 0-12 keypoints unseen
+    # at random runs: the verdict's clearance (its lowest point, an unseen arc's bound
+    # included) is never above the bound, and equals it when every keypoint is seen
+    from soibag.loop.judge import clearance_bound
+
+    obj = catalogue()["coffee_box"]
+    v = obj.bottom_vertices()
+    zb = float(v[:, 2].min())
+    rng = np.random.default_rng(7)
+    t = 2.0 * np.pi * np.arange(32) / 32
+    for trial in range(40):
+        h = rng.uniform(-0.05, 0.08)
+        rim = np.stack([0.11 * np.cos(t), 0.08 * np.sin(t),
+                        zb + h + 0.02 * np.cos(t + rng.uniform(0, 6.3))], axis=1)  # fmt: skip
+        seen = np.ones(32, dtype=bool)
+        n_hidden = int(rng.integers(0, 13))
+        start = int(rng.integers(0, 32))
+        seen[(start + np.arange(n_hidden)) % 32] = False
+        verdict = judge_bagging(rim, v, gamma=0.05, observed=seen, perimeter=0.68,
+                                surface=obj.signed_distance)  # fmt: skip
+        bound = clearance_bound(rim, v, seen)
+        assert verdict.clearance <= bound + 1e-15, trial
+        assert bound == pytest.approx(float(rim[seen, 2].min()) - zb, abs=1e-15)
+        if n_hidden == 0:
+            assert verdict.clearance == pytest.approx(bound, abs=1e-15)
+    # no keypoint seen, or None: the lowest of all
+    assert clearance_bound(rim, v, np.zeros(32, dtype=bool)) == pytest.approx(
+        float(rim[:, 2].min()) - zb
+    )
+    assert clearance_bound(rim, v) == clearance_bound(rim, v, np.ones(32, dtype=bool))
+
+
+def test_clearance_bound_bad_input() -> None:
+    from soibag.loop.judge import clearance_bound
+
+    v = catalogue()["coffee_box"].bottom_vertices()
+    rim = np.zeros((32, 3))
+    with pytest.raises(ValueError, match="rim"):
+        clearance_bound(rim[:, :2], v)
+    with pytest.raises(ValueError, match="rim"):
+        clearance_bound(np.where(np.eye(32, 3) > 0, np.nan, rim), v)
+    with pytest.raises(ValueError, match="at least 3 keypoints"):
+        clearance_bound(rim[:2], v)
+    with pytest.raises(ValueError, match="bottom_vertices"):
+        clearance_bound(rim, v[:, :2])
+    with pytest.raises(ValueError, match="observed"):
+        clearance_bound(rim, v, np.ones(31, dtype=bool))

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from soibag._format import summary_repr
-from soibag._validate import check_positive
+from soibag._validate import check_array, check_positive
 from soibag.geometry import points_in_polygon, signed_clearance
 from soibag.loop.fields import config_field, validate_fields
 from soibag.objects import BaggableObject
@@ -40,6 +40,7 @@ __all__ = [
     "JudgeConfig",
     "Outcome",
     "UnseenEvidence",
+    "clearance_bound",
     "hidden_arcs",
     "judge_bagging",
     "rim_penetration",
@@ -374,6 +375,61 @@ class BaggingVerdict:
     n_hidden: int = 0
 
     __repr__ = summary_repr
+
+
+def clearance_bound(
+    rim: ArrayLike,
+    bottom_vertices: ArrayLike,
+    observed: ArrayLike | None = None,
+    *,
+    check: bool = True,
+) -> float:
+    """An upper bound of :func:`judge_bagging`'s ``clearance`` from the seen keypoints.
+
+    The verdict's lowest point is the lowest seen keypoint, or lower where an unseen arc
+    could hang (:func:`unseen_evidence`; with fewer than three seen keypoints, the lowest
+    of all), so its height above the object's bottom is at most the lowest seen
+    keypoint's.  A caller that needs the verdict only when the rim is high enough (the
+    loop at the goal) can skip computing it below this.
+
+    Parameters
+    ----------
+    rim : array_like, shape (n_x, 3)
+        Tracked keypoints, m.
+    bottom_vertices : array_like, shape (n_v, 3)
+        The object's bottom outline, m.
+    observed : array_like of bool, shape (n_x,), optional
+        Which keypoints had data, as :func:`judge_bagging` takes it (None: all).
+    check : bool, optional
+        Validate the arrays (``False``: float arrays of the right shapes).
+
+    Returns
+    -------
+    float
+        ``min z`` of the seen keypoints (of all, when none or every one is seen) minus
+        the bottom's lowest ``z``, m: ``judge_bagging(...).clearance`` is never above it.
+
+    Raises
+    ------
+    ValueError
+        (``check=True``) wrong shapes or non-finite values.
+    """
+    if check:
+        x = check_array(rim, "rim", shape=(None, 3))
+        v = check_array(bottom_vertices, "bottom_vertices", shape=(None, 3))
+        if x.shape[0] < 3 or v.shape[0] < 1:
+            raise ValueError(
+                f"rim needs at least 3 keypoints and the outline a vertex, got {x.shape[0]} "
+                f"and {v.shape[0]}"
+            )
+        seen = None if observed is None else np.asarray(observed, dtype=bool)
+        if seen is not None and seen.shape != (x.shape[0],):
+            raise ValueError(f"observed must have shape ({x.shape[0]},), got {seen.shape}")
+    else:
+        x, v = np.asarray(rim), np.asarray(bottom_vertices)
+        seen = None if observed is None else np.asarray(observed)
+    z = x[:, 2] if seen is None or not seen.any() else x[seen, 2]
+    return float(z.min()) - float(v[:, 2].min())
 
 
 def judge_bagging(

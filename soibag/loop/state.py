@@ -14,7 +14,13 @@ from soibag.ellipse_fit import BaggingSOI
 from soibag.errors import ControlFault
 from soibag.geometry import points_in_polygon, polygon_distance
 from soibag.loop.config import LoopConfig
-from soibag.loop.judge import BaggingVerdict, JudgeConfig, Outcome, judge_bagging
+from soibag.loop.judge import (
+    BaggingVerdict,
+    JudgeConfig,
+    Outcome,
+    clearance_bound,
+    judge_bagging,
+)
 from soibag.loop.targets import gate_ceiling, mean_distance, realigned, vertical_rise
 from soibag.planning import SOIPlan
 
@@ -198,7 +204,8 @@ class LoopState:
         stretch, the margins) are taken now, so the judgement is the one :meth:`judge`
         would make now, whenever it is computed; a later call replaces it.  At the goal
         most steps need none: the rim is still rising to the height the test asks for
-        (:meth:`bagged_with_margin` knows that from the seen keypoints' lowest point).
+        (:meth:`bagged_with_margin` knows that from
+        :func:`~soibag.loop.judge.clearance_bound`).
         """
         seen = self.observed
         if seen is not None and (self.perimeter is None or seen.shape != (x.shape[0],)):
@@ -249,13 +256,10 @@ class LoopState:
     def bagged_with_margin(self) -> bool:
         """The last verdict holds and its lowest point is ``clearance_goal`` up."""
         p = self._pending
-        if p is not None:
-            # the verdict's lowest point is at most the lowest seen keypoint (an unseen
-            # arc can only hang lower): below the goal there, it is not bagged, and the
-            # test need not be computed
-            z = p.x[:, 2] if p.seen is None or not p.seen.any() else p.x[p.seen, 2]
-            if float(z.min()) - float(self.bottom[:, 2].min()) < self.clearance_goal:
-                return False
+        if p is not None and (
+            clearance_bound(p.x, self.bottom, p.seen, check=False) < self.clearance_goal
+        ):
+            return False  # not high enough, whatever the test says: it need not be computed
         v = self.verdict
         return v is not None and v.success and v.clearance >= self.clearance_goal
 
