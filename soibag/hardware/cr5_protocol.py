@@ -608,10 +608,11 @@ class FrameAssembler:
     byte 48 is :data:`TEST_VALUE`.  Anything else is skipped: the assembler searches for
     the next test value and realigns on it, so garbage between frames and frames of a
     wrong length cost only themselves.  A frame cut short is recognised when the header
-    of the next frame appears inside its 1440 bytes (always, once the next frame has
-    arrived, unless it lost fewer than its last 49 bytes and the next frame is still in
-    transit).  The protocol has no checksum: bytes corrupted *inside* an aligned frame
-    cannot be detected.
+    of the next frame appears inside its 1440 bytes.  When its last 55 bytes could begin
+    such a header whose test value has not arrived yet, the frame is held until the
+    next 56 bytes have (the start of the next frame, a fraction of a period later), so a
+    frame cut short is never handed over whatever the chunking.  The protocol has no
+    checksum: bytes corrupted *inside* an aligned frame cannot be detected.
 
     Attributes
     ----------
@@ -653,6 +654,8 @@ class FrameAssembler:
                 if buf[pos : pos + 2] == _LENGTH_BYTES:
                     inner = self._next_start(buf, pos, min(n, pos + FRAME_SIZE + tv + 8))
                     if inner < 0:
+                        if self._may_start_inside(buf, pos, n):
+                            break  # a header may begin in its tail: wait for its test value
                         out.append(bytes(buf[pos : pos + FRAME_SIZE]))
                         pos += FRAME_SIZE
                         continue
@@ -675,6 +678,22 @@ class FrameAssembler:
         del buf[:pos]
         self.frames += len(out)
         return out
+
+    @staticmethod
+    def _may_start_inside(buf: bytearray, pos: int, n: int) -> bool:
+        """Whether a frame header may start in ``(pos, pos + FRAME_SIZE)`` whose test value
+        has not fully arrived (``buf[:n]``): what has arrived of it matches."""
+        tv = TEST_VALUE_OFFSET
+        end = pos + FRAME_SIZE
+        s = buf.find(_LENGTH_BYTES[:1], max(pos + 1, n - tv - 7), end)
+        while s >= 0:
+            have = n - s  # bytes of this candidate that have arrived (>= 1)
+            if buf[s : s + min(have, 2)] == _LENGTH_BYTES[: min(have, 2)] and (
+                have <= tv or buf[s + tv : n] == _TEST_BYTES[: have - tv]
+            ):
+                return True
+            s = buf.find(_LENGTH_BYTES[:1], s + 1, end)
+        return False
 
     @staticmethod
     def _next_start(buf: bytearray, pos: int, end: int) -> int:

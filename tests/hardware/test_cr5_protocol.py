@@ -8,7 +8,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from soibag.errors import (
@@ -218,9 +218,13 @@ garbage = st.binary(min_size=0, max_size=300).filter(lambda b: TEST_BYTES[:4] no
 @given(
     n=st.integers(1, 8),
     gaps=st.lists(garbage, min_size=9, max_size=9),
-    truncated=st.lists(st.integers(-400, 1391), min_size=9, max_size=9),
+    truncated=st.lists(st.integers(-400, FRAME_SIZE - 1), min_size=9, max_size=9),
     cuts=st.lists(st.integers(0, 30000), max_size=30),
 )
+# a frame 51 bytes short, the chunk ending 1 byte into where the next frame's test value
+# lies: the frame must wait for it, not be handed over with the next frame's first bytes
+@example(n=4, gaps=[b"", b"\x00" * 4, b"\x00" * 5, b"\x00" * 14] + [b""] * 5,
+         truncated=[0, 0, 715, 1389, 0, 0, 0, 0, 0], cuts=[6498])  # fmt: skip
 def test_assembler_fuzz_loses_no_whole_frame(
     n: int, gaps: list[bytes], truncated: list[int], cuts: list[int]
 ) -> None:
